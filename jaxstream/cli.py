@@ -1,0 +1,86 @@
+"""The `jaxstream` command line: build (and later preview, replay, sweep)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    from .lod import LodConfig, build_lod
+    from .lod.assetio import build_lod_file, save_asset
+    from .lod.procedural import demo_mesh
+
+    config = LodConfig(
+        cluster_triangles=args.cluster_triangles,
+        cluster_vertices=args.cluster_vertices,
+        group_clusters=args.group_clusters,
+        node_width=args.node_width,
+        decimation=args.decimation,
+    )
+    t0 = time.perf_counter()
+    if args.mesh is None:
+        print(f"jaxstream build: the built-in procedural mesh (a bumpy torus, {args.triangles} triangles)")
+        asset = build_lod(*demo_mesh(args.triangles), config=config, progress=not args.quiet)
+        default_out = Path("demo.lod.npz")
+    else:
+        mesh = Path(args.mesh)
+        print(f"jaxstream build: {mesh}")
+        asset = build_lod_file(mesh, config=config, progress=not args.quiet, rebuild=args.rebuild)
+        cache = asset.build_info.get("cache")
+        if cache:
+            print(f"cache: {cache} ({asset.build_info.get('cache_path')})")
+        default_out = Path(mesh.name + ".lod.npz")
+    seconds = time.perf_counter() - t0
+    report = asset.report()
+    print(report.table())
+    out = Path(args.out) if args.out else default_out
+    save_asset(asset, out)
+    print(f"built in {seconds:.2f} s; saved {out}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report.to_dict(), indent=2))
+        print(f"report: {args.json}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxstream",
+        description="Simulate cluster level-of-detail streaming (vk_lod_clusters) end to end.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    b = sub.add_parser("build", help="build a cluster LoD asset from a mesh and print its per-level report")
+    b.add_argument("mesh", nargs="?", help="OBJ, PLY, STL, OFF, GLB or GLTF file (default: the built-in procedural mesh)")
+    b.add_argument("--out", help="where to save the asset (default: ./<mesh>.lod.npz, or ./demo.lod.npz)")
+    b.add_argument("--triangles", type=int, default=100_000, help="size of the procedural mesh (default 100000)")
+    b.add_argument("--cluster-triangles", type=int, default=128)
+    b.add_argument("--cluster-vertices", type=int, default=128)
+    b.add_argument("--group-clusters", type=int, default=32)
+    b.add_argument("--node-width", type=int, default=8)
+    b.add_argument("--decimation", type=float, default=0.5)
+    b.add_argument("--rebuild", action="store_true", help="ignore a cached build of the mesh file")
+    b.add_argument("--json", help="also write the report as JSON to this file")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(run=_cmd_build)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except (ValueError, OSError) as error:
+        # Bad input gets one clear line, not a traceback (SPEC section 9).
+        print(f"jaxstream {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

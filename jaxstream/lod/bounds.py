@@ -1,0 +1,130 @@
+"""Bounding spheres stored in float32 that really contain what they claim, and distances.
+
+SPEC section 3: storing a sphere in float32 naively (round centre and radius independently)
+breaks containment. Here every sphere is made in two steps: the centre is rounded to float32
+first, then the radius is computed in float64 from that rounded centre and the float32 data
+it must hold, and rounded *up* to float32.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "round_up_f32",
+    "segment_spheres",
+    "merge_spheres",
+    "point_triangle_distance",
+]
+
+
+def round_up_f32(x: np.ndarray) -> np.ndarray:
+    """float64 -> float32, never smaller than the input."""
+    x = np.asarray(x, dtype=np.float64)
+    r = x.astype(np.float32)
+    low = r.astype(np.float64) < x
+    if np.any(low):
+        r = np.where(low, np.nextafter(r, np.float32(np.inf)), r)
+    return r
+
+
+def _radius_f32(dist: np.ndarray) -> np.ndarray:
+    # One more ulp on top of the round-up: the float64 distance itself carries rounding error.
+    r = round_up_f32(dist)
+    return np.nextafter(r, np.float32(np.inf))
+
+
+def _segment_reduce(ufunc, values: np.ndarray, segment: np.ndarray, num: int, fill: float) -> np.ndarray:
+    """ufunc-reduce `values` per segment; fast path (reduceat) when segments are sorted."""
+    out = np.full((num,) + values.shape[1:], fill, dtype=np.float64)
+    if values.shape[0] == 0:
+        return out
+    if segment.size < 2 or np.all(segment[1:] >= segment[:-1]):
+        starts = np.flatnonzero(np.concatenate([[True], segment[1:] != segment[:-1]]))
+        out[segment[starts]] = ufunc.reduceat(values, starts, axis=0)
+    else:
+        ufunc.at(out, segment, values)
+    return out
+
+
+def segment_spheres(
+    points: np.ndarray,
+    segment: np.ndarray,
+    num_segments: int,
+    extra_spheres: np.ndarray | None = None,
+    extra_segment: np.ndarray | None = None,
+) -> np.ndarray:
+    """One float32 sphere (x, y, z, r) per segment holding its points and its extra spheres.
+
+    points (n, 3) float64 holding float32 values; segment (n,) ints in [0, num_segments);
+    extra_spheres (m, 4) float32 with extra_segment (m,): spheres that must also be contained
+    (the spheres of generating groups, or of child nodes). The centre is the middle of the
+    bounding box of everything held.
+    """
+    segment = np.asarray(segment, dtype=np.int64)
+    lo = _segment_reduce(np.minimum, points, segment, num_segments, np.inf)
+    hi = _segment_reduce(np.maximum, points, segment, num_segments, -np.inf)
+    has_extra = extra_spheres is not None and extra_spheres.shape[0] > 0
+    if has_extra:
+        extra_segment = np.asarray(extra_segment, dtype=np.int64)
+        c = extra_spheres[:, :3].astype(np.float64)
+        r = extra_spheres[:, 3:4].astype(np.float64)
+        lo = np.minimum(lo, _segment_reduce(np.minimum, c - r, extra_segment, num_segments, np.inf))
+        hi = np.maximum(hi, _segment_reduce(np.maximum, c + r, extra_segment, num_segments, -np.inf))
+    if not np.all(np.isfinite(lo)):
+        raise ValueError("segment_spheres: a segment holds nothing")
+    centre32 = ((lo + hi) * 0.5).astype(np.float32)
+    centre = centre32.astype(np.float64)
+    dist = np.zeros(num_segments)
+    if points.shape[0]:
+        d = np.sqrt(np.einsum("ij,ij->i", points - centre[segment], points - centre[segment]))
+        dist = np.maximum(dist, _segment_reduce(np.maximum, d, segment, num_segments, 0.0))
+    if has_extra:
+        diff = extra_spheres[:, :3].astype(np.float64) - centre[extra_segment]
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff)) + extra_spheres[:, 3].astype(np.float64)
+        dist = np.maximum(dist, _segment_reduce(np.maximum, d, extra_segment, num_segments, 0.0))
+    out = np.empty((num_segments, 4), dtype=np.float32)
+    out[:, :3] = centre32
+    out[:, 3] = _radius_f32(dist)
+    return out
+
+
+def merge_spheres(spheres: np.ndarray, segment: np.ndarray, num_segments: int) -> np.ndarray:
+    """Spheres holding groups of spheres: (num_segments, 4) float32."""
+    return segment_spheres(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), num_segments, spheres, segment)
+
+
+def point_triangle_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Exact Euclidean distance from points p[i] to triangles (a[i], b[i], c[i]), float64.
+
+    Inside the triangle's prism the distance is the plane distance; otherwise the closest
+    point lies on one of the edges. Degenerate triangles fall back to their edges.
+    """
+    px, py, pz = (np.asarray(p, dtype=np.float64)[:, i] for i in range(3))
+    ax, ay, az = (np.asarray(a, dtype=np.float64)[:, i] for i in range(3))
+    bx, by, bz = (np.asarray(b, dtype=np.float64)[:, i] for i in range(3))
+    cx, cy, cz = (np.asarray(c, dtype=np.float64)[:, i] for i in range(3))
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    nx, ny, nz = aby * acz - abz * acy, abz * acx - abx * acz, abx * acy - aby * acx
+    nn = nx * nx + ny * ny + nz * nz
+
+    def side(ux, uy, uz, vx, vy, vz):
+        # (v - u) x (p - u) . n >= 0: p projects to the inner side of edge u -> v.
+        ex, ey, ez = vx - ux, vy - uy, vz - uz
+        qx, qy, qz = px - ux, py - uy, pz - uz
+        return (ey * qz - ez * qy) * nx + (ez * qx - ex * qz) * ny + (ex * qy - ey * qx) * nz >= 0
+
+    def seg(ux, uy, uz, vx, vy, vz):
+        ex, ey, ez = vx - ux, vy - uy, vz - uz
+        qx, qy, qz = px - ux, py - uy, pz - uz
+        den = ex * ex + ey * ey + ez * ez
+        t = np.clip((qx * ex + qy * ey + qz * ez) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        dx, dy, dz = qx - t * ex, qy - t * ey, qz - t * ez
+        return dx * dx + dy * dy + dz * dz
+
+    inside = (nn > 0) & side(ax, ay, az, bx, by, bz) & side(bx, by, bz, cx, cy, cz) & side(cx, cy, cz, ax, ay, az)
+    plane = (px - ax) * nx + (py - ay) * ny + (pz - az) * nz
+    plane2 = plane * plane / np.where(nn > 0, nn, 1.0)
+    edge2 = np.minimum(np.minimum(seg(ax, ay, az, bx, by, bz), seg(bx, by, bz, cx, cy, cz)), seg(cx, cy, cz, ax, ay, az))
+    return np.sqrt(np.where(inside, np.minimum(plane2, edge2), edge2))

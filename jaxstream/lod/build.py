@@ -1,0 +1,384 @@
+"""The LoD build loop of SPEC section 3: clusterize, group, simplify, repeat.
+
+Only the order of the steps lives here; each step is its own module. One level per
+iteration, until a single group holding a single cluster remains (the root) or nothing
+simplifies further.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .asset import LodAsset, group_device_bytes
+from .bounds import round_up_f32, segment_spheres
+from .clusterize import clusterize
+from .config import LodConfig
+from .group import group_clusters
+from .hierarchy import build_hierarchy
+from .mesh import edge_counts, mesh_digest, prepare_mesh
+from .select import FLT_MAX
+from .simplify import GroupResult, deviation_bound, simplify_group
+
+__all__ = ["build_lod"]
+
+
+class _Vertices:
+    """The growing vertex array. Every position is float32-exact and unique, so that
+    welding the final asset by position changes nothing (distinct ids stay distinct)."""
+
+    def __init__(self, positions: np.ndarray):
+        self.chunks = [positions]
+        self.count = positions.shape[0]
+        self.hashes = np.sort(self._hash(positions))
+        self.nudged = 0
+
+    @staticmethod
+    def _hash(p: np.ndarray) -> np.ndarray:
+        # NOTE: a 64-bit hash of the float32 bits; sorting int64 is far faster than sorting
+        # 12-byte keys. Equal hashes are treated as equal positions (at worst one needless nudge).
+        b = np.ascontiguousarray(p.astype(np.float32)).view(np.uint32).reshape(-1, 3).astype(np.uint64)
+        with np.errstate(over="ignore"):
+            h = b[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+            h ^= (b[:, 1] + np.uint64(0x632BE59BD9B4E019)) * np.uint64(0xC2B2AE3D27D4EB4F)
+            h ^= (b[:, 2] + np.uint64(0x165667B19E3779F9)) * np.uint64(0x27D4EB2F165667C5)
+        return h.view(np.int64)
+
+    def all(self) -> np.ndarray:
+        if len(self.chunks) > 1:
+            self.chunks = [np.concatenate(self.chunks)]
+        return self.chunks[0]
+
+    def add(self, positions: np.ndarray) -> np.ndarray:
+        """Round to float32 (nudging collisions by one ulp) and append; returns the new ids."""
+        p = positions.astype(np.float32) + np.float32(0.0)
+        while True:
+            h = self._hash(p)
+            pos = np.searchsorted(self.hashes, h).clip(max=self.hashes.size - 1)
+            clash = self.hashes[pos] == h
+            _, first = np.unique(h, return_index=True)
+            dup = np.ones(h.size, dtype=bool)
+            dup[first] = False
+            bad = clash | dup
+            if not bad.any():
+                break
+            # NOTE: a new vertex landing on an existing float32 position would merge two
+            # vertices when the asset is welded by position; move it by one ulp instead.
+            self.nudged += int(bad.sum())
+            p[bad, 0] = np.nextafter(p[bad, 0], np.float32(np.inf))
+        ids = self.count + np.arange(p.shape[0])
+        self.chunks.append(p.astype(np.float64))
+        self.count += p.shape[0]
+        self.hashes = np.sort(np.concatenate([self.hashes, h]))
+        return ids
+
+
+def _progress(enabled: bool, total_triangles: int):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        return None
+    return tqdm(total=int(total_triangles * 2), unit="tri", desc="build", leave=False)
+
+
+def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool = False) -> LodAsset:
+    """Build a cluster LoD asset from a triangle mesh.
+
+    The mesh is welded by float32 position and cleaned first (see `prepare_mesh`); the loop
+    then runs until one root cluster remains or a level stops reducing. Errors are
+    object-space (see `LodAsset`): E(X) = (max error of X's clusters + deviation bound of X's
+    simplification) * (1 + error_margin), rounded up to float32.
+    """
+    if not isinstance(config, LodConfig):
+        raise TypeError(f"config must be a LodConfig, got {type(config).__name__}")
+    t_start = time.perf_counter()
+    digest = mesh_digest(vertices, faces)
+    positions, tris, repairs = prepare_mesh(vertices, faces)
+    store = _Vertices(positions)
+    lo, hi = positions.min(axis=0), positions.max(axis=0)
+    scale = float(np.linalg.norm(hi - lo)) or 1.0
+
+    # Per-level outputs, concatenated at the end.
+    cl_tris, cl_tri_count, cl_group, cl_gen = [], [], [], []
+    g_sphere, g_error, g_level, g_terminal, g_stuck, g_tricount = [], [], [], [], [], []
+    n_groups = 0
+    level_tris = tris
+    # Level 0 has no previous groups; clusters still stay inside connected components (small
+    # components share one segment so they can fill clusters together).
+    level_gen = _component_segments(tris, positions.shape[0], config.cluster_triangles)
+    notes: list[str] = []
+    stuck_reasons: dict[str, int] = {}
+    throwaway = 0
+    bar = _progress(progress, tris.shape[0])
+
+    for level in range(config.max_levels):
+        pts = store.all()
+        nv = pts.shape[0]
+        # 1. Clusterize inside the previous groups' borders.
+        cl_of_tri, n_cl = clusterize(pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices)
+        order = np.argsort(cl_of_tri, kind="stable")
+        level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
+        tri_count = np.bincount(cl_of_tri, minlength=n_cl)
+        first_tri = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
+        gen_of_cl = level_gen[first_tri] if level else np.full(n_cl, -1, dtype=np.int64)
+        # 2. Group clusters that share many edges.
+        centre = np.zeros((n_cl, 3))
+        np.add.at(centre, cl_of_tri, pts[level_tris].mean(axis=1))
+        centre /= tri_count[:, None]
+        grp_of_cl, n_gr = group_clusters(
+            level_tris, cl_of_tri, n_cl, gen_of_cl, centre, nv, config.group_clusters
+        )
+        # Reorder clusters by group (stable: clusters of a group keep their spatial order).
+        cl_order = np.argsort(grp_of_cl, kind="stable")
+        cl_rank = np.empty(n_cl, dtype=np.int64)
+        cl_rank[cl_order] = np.arange(n_cl)
+        cl_of_tri = cl_rank[cl_of_tri]
+        order = np.argsort(cl_of_tri, kind="stable")
+        level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
+        tri_count = tri_count[cl_order]
+        gen_of_cl = gen_of_cl[cl_order]
+        grp_of_cl = grp_of_cl[cl_order]
+        grp_of_tri = grp_of_cl[cl_of_tri]
+        group_ids = n_groups + np.arange(n_gr)
+
+        # Group spheres hold the group's vertices and the spheres of the groups that made them.
+        gen_has = gen_of_cl >= 0
+        prev_sphere = np.concatenate(g_sphere) if g_sphere else np.zeros((0, 4), np.float32)
+        prev_error = np.concatenate(g_error) if g_error else np.zeros(0, np.float32)
+        sphere = segment_spheres(
+            pts[level_tris].reshape(-1, 3),
+            np.repeat(grp_of_tri, 3),
+            n_gr,
+            prev_sphere[gen_of_cl[gen_has]],
+            grp_of_cl[gen_has],
+        )
+        child_err = np.zeros(n_gr, dtype=np.float64)
+        if gen_has.any():
+            np.maximum.at(child_err, grp_of_cl[gen_has], prev_error[gen_of_cl[gen_has]].astype(np.float64))
+        g_tri = np.bincount(grp_of_tri, minlength=n_gr)
+
+        terminal_level = n_cl == 1 or level == config.max_levels - 1
+        error = np.full(n_gr, FLT_MAX, dtype=np.float32)
+        terminal = np.ones(n_gr, dtype=bool)
+        stuck = np.zeros(n_gr, dtype=bool)
+        next_tris, next_gen = [], []
+        if not terminal_level:
+            results, subs, new_pts_all = _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config)
+            ok = np.array([r.ok for r in results])
+            for r in results:
+                throwaway += r.throwaway
+                if not r.ok:
+                    stuck_reasons[r.reason] = stuck_reasons.get(r.reason, 0) + 1
+            carried = int(g_tri[~ok].sum()) if config.stuck_policy == "carry" else 0
+            out_tris = sum(int(r.faces.shape[0]) for r in results if r.ok) + carried
+            if out_tris > config.level_progress * level_tris.shape[0] or out_tris == 0:
+                notes.append(
+                    f"level {level}: simplification kept {out_tris} of {level_tris.shape[0]} triangles, "
+                    f"so its {n_gr} groups are terminal"
+                )
+            else:
+                terminal[:] = False
+                stuck = ~ok
+                err64 = child_err.copy()
+                # Round and place the new vertices of the whole level at once.
+                new_ids = store.add(new_pts_all) if new_pts_all.shape[0] else np.zeros(0, dtype=np.int64)
+                allp = store.all()
+                starts = np.concatenate([[0], np.cumsum([r.new_points.shape[0] for r in results])])
+                tri_start = np.concatenate([[0], np.cumsum(g_tri)])
+                for g, r in enumerate(results):
+                    gid = int(group_ids[g])
+                    sub_v, local = subs[g]
+                    if not r.ok:
+                        if config.stuck_policy == "carry":
+                            # Carried: copies of its clusters go up a level, generated by it with
+                            # no added error, and are regrouped with their neighbours there.
+                            ftri = level_tris[tri_start[g] : tri_start[g + 1]]
+                            next_tris.append(ftri)
+                            next_gen.append(np.full(ftri.shape[0], gid))
+                        else:
+                            terminal[g] = True
+                        continue
+                    ids = np.concatenate([sub_v, new_ids[starts[g] : starts[g + 1]]])
+                    err64[g] += deviation_bound(allp[sub_v], local, allp[ids], r.faces, r.root, r.new_source)
+                    out_faces = ids[r.faces]
+                    next_tris.append(out_faces)
+                    next_gen.append(np.full(out_faces.shape[0], gid))
+                # A strict relative margin, then float32 rounded up, so that E(parent) > E(child)
+                # still holds after the float32 evaluation of the traversal test.
+                fin = ~terminal
+                error[fin] = round_up_f32(err64[fin] * (1.0 + config.error_margin))
+        if terminal.any():
+            error[terminal] = FLT_MAX
+
+        # Record the level.
+        cl_tris.append(level_tris.astype(np.int32))
+        cl_tri_count.append(tri_count)
+        cl_group.append(group_ids[grp_of_cl])
+        cl_gen.append(gen_of_cl)
+        g_sphere.append(sphere)
+        g_error.append(error)
+        g_level.append(np.full(n_gr, level))
+        g_terminal.append(terminal)
+        g_stuck.append(stuck)
+        g_tricount.append(g_tri)
+        n_groups += n_gr
+        if bar is not None:
+            bar.update(int(level_tris.shape[0]))
+            bar.set_postfix(level=level, groups=n_gr)
+        if terminal.all() or not next_tris:
+            break
+        level_tris = np.concatenate(next_tris).astype(np.int64)
+        level_gen = np.concatenate(next_gen).astype(np.int64)
+    if bar is not None:
+        bar.close()
+
+    return _assemble(
+        store.all(),
+        cl_tris,
+        cl_tri_count,
+        cl_group,
+        cl_gen,
+        g_sphere,
+        g_error,
+        g_level,
+        g_terminal,
+        g_stuck,
+        g_tricount,
+        config,
+        digest,
+        repairs,
+        notes,
+        stuck_reasons,
+        {"vertices_nudged": store.nudged, "locked_by_throwaway_triangle": throwaway},
+        time.perf_counter() - t_start,
+    )
+
+
+def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int) -> np.ndarray:
+    """Per triangle: its edge-connected component, or -1 for components too small to fill a
+    cluster (those share one segment so they can fill clusters together)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e0 = tris[:, [0, 1, 2]].reshape(-1)
+    e1 = tris[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(e0, e1) * num_vertices + np.maximum(e0, e1)
+    order = np.argsort(key, kind="stable")
+    tri = order // 3
+    same = key[order][1:] == key[order][:-1]
+    a, b = tri[:-1][same], tri[1:][same]
+    n = tris.shape[0]
+    graph = coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    size = np.bincount(comp)
+    return np.where(size[comp] >= min_triangles, comp, -1).astype(np.int64)
+
+
+def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config):
+    """Simplify every group of a level. Returns (results, (sub_vertices, local_faces) per group,
+    the new points of all groups in group order)."""
+    nv = pts.shape[0]
+    # Locked vertices: used by two or more groups, or on an open / non-manifold edge of the level.
+    pair = np.unique(level_tris.reshape(-1).astype(np.int64) * n_gr + np.repeat(grp_of_tri, 3))
+    groups_per_vertex = np.bincount(pair // n_gr, minlength=nv)
+    locked = groups_per_vertex > 1
+    keys, counts = edge_counts(level_tris, nv)
+    odd = keys[counts != 2]
+    locked[odd // nv] = True
+    locked[odd % nv] = True
+    g_tri = np.bincount(grp_of_tri, minlength=n_gr)
+    tri_start = np.concatenate([[0], np.cumsum(g_tri)])
+    results: list[GroupResult] = []
+    subs = []
+    for g in range(n_gr):
+        ftri = level_tris[tri_start[g] : tri_start[g + 1]]
+        sub_v, local = np.unique(ftri, return_inverse=True)
+        local = local.reshape(-1, 3)
+        subs.append((sub_v, local))
+        p = pts[sub_v]
+        centre = (p.min(axis=0) + p.max(axis=0)) * 0.5
+        target = max(1, int(ftri.shape[0] * config.decimation))
+        results.append(
+            simplify_group(
+                p, local, locked[sub_v], target, centre, scale, config.simplify_aggressiveness, config.stuck_ratio
+            )
+        )
+    new_pts = np.concatenate([r.new_points for r in results]) if results else np.zeros((0, 3))
+    return results, subs, new_pts
+
+
+def _assemble(
+    vertices,
+    cl_tris,
+    cl_tri_count,
+    cl_group,
+    cl_gen,
+    g_sphere,
+    g_error,
+    g_level,
+    g_terminal,
+    g_stuck,
+    g_tricount,
+    config,
+    digest,
+    repairs,
+    notes,
+    stuck_reasons,
+    counters,
+    seconds,
+) -> LodAsset:
+    triangles = np.concatenate(cl_tris)
+    tri_count = np.concatenate(cl_tri_count).astype(np.int32)
+    cluster_group = np.concatenate(cl_group).astype(np.int32)
+    cluster_gen = np.concatenate(cl_gen).astype(np.int32)
+    n_cl = tri_count.size
+    tri_off = np.concatenate([[0], np.cumsum(tri_count)[:-1]]).astype(np.int32)
+    cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
+    vkeys = np.unique(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
+    vert_count = np.bincount(vkeys // vertices.shape[0], minlength=n_cl).astype(np.int32)
+    cluster_sphere = segment_spheres(vertices[triangles].reshape(-1, 3), np.repeat(cl_of_tri, 3), n_cl)
+    group_sphere = np.concatenate(g_sphere)
+    group_error = np.concatenate(g_error)
+    group_level = np.concatenate(g_level).astype(np.int32)
+    n_gr = group_error.size
+    g_cl_count = np.bincount(cluster_group, minlength=n_gr).astype(np.int32)
+    g_cl_off = np.concatenate([[0], np.cumsum(g_cl_count)[:-1]]).astype(np.int32)
+    group_bytes = group_device_bytes(vert_count, tri_count, cluster_group, n_gr)
+    nodes = build_hierarchy(group_sphere, group_error, group_level, config.node_width)
+    group_terminal = np.concatenate(g_terminal)
+    group_stuck = np.concatenate(g_stuck)
+    group_tri = np.concatenate(g_tricount).astype(np.int32)
+    repairs = dict(repairs)
+    repairs.update({k: int(v) for k, v in counters.items()})
+    info = {
+        "repairs": repairs,
+        "notes": notes,
+        "stuck_reasons": stuck_reasons,
+        "build_seconds": round(float(seconds), 4),
+    }
+    return LodAsset(
+        vertices=vertices.astype(np.float32),
+        triangles=triangles,
+        cluster_triangle_offset=tri_off,
+        cluster_triangle_count=tri_count,
+        cluster_vertex_count=vert_count,
+        cluster_group=cluster_group,
+        cluster_generating_group=cluster_gen,
+        cluster_sphere=cluster_sphere,
+        group_sphere=group_sphere,
+        group_error=group_error,
+        group_lod_level=group_level,
+        group_cluster_offset=g_cl_off,
+        group_cluster_count=g_cl_count,
+        group_triangle_count=group_tri,
+        group_bytes=group_bytes.astype(np.int32),
+        group_terminal=group_terminal,
+        group_stuck=group_stuck,
+        config=config,
+        mesh_hash=digest,
+        build_info=info,
+        **nodes,
+    )

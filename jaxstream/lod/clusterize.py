@@ -1,0 +1,83 @@
+"""Clusterize triangles: split them into compact, well-filled clusters (SPEC section 3, step 1).
+
+A vectorised k-d bisection of triangle centroids. Every segment (the triangles one group of
+the previous level produced) is split on its own, so no cluster crosses a previous group's
+border. A segment of n triangles is planned as k = ceil(n / max_triangles) clusters, and each
+cut puts floor(k/2)/k of its triangles on the left, so all k leaves end up nearly full.
+Leaves with too many unique vertices are split again.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["clusterize"]
+
+
+def _unique_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int, num_vertices: int) -> np.ndarray:
+    keys = np.unique(np.repeat(seg.astype(np.int64), 3) * num_vertices + faces.reshape(-1))
+    return np.bincount(keys // num_vertices, minlength=num_segments)
+
+
+def clusterize(
+    positions: np.ndarray,
+    faces: np.ndarray,
+    segment: np.ndarray,
+    max_triangles: int,
+    max_vertices: int,
+) -> tuple[np.ndarray, int]:
+    """Assign every triangle to a cluster.
+
+    Returns (cluster_of_triangle (T,) int64, num_clusters). Cluster ids follow the segments'
+    order (segments sorted by id) and, inside a segment, the bisection's left-to-right order,
+    so nearby clusters get nearby ids.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    t = faces.shape[0]
+    cent = positions[faces].mean(axis=1)
+    _, seg = np.unique(segment, return_inverse=True)
+    seg = seg.reshape(-1).astype(np.int64)
+    num = int(seg.max()) + 1
+    cnt = np.bincount(seg, minlength=num)
+    k = -(-cnt // max_triangles)
+    # Keep triangles sorted by segment: every round's permutation keeps that true, so
+    # per-segment boxes are reduceat calls and the result maps back through `perm`.
+    perm = np.argsort(seg, kind="stable")
+    seg, cent, faces_s = seg[perm], cent[perm], faces[perm]
+    while True:
+        split = k > 1
+        if not split.any():
+            vc = _unique_vertex_counts(faces_s, seg, num, positions.shape[0])
+            bad = vc > max_vertices
+            if not bad.any():
+                break
+            k = np.where(bad, 2, k)
+            continue
+        start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        lo = np.minimum.reduceat(cent, start, axis=0)
+        hi = np.maximum.reduceat(cent, start, axis=0)
+        axis = np.argmax(hi - lo, axis=1)
+        ext = (hi - lo)[np.arange(num), axis]
+        a = axis[seg]
+        key = (cent[np.arange(t), a] - lo[seg, a]) / np.where(ext > 0, ext, 1.0)[seg]
+        # NOTE: one stable radix sort of a packed int64 key (segment, quantised position)
+        # instead of a lexsort or a float argsort: several times faster here.
+        packed = seg * (1 << 31) + np.clip(key * ((1 << 31) - 1), 0, (1 << 31) - 1).astype(np.int64)
+        order = np.argsort(packed, kind="stable")
+        seg, cent, faces_s, perm = seg[order], cent[order], faces_s[order], perm[order]
+        rank = np.arange(t) - start[seg]
+        k_left = k // 2
+        n_left = np.where(split, np.clip(np.rint(cnt * k_left / np.maximum(k, 1)), 1, np.maximum(cnt - 1, 1)), cnt)
+        right = split[seg] & (rank >= n_left[seg])
+        base = np.concatenate([[0], np.cumsum(1 + split)[:-1]])
+        seg = base[seg] + right
+        new_num = int(base[-1] + 1 + split[-1])
+        new_k = np.zeros(new_num, dtype=np.int64)
+        new_k[base] = np.where(split, k_left, k)
+        new_k[base[split] + 1] = (k - k_left)[split]
+        k = new_k
+        num = new_num
+        cnt = np.bincount(seg, minlength=num)
+    out = np.empty(t, dtype=np.int64)
+    out[perm] = seg
+    return out, num

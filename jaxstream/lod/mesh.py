@@ -1,0 +1,134 @@
+"""Validate, weld and clean an input mesh before the LoD build (SPEC sections 3 and 9)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+__all__ = ["MeshError", "prepare_mesh", "mesh_digest", "weld_positions", "edge_counts"]
+
+
+class MeshError(ValueError):
+    """The input mesh cannot be built; the message names the problem."""
+
+
+def mesh_digest(vertices, faces) -> str:
+    """sha256 of the input mesh as given (float32 positions, int64 indices, shapes)."""
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32))
+    f = np.ascontiguousarray(np.asarray(faces).astype(np.int64, copy=False))
+    h = hashlib.sha256()
+    h.update(repr((v.shape, f.shape)).encode())
+    h.update(v.tobytes())
+    h.update(f.tobytes())
+    return h.hexdigest()
+
+
+def _check_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        v = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"vertices are not numeric: {exc}") from None
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise MeshError(f"vertices must have shape (V, 3), got {v.shape}")
+    f = np.asarray(faces)
+    if f.ndim != 2:
+        raise MeshError(f"faces must have shape (F, 3), got {f.shape}")
+    if f.shape[0] == 0:
+        raise MeshError("the mesh has no triangles (faces is empty)")
+    if f.shape[1] != 3:
+        raise MeshError(
+            f"faces must be triangles, shape (F, 3); got polygons with {f.shape[1]} corners: "
+            "triangulate them first (load_mesh does this for files)"
+        )
+    if not np.issubdtype(f.dtype, np.integer):
+        if np.issubdtype(f.dtype, np.floating) and np.all(np.isfinite(f)) and np.all(f == np.round(f)):
+            f = f.astype(np.int64)
+        else:
+            raise MeshError(f"face indices must be integers, got dtype {f.dtype}")
+    f = f.astype(np.int64, copy=False)
+    if v.shape[0] == 0:
+        raise MeshError("the mesh has faces but no vertices")
+    bad_v = ~np.isfinite(v).all(axis=1)
+    if bad_v.any():
+        i = int(np.flatnonzero(bad_v)[0])
+        raise MeshError(f"{int(bad_v.sum())} vertices have non-finite coordinates (first: vertex {i} = {v[i].tolist()})")
+    bad_f = ((f < 0) | (f >= v.shape[0])).any(axis=1)
+    if bad_f.any():
+        i = int(np.flatnonzero(bad_f)[0])
+        raise MeshError(
+            f"{int(bad_f.sum())} faces index vertices out of range [0, {v.shape[0]}) (first: face {i} = {f[i].tolist()})"
+        )
+    f32 = v.astype(np.float32)
+    if not np.isfinite(f32).all():
+        raise MeshError("vertex coordinates overflow float32 (magnitude above 3.4e38)")
+    return v, f
+
+
+def weld_positions(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge bit-identical float32 positions (-0 and +0 are the same). Returns (unique, inverse)."""
+    p = np.ascontiguousarray(positions, dtype=np.float32) + np.float32(0.0)  # NOTE: turns -0.0 into +0.0
+    keys = p.view(np.dtype((np.void, 12))).reshape(-1)
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    # Keep the first occurrence's order so welded vertices follow the input order.
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return p[first[order]], rank[inverse.reshape(-1)]
+
+
+def edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges of `faces` as unique int64 keys (a * V + b, a < b) and their use counts."""
+    f = np.asarray(faces, dtype=np.int64)
+    a = f[:, [0, 1, 2]].reshape(-1)
+    b = f[:, [1, 2, 0]].reshape(-1)
+    keys = np.minimum(a, b) * num_vertices + np.maximum(a, b)
+    return np.unique(keys, return_counts=True)
+
+
+def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Validate the input, weld vertices by float32 position, drop degenerate and duplicate faces.
+
+    Returns (positions float64 (V, 3) holding float32 values, faces int64 (F, 3), repairs),
+    where `repairs` counts what was changed. Raises `MeshError` for input that cannot be built.
+    """
+    v, f = _check_arrays(vertices, faces)
+    repairs: dict[str, int] = {"input_vertices": int(v.shape[0]), "input_triangles": int(f.shape[0])}
+    used = np.zeros(v.shape[0], dtype=bool)
+    used[f.reshape(-1)] = True
+    repairs["unused_vertices_dropped"] = int((~used).sum())
+
+    welded, remap = weld_positions(v)
+    f = remap[f]
+    repairs["vertices_welded"] = int(v.shape[0] - welded.shape[0])
+
+    degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    repairs["degenerate_triangles_removed"] = int(degenerate.sum())
+    f = f[~degenerate]
+    if f.shape[0] == 0:
+        raise MeshError("every triangle is degenerate after welding vertices by position: nothing to build")
+
+    # Duplicate faces (same three vertices, either winding): keep the first.
+    s = np.sort(f, axis=1)
+    _, first = np.unique(s, axis=0, return_index=True)
+    keep = np.zeros(f.shape[0], dtype=bool)
+    keep[first] = True
+    repairs["duplicate_triangles_removed"] = int((~keep).sum())
+    f = f[keep]
+
+    # Drop vertices no face uses (after welding), keeping order.
+    used = np.zeros(welded.shape[0], dtype=bool)
+    used[f.reshape(-1)] = True
+    new_index = np.cumsum(used) - 1
+    positions = welded[used].astype(np.float64)
+    f = new_index[f]
+
+    p = positions[f]
+    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    repairs["zero_area_triangles_kept"] = int((area2 == 0).sum())
+    _, counts = edge_counts(f, positions.shape[0])
+    repairs["open_edges"] = int((counts == 1).sum())
+    repairs["non_manifold_edges"] = int((counts > 2).sum())
+    repairs["vertices"] = int(positions.shape[0])
+    repairs["triangles"] = int(f.shape[0])
+    return positions, f, repairs

@@ -1,0 +1,111 @@
+"""The all-resident cut of SPEC section 5 in plain NumPy: the oracle for the JAX traversal.
+
+The decision is evaluated in float32 in one fixed order, written out in `coarse_enough`, so
+that an implementation that follows the same order (the JAX traversal does) resolves ties
+(a threshold exactly at a group's value) the same way:
+
+    centre_world = ((R[:, 0] * cx + R[:, 1] * cy) + R[:, 2] * cz) + t
+    d            = eye - centre_world
+    dist_centre  = sqrt((dx * dx + dy * dy) + dz * dz)
+    distance     = max(near, dist_centre - r * s)
+    coarse       = min(e * s, FLT_MAX) >= (threshold * error_scale) * distance
+
+The test is the SPEC's `e * s / distance >= threshold * error_scale` multiplied through by
+the distance (positive: at least `near`), which keeps infinities and NaN out of the decision:
+terminal groups have error FLT_MAX, and `e * s` is clamped there instead of overflowing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .asset import LodAsset
+
+__all__ = ["coarse_enough", "instance_scale", "select_clusters", "FLT_MAX"]
+
+FLT_MAX = np.float32(np.finfo(np.float32).max)
+f32 = np.float32
+
+
+def instance_scale(transform: np.ndarray) -> np.float32:
+    """The uniform scale s of a 3x4 transform: the largest column length of its 3x3 part."""
+    r = np.asarray(transform, dtype=f32)[:3, :3]
+    col = np.sqrt((r[0] * r[0] + r[1] * r[1]) + r[2] * r[2])
+    return f32(col.max())
+
+
+def coarse_enough(
+    sphere: np.ndarray,
+    error: np.ndarray,
+    eye: np.ndarray,
+    transform: np.ndarray,
+    scale: np.float32,
+    threshold: np.float32,
+    near: np.float32,
+    error_scale: np.float32 = f32(1.0),
+) -> np.ndarray:
+    """The traversal test for many metrics of one instance (see the module docstring)."""
+    s = np.asarray(sphere, dtype=f32)
+    e = np.asarray(error, dtype=f32)
+    w = np.asarray(transform, dtype=f32)
+    p = np.asarray(eye, dtype=f32)
+    with np.errstate(over="ignore"):
+        cx, cy, cz, r = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
+        wx = ((w[0, 0] * cx + w[0, 1] * cy) + w[0, 2] * cz) + w[0, 3]
+        wy = ((w[1, 0] * cx + w[1, 1] * cy) + w[1, 2] * cz) + w[1, 3]
+        wz = ((w[2, 0] * cx + w[2, 1] * cy) + w[2, 2] * cz) + w[2, 3]
+        dx, dy, dz = p[0] - wx, p[1] - wy, p[2] - wz
+        dist_centre = np.sqrt((dx * dx + dy * dy) + dz * dz)
+        distance = np.maximum(f32(near), dist_centre - r * f32(scale))
+        lhs = np.minimum(e * f32(scale), FLT_MAX)
+        rhs = (f32(threshold) * f32(error_scale)) * distance
+    return lhs >= rhs
+
+
+def select_clusters(
+    asset: LodAsset,
+    eye,
+    threshold: float,
+    transform=None,
+    near: float = 0.01,
+    error_scale: float = 1.0,
+) -> np.ndarray:
+    """Cluster ids (sorted) of the cut for one instance with everything resident.
+
+    Traversal of SPEC section 5: from the root, a child node is visited when `coarse_enough`
+    holds for its metric; a group leaf that passes is traversed, and each of its clusters is
+    rendered when it has no generating group or its generating group does not pass (the
+    cluster is fine enough). `eye` is in world space; `transform` is the instance's 3x4
+    object-to-world [R | t] (identity by default).
+    """
+    w = np.eye(3, 4, dtype=f32) if transform is None else np.asarray(transform, dtype=f32).reshape(3, 4)
+    eye = np.asarray(eye, dtype=f32).reshape(3)
+    s = instance_scale(w)
+    t, nr, es = f32(threshold), f32(near), f32(error_scale)
+
+    def passes(sphere, error):
+        return coarse_enough(sphere, error, eye, w, s, t, nr, es)
+
+    frontier = np.zeros(1, dtype=np.int64)  # the root is always entered
+    traversed = []
+    while frontier.size:
+        cnt = asset.node_child_count[frontier]
+        kids = np.repeat(asset.node_child_offset[frontier].astype(np.int64) - np.cumsum(cnt) + cnt, cnt) + np.arange(
+            cnt.sum()
+        )
+        kids = kids[passes(asset.node_sphere[kids], asset.node_error[kids])]
+        g = asset.node_group[kids]
+        traversed.append(g[g >= 0])
+        frontier = kids[g < 0]
+    groups = np.concatenate(traversed) if traversed else np.zeros(0, dtype=np.int32)
+    if groups.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    cnt = asset.group_cluster_count[groups]
+    clusters = np.repeat(asset.group_cluster_offset[groups].astype(np.int64) - np.cumsum(cnt) + cnt, cnt) + np.arange(
+        cnt.sum()
+    )
+    gen = asset.cluster_generating_group[clusters]
+    fine = np.ones(clusters.size, dtype=bool)
+    has = gen >= 0
+    fine[has] = ~passes(asset.group_sphere[gen[has]], asset.group_error[gen[has]])
+    return np.sort(clusters[fine])

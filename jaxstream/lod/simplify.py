@@ -1,0 +1,239 @@
+"""Simplify one group with fast-simplification, safely (SPEC section 3, step 3).
+
+fast-simplification 0.2.0 is used with `preserve_border=True`, which keeps the vertices on
+the open edges of the sub-mesh it is given bit-identical. What it does not do, and what is
+done here:
+
+* Only open-edge vertices are locked. A vertex the group shares with another group through
+  a non-manifold edge or only at a corner could move and open a crack, so every locked vertex
+  that is not on an open edge of the sub-mesh gets a throwaway triangle (two extra vertices),
+  which puts it on an open edge; the triangle is dropped from the output.
+* Surviving interior vertices move, so output points are not input points. The collapse
+  list (`return_collapses=True`) is replayed here to map every input vertex to the vertex it
+  merged into, and the replay must reproduce the library's output exactly or the group is
+  rejected.
+* It sometimes leaves two triangles on the same three vertices with opposite winding. Such
+  pairs are removed, and the result is checked: its open edges are exactly the input's, and
+  no edge is used more than twice (or more than the input used it).
+* It does not report its error. `deviation_bound` measures one.
+* Its quadric thresholds are absolute, so coordinates are normalised (group centre, mesh
+  scale) before the call; locked vertices keep their original global ids and positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import fast_simplification
+import numpy as np
+
+from .bounds import point_triangle_distance
+from .mesh import edge_counts
+
+__all__ = ["GroupResult", "simplify_group", "deviation_bound", "remove_doubled_triangles"]
+
+
+@dataclass
+class GroupResult:
+    """What simplifying one group produced, in the group's local vertex numbering."""
+
+    ok: bool  # passed every check and reduced enough
+    reason: str  # why not, when not ok
+    faces: np.ndarray  # (m, 3) output triangles; ids < n_in are input vertices, >= n_in new ones
+    new_points: np.ndarray  # (k, 3) float64 positions (object space) of the new vertices
+    new_source: np.ndarray  # (k,) the input vertex each new vertex survived from
+    root: np.ndarray  # (n_in,) the output vertex (same numbering as faces) each input vertex merged into
+    throwaway: int = 0  # locked vertices that needed a throwaway triangle
+
+
+def remove_doubled_triangles(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Drop pairs of triangles on the same three vertices (either winding); returns (faces, removed).
+
+    Opposite-winding pairs are removed both (they form a zero-volume fin that uses each of its
+    edges twice more); same-winding repeats keep one copy.
+    """
+    if faces.shape[0] < 2:
+        return faces, 0
+    s = np.sort(faces, axis=1)
+    _, inv, cnt = np.unique(s, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    if cnt.max() == 1:
+        return faces, 0
+    # Orientation parity of each triangle relative to its sorted form.
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    even = ((a < b) & (b < c)) | ((b < c) & (c < a)) | ((c < a) & (a < b))
+    sign = np.where(even, 1, -1)
+    net = np.bincount(inv, weights=sign)
+    keep = np.ones(faces.shape[0], dtype=bool)
+    for g in np.flatnonzero(cnt > 1).tolist():
+        rows = np.flatnonzero(inv == g)
+        keep[rows] = False
+        want = int(np.sign(net[g]))  # one copy of the winning orientation; none for a fin
+        if want != 0:
+            keep[rows[sign[rows] == want][0]] = True
+    return faces[keep], int((~keep).sum())
+
+
+def simplify_group(
+    points: np.ndarray,
+    faces: np.ndarray,
+    locked: np.ndarray,
+    target_triangles: int,
+    centre: np.ndarray,
+    scale: float,
+    aggressiveness: float,
+    stuck_ratio: float,
+) -> GroupResult:
+    """Simplify a group's welded sub-mesh with its locked vertices kept.
+
+    points (n, 3) float64 object space; faces (f, 3) local ids; locked (n,) bool.
+    """
+    n = points.shape[0]
+    f_in = faces.shape[0]
+    keys, counts = edge_counts(faces, n)
+    open_keys = keys[counts == 1]
+    on_open = np.zeros(n, dtype=bool)
+    on_open[open_keys // n] = True
+    on_open[open_keys % n] = True
+    # Throwaway triangles for locked vertices that are not on an open edge.
+    need = np.flatnonzero(locked & ~on_open)
+    local = (points - centre) / scale
+    if need.size:
+        d = need.size
+        offset = np.array([[1e-3, 0.0, 0.0], [0.0, 1e-3, 0.0]])
+        extra_pts = np.concatenate([local[need] + offset[0], local[need] + offset[1]])
+        extra_faces = np.stack([need, n + np.arange(d), n + d + np.arange(d)], axis=1)
+        sim_pts = np.concatenate([local, extra_pts])
+        sim_faces = np.concatenate([faces, extra_faces])
+    else:
+        sim_pts, sim_faces = local, faces
+    n_sim = sim_pts.shape[0]
+    target = int(target_triangles) + (sim_faces.shape[0] - f_in)
+
+    out_pts, out_faces, collapses = fast_simplification.simplify(
+        sim_pts,
+        sim_faces.astype(np.int32),
+        target_count=target,
+        agg=aggressiveness,
+        return_collapses=True,
+        preserve_border=True,
+    )
+    # Replay the collapses: parent[i1] = i0, then follow chains to the survivor.
+    parent = np.arange(n_sim)
+    if collapses.size:
+        collapses = np.asarray(collapses, dtype=np.int64).reshape(-1, 2)
+        parent[collapses[:, 1]] = collapses[:, 0]
+    while True:
+        nxt = parent[parent]
+        if np.array_equal(nxt, parent):
+            break
+        parent = nxt
+    mapped = parent[sim_faces]
+    alive = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 2] != mapped[:, 0])
+    survivors = np.unique(mapped[alive])
+    empty = np.zeros((0, 3), dtype=np.int64)
+
+    def fail(reason: str) -> GroupResult:
+        return GroupResult(False, reason, empty, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), parent[:n], need.size)
+
+    if survivors.size != out_pts.shape[0] or not np.array_equal(
+        np.searchsorted(survivors, mapped[alive]), np.asarray(out_faces, dtype=np.int64)
+    ):
+        return fail("collapse replay does not match the simplifier's output")
+    res_faces = mapped[alive]
+    # Drop the throwaway triangles (any triangle touching an extra vertex).
+    res_faces = res_faces[(res_faces < n).all(axis=1)]
+    lock_idx = np.flatnonzero(locked | on_open)
+    if np.any(parent[lock_idx] != lock_idx):
+        return fail("a locked vertex was collapsed")
+    surv_pos = np.asarray(out_pts)[np.searchsorted(survivors, lock_idx)]
+    if lock_idx.size and not np.array_equal(surv_pos, local[lock_idx]):
+        return fail("a locked vertex moved")
+    res_faces, _ = remove_doubled_triangles(res_faces)
+    if res_faces.shape[0] == 0:
+        return fail("simplified to nothing")
+    # Border unchanged, no edge used more than twice (beyond what the input had).
+    k_out, c_out = edge_counts(res_faces, n)
+    if not np.array_equal(k_out[c_out == 1], open_keys):
+        return fail("open edges changed")
+    over = c_out > 2
+    if over.any():
+        pos = np.searchsorted(keys, k_out[over])
+        pos = np.clip(pos, 0, keys.size - 1)
+        had = np.where(keys[pos] == k_out[over], counts[pos], 0)
+        if np.any(c_out[over] > np.maximum(had, 2)):
+            return fail("an edge is used more than twice")
+    if res_faces.shape[0] > stuck_ratio * f_in:
+        return fail("did not reduce")
+    # Vertices whose position changed become new vertices; unmoved survivors keep their ids.
+    used = np.unique(res_faces)
+    pos_used = np.asarray(out_pts)[np.searchsorted(survivors, used)]
+    moved = ~np.all(pos_used == local[used], axis=1)
+    new_src = used[moved]
+    new_id = np.arange(n_sim)
+    new_id[new_src] = n + np.arange(new_src.size)
+    new_points = pos_used[moved] * scale + centre
+    return GroupResult(True, "", new_id[res_faces], new_points, new_src, new_id[parent[:n]], need.size)
+
+
+def deviation_bound(
+    in_points: np.ndarray,
+    in_faces: np.ndarray,
+    out_points: np.ndarray,
+    out_faces: np.ndarray,
+    root: np.ndarray,
+    new_source: np.ndarray,
+) -> float:
+    """An upper bound of the two-sided deviation between a group's input and output surfaces.
+
+    Forward (the part tests check against an exact brute force): for every input vertex v,
+    the distance to the output surface is at most the distance to the triangles around the
+    output vertex v merged into, a subset of that surface. Reverse: every new output vertex
+    is within the distance to the input triangles around the vertex it survived from. Both
+    are exact point-to-triangle distances to subsets, so the bound never under-estimates;
+    it over-estimates the true forward maximum by a small factor (SPEC section 3).
+
+    in_points (n, 3) and out_points (n + k, 3) share the first n rows (input vertices);
+    out_faces index out_points; root (n,) indexes out_points; new_source (k,) indexes in_points.
+    """
+    n = in_points.shape[0]
+    m = out_points.shape[0]
+
+    def fans(faces: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        corner_v = faces.reshape(-1)
+        order = np.argsort(corner_v, kind="stable")
+        tri = order // 3
+        cnt = np.bincount(corner_v, minlength=size)
+        start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        return tri, cnt, start
+
+    def nearest(query: np.ndarray, anchor: np.ndarray, faces: np.ndarray, pts: np.ndarray, size: int) -> np.ndarray:
+        tri, cnt, start = fans(faces, size)
+        c = cnt[anchor]
+        res = np.full(query.shape[0], np.inf)
+        has = np.flatnonzero(c > 0)
+        if has.size:
+            ch = c[has]
+            first = np.repeat(start[anchor[has]] - (np.cumsum(ch) - ch), ch) + np.arange(ch.sum())
+            corners = pts[faces[tri[first]]]
+            d = point_triangle_distance(np.repeat(query[has], ch, axis=0), corners[:, 0], corners[:, 1], corners[:, 2])
+            # NOTE: pairs come grouped by query, so a reduceat replaces a slow minimum.at.
+            res[has] = np.minimum.reduceat(d, np.cumsum(ch) - ch)
+        lost = np.flatnonzero(c == 0)
+        if lost.size:
+            # Anchor without triangles (its component vanished): measure against everything.
+            corners = pts[faces]
+            qi = np.repeat(lost, faces.shape[0])
+            tt = np.tile(np.arange(faces.shape[0]), lost.size)
+            d = point_triangle_distance(query[qi], corners[tt, 0], corners[tt, 1], corners[tt, 2])
+            res[lost] = d.reshape(lost.size, faces.shape[0]).min(axis=1)
+        return res
+
+    # Input vertices that kept their id are output vertices: distance 0.
+    changed = np.flatnonzero(root != np.arange(n))
+    fwd = nearest(in_points[changed], root[changed], out_faces, out_points, m)
+    bound = float(fwd.max()) if fwd.size else 0.0
+    if new_source.size:
+        rev = nearest(out_points[n:], new_source, in_faces, in_points, n)
+        bound = max(bound, float(rev.max()))
+    return bound

@@ -1,0 +1,16 @@
+"""Scenes, cameras and camera paths (SPEC section 4). Plain NumPy: no JAX in this package."""
+
+from .camera import FRUSTUM_PLANE_NAMES, Camera
+from .path import CameraPath, CameraPathError, Keyframe
+from .scene import Scene, demo_path, demo_scene
+
+__all__ = [
+    "Camera",
+    "CameraPath",
+    "CameraPathError",
+    "FRUSTUM_PLANE_NAMES",
+    "Keyframe",
+    "Scene",
+    "demo_path",
+    "demo_scene",
+]
