@@ -10,8 +10,6 @@ is root -> one node per level -> one leaf per group.
 
 from __future__ import annotations
 
-import hashlib
-
 import numpy as np
 
 from jaxstream.lod.asset import LodAsset, group_device_bytes
@@ -100,23 +98,3 @@ def make_asset(levels, stuck=(), terminal=None, config=LodConfig(), seed=0, mesh
         build_info=dict(build_info or {}),
     )
 
-
-def fake_mesh_digest(vertices, faces) -> str:
-    """Stands in for jaxstream.lod.mesh.mesh_digest until the builder is importable."""
-    digest = hashlib.sha256()
-    for array in (np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(faces, dtype=np.int64)):
-        digest.update(str(array.shape).encode())
-        digest.update(array.tobytes())
-    return digest.hexdigest()
-
-
-def fake_build_lod(vertices, faces, config=LodConfig(), progress=False) -> LodAsset:
-    """Stands in for jaxstream.lod.build.build_lod until it exists: one level whose clusters
-    are runs of the input triangles, in one terminal group each (no simplification)."""
-    faces = np.asarray(faces)
-    per = config.cluster_triangles
-    sizes = [min(per, len(faces) - start) for start in range(0, len(faces), per)]
-    asset = make_asset([[[t] for t in sizes]], config=config, mesh_hash=fake_mesh_digest(vertices, faces))
-    used = np.unique(faces)
-    info = {"repairs": {"unused_vertices": int(len(vertices) - used.size)}, "fake": True}
-    return asset.replace(build_info=info)

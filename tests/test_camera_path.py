@@ -182,7 +182,8 @@ def test_catmull_rom_passes_through_keys_and_has_the_right_tangents():
         if 0 < k < 3:
             # Continuous through the key, with tangent (p[k+1] - p[k-1]) / 2 per segment.
             left, right = eyes(path, [t - h, t + h])
-            np.testing.assert_allclose((right - left) / (2 * h) / 3, (np.subtract(path.keyframes[k + 1].eye, path.keyframes[k - 1].eye)) / 2, atol=1e-4)
+            tangent = np.subtract(path.keyframes[k + 1].eye, path.keyframes[k - 1].eye) / 2
+            np.testing.assert_allclose((right - left) / (2 * h) / 3, tangent, atol=1e-4)
     # Mid-segment value of the uniform Catmull-Rom spline, by hand: (-p0 + 9 p1 + 9 p2 - p3) / 16.
     p = np.array([k.eye for k in path.keyframes], dtype=float)
     np.testing.assert_allclose(path.camera_at(0.5).eye, (-p[0] + 9 * p[1] + 9 * p[2] - p[3]) / 16)

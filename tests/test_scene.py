@@ -159,7 +159,8 @@ def test_instance_scale_is_the_largest_column_and_matches_the_oracle(asset):
 
 
 def test_bounds_contain_every_instance_and_are_tight_for_translations(asset, other):
-    scene = Scene.from_assets([asset, other], [(0, affine(translation=(10, 0, 0))), (1, affine(translation=(0, -5, 2)))])
+    instances = [(0, affine(translation=(10, 0, 0))), (1, affine(translation=(0, -5, 2)))]
+    scene = Scene.from_assets([asset, other], instances)
     lo, hi = scene.bounds()
     points = np.concatenate([world_vertices(scene, i) for i in range(scene.num_instances)])
     np.testing.assert_allclose(lo, points.min(axis=0), rtol=1e-6, atol=1e-6)

@@ -25,7 +25,6 @@ import json
 import os
 import secrets
 import warnings
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -242,15 +241,22 @@ def load_asset(
         head = file.read(4)
         file.seek(max(0, size - (1 << 16) - 22))
         tail = file.read()
+    if len(head) < 4 and b"PK\x03\x04".startswith(head):
+        raise AssetFileError(path, "truncated", f"the file ends early ({size} bytes)")
     if head != b"PK\x03\x04":
         raise AssetFileError(path, "corrupt", f"not a {FORMAT_NAME} file (it does not start with a zip header)")
-    if b"PK\x05\x06" not in tail:
-        # NOTE: the zip directory is the last thing written; without it the file was cut off.
-        raise AssetFileError(path, "truncated", f"the file ends early ({size} bytes, no zip directory at the end)")
+    # NOTE: the zip directory and its end record are the last thing written; a file cut
+    # anywhere has lost (part of) them.
+    end = tail.rfind(b"PK\x05\x06")
+    if end < 0 or len(tail) - end < 22:
+        raise AssetFileError(path, "truncated", f"the file ends early ({size} bytes, no complete zip directory)")
+    comment_length = int.from_bytes(tail[end + 20 : end + 22], "little")
+    if len(tail) - end < 22 + comment_length:
+        raise AssetFileError(path, "truncated", f"the file ends early ({size} bytes, zip end record cut off)")
 
     try:
         npz = np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as error:
+    except Exception as error:  # noqa: BLE001 (zipfile raises many kinds for a damaged directory)
         raise AssetFileError(path, "corrupt", f"cannot open the archive: {type(error).__name__}: {error}") from error
     with npz:
         meta = _read_meta(path, npz)

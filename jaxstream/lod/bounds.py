@@ -13,6 +13,7 @@ import numpy as np
 __all__ = [
     "round_up_f32",
     "segment_spheres",
+    "face_segment_spheres",
     "merge_spheres",
     "point_triangle_distance",
 ]
@@ -87,6 +88,20 @@ def segment_spheres(
     out[:, :3] = centre32
     out[:, 3] = _radius_f32(dist)
     return out
+
+
+def face_segment_spheres(
+    positions: np.ndarray,
+    faces: np.ndarray,
+    face_segment: np.ndarray,
+    num_segments: int,
+    extra_spheres: np.ndarray | None = None,
+    extra_segment: np.ndarray | None = None,
+) -> np.ndarray:
+    """`segment_spheres` of the vertices of each segment's faces (each vertex once)."""
+    nv = positions.shape[0]
+    keys = np.unique(np.repeat(np.asarray(face_segment, dtype=np.int64), 3) * nv + np.asarray(faces).reshape(-1))
+    return segment_spheres(positions[keys % nv], keys // nv, num_segments, extra_spheres, extra_segment)
 
 
 def merge_spheres(spheres: np.ndarray, segment: np.ndarray, num_segments: int) -> np.ndarray:

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from .asset import LodAsset, group_device_bytes
-from .bounds import round_up_f32, segment_spheres
+from .bounds import face_segment_spheres, round_up_f32
 from .clusterize import clusterize
 from .config import LodConfig
 from .group import group_clusters
@@ -148,9 +148,10 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
         gen_has = gen_of_cl >= 0
         prev_sphere = np.concatenate(g_sphere) if g_sphere else np.zeros((0, 4), np.float32)
         prev_error = np.concatenate(g_error) if g_error else np.zeros(0, np.float32)
-        sphere = segment_spheres(
-            pts[level_tris].reshape(-1, 3),
-            np.repeat(grp_of_tri, 3),
+        sphere = face_segment_spheres(
+            pts,
+            level_tris,
+            grp_of_tri,
             n_gr,
             prev_sphere[gen_of_cl[gen_has]],
             grp_of_cl[gen_has],
@@ -339,7 +340,7 @@ def _assemble(
     cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
     vkeys = np.unique(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
     vert_count = np.bincount(vkeys // vertices.shape[0], minlength=n_cl).astype(np.int32)
-    cluster_sphere = segment_spheres(vertices[triangles].reshape(-1, 3), np.repeat(cl_of_tri, 3), n_cl)
+    cluster_sphere = face_segment_spheres(vertices, triangles, cl_of_tri, n_cl)
     group_sphere = np.concatenate(g_sphere)
     group_error = np.concatenate(g_error)
     group_level = np.concatenate(g_level).astype(np.int32)

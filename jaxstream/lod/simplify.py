@@ -221,12 +221,13 @@ def deviation_bound(
             res[has] = np.minimum.reduceat(d, np.cumsum(ch) - ch)
         lost = np.flatnonzero(c == 0)
         if lost.size:
-            # Anchor without triangles (its component vanished): measure against everything.
-            corners = pts[faces]
-            qi = np.repeat(lost, faces.shape[0])
-            tt = np.tile(np.arange(faces.shape[0]), lost.size)
-            d = point_triangle_distance(query[qi], corners[tt, 0], corners[tt, 1], corners[tt, 2])
-            res[lost] = d.reshape(lost.size, faces.shape[0]).min(axis=1)
+            # Anchor without triangles (its component vanished): the nearest vertex of the
+            # other surface lies on it, so its distance is an upper bound.
+            from scipy.spatial import cKDTree
+
+            used = np.unique(faces)
+            d, _ = cKDTree(pts[used]).query(query[lost])
+            res[lost] = d
         return res
 
     # Input vertices that kept their id are output vertices: distance 0.

@@ -268,7 +268,9 @@ class CameraPath:
         """The index-th path of `text` (every path in it is checked). Raises CameraPathError."""
         paths = cls.parse_all(text, source=source, default_fov=default_fov)
         if not -len(paths) <= index < len(paths):
-            raise CameraPathError(f"path index {index} is out of range: the text holds {len(paths)} path(s)", source=source)
+            raise CameraPathError(
+                f"path index {index} is out of range: the text holds {len(paths)} path(s)", source=source
+            )
         return paths[index]
 
     @classmethod
@@ -465,7 +467,8 @@ class _Parser:
 
     @staticmethod
     def is_word(tok: _Token) -> bool:
-        return tok.kind == "atom" and (tok.text[0].isalpha() or tok.text[0] == "_") and not _NON_FINITE.fullmatch(tok.text)
+        starts_like_word = tok.kind == "atom" and (tok.text[0].isalpha() or tok.text[0] == "_")
+        return starts_like_word and not _NON_FINITE.fullmatch(tok.text)
 
     # -------------------------------------------------------------- grammar
     def paths(self) -> list[CameraPath]:

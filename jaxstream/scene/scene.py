@@ -118,18 +118,21 @@ class Scene:
             transforms32 = transforms.astype(np.float32)
         bad = np.flatnonzero(~np.all(np.isfinite(transforms32), axis=(1, 2)))
         if bad.size:
-            raise ValueError(f"Scene: instance {bad[0]}'s transform is not finite (in float32): {transforms[bad[0]].tolist()}")
+            raise ValueError(
+                f"Scene: instance {bad[0]}'s transform is not finite (in float32): {transforms[bad[0]].tolist()}"
+            )
         rotation = transforms32[:, :, :3].astype(np.float64)
         columns = np.linalg.norm(rotation, axis=1).prod(axis=1)
         det = np.abs(np.linalg.det(rotation))
         bad = np.flatnonzero((columns == 0.0) | (det <= _SINGULAR * columns))
         if bad.size:
             raise ValueError(
-                f"Scene: instance {bad[0]}'s transform has a singular 3x3 part (det {np.linalg.det(rotation[bad[0]]):.3g}): "
-                f"{transforms[bad[0]].tolist()}"
+                f"Scene: instance {bad[0]}'s transform has a singular 3x3 part "
+                f"(det {np.linalg.det(rotation[bad[0]]):.3g}): {transforms[bad[0]].tolist()}"
             )
         if self.default_path is not None and not isinstance(self.default_path, CameraPath):
-            raise ValueError(f"Scene: default_path must be a CameraPath or None, got {type(self.default_path).__name__}")
+            kind = type(self.default_path).__name__
+            raise ValueError(f"Scene: default_path must be a CameraPath or None, got {kind}")
 
         self.instance_geometry = np.ascontiguousarray(geometry, dtype=np.int32)
         self.instance_transforms = np.ascontiguousarray(transforms32)
@@ -158,7 +161,8 @@ class Scene:
                 raise ValueError(f"Scene: instance {i}'s transform must be 3x4 or 4x4, got shape {t.shape}")
             geometry.append(int(g))
             transforms.append(t if t.shape == (4, 4) else np.vstack([t, [0.0, 0.0, 0.0, 1.0]]))
-        return cls(assets, np.array(geometry, dtype=np.int64), np.stack(transforms), name=name, default_path=default_path)
+        geometry = np.array(geometry, dtype=np.int64)
+        return cls(assets, geometry, np.stack(transforms), name=name, default_path=default_path)
 
     @classmethod
     def grid(
@@ -342,7 +346,8 @@ def _build(vertices, faces, config, cache_dir, progress) -> LodAsset:
         elif asset is None:
             try:
                 asset = load_asset(file, expect_mesh_hash=digest, expect_config=config)
-                asset = asset.replace(config=config, build_info=dict(asset.build_info, cache="hit", cache_path=str(file)))
+                info = dict(asset.build_info, cache="hit", cache_path=str(file))
+                asset = asset.replace(config=config, build_info=info)
             except AssetFileError as error:  # as build_lod_file reports it: "miss", or why it was refused
                 status = "miss" if error.reason == "missing" else error.reason
                 asset = build_lod(vertices, faces, config, progress=progress).replace(mesh_hash=digest, config=config)
