@@ -3,7 +3,6 @@ build cache of build_lod_file (hit, miss, stale, corrupt, unwritable)."""
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import zipfile

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .mesh import unique_ints
+
 __all__ = [
     "round_up_f32",
     "segment_spheres",
@@ -100,7 +102,7 @@ def face_segment_spheres(
 ) -> np.ndarray:
     """`segment_spheres` of the vertices of each segment's faces (each vertex once)."""
     nv = positions.shape[0]
-    keys = np.unique(np.repeat(np.asarray(face_segment, dtype=np.int64), 3) * nv + np.asarray(faces).reshape(-1))
+    keys = unique_ints(np.repeat(np.asarray(face_segment, dtype=np.int64), 3) * nv + np.asarray(faces).reshape(-1))
     return segment_spheres(positions[keys % nv], keys // nv, num_segments, extra_spheres, extra_segment)
 
 

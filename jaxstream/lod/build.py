@@ -17,7 +17,7 @@ from .clusterize import clusterize
 from .config import LodConfig
 from .group import group_clusters
 from .hierarchy import build_hierarchy
-from .mesh import edge_counts, mesh_digest, prepare_mesh
+from .mesh import unique_ints, edge_counts, mesh_digest, prepare_mesh
 from .select import FLT_MAX
 from .simplify import GroupResult, deviation_bound, simplify_group
 
@@ -51,8 +51,10 @@ class _Vertices:
         return self.chunks[0]
 
     def add(self, positions: np.ndarray) -> np.ndarray:
-        """Round to float32 (nudging collisions by one ulp) and append; returns the new ids."""
+        """Round to float32 (nudging collisions by one ulp) and append; returns the new ids
+        and which rows were nudged."""
         p = positions.astype(np.float32) + np.float32(0.0)
+        moved = np.zeros(p.shape[0], dtype=bool)
         while True:
             h = self._hash(p)
             pos = np.searchsorted(self.hashes, h).clip(max=self.hashes.size - 1)
@@ -66,12 +68,13 @@ class _Vertices:
             # NOTE: a new vertex landing on an existing float32 position would merge two
             # vertices when the asset is welded by position; move it by one ulp instead.
             self.nudged += int(bad.sum())
+            moved |= bad
             p[bad, 0] = np.nextafter(p[bad, 0], np.float32(np.inf))
         ids = self.count + np.arange(p.shape[0])
         self.chunks.append(p.astype(np.float64))
         self.count += p.shape[0]
         self.hashes = np.sort(np.concatenate([self.hashes, h]))
-        return ids
+        return ids, moved
 
 
 def _progress(enabled: bool, total_triangles: int):
@@ -101,6 +104,20 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     lo, hi = positions.min(axis=0), positions.max(axis=0)
     scale = float(np.linalg.norm(hi - lo)) or 1.0
 
+    bar = _progress(progress, tris.shape[0])
+    workers = _Workers(config.processes)
+    try:
+        return _build_levels(
+            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start
+        )
+    finally:
+        workers.close()
+        if bar is not None:
+            bar.close()
+
+
+def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start) -> LodAsset:
+    """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
     cl_tris, cl_tri_count, cl_group, cl_gen = [], [], [], []
     g_sphere, g_error, g_level, g_terminal, g_stuck, g_tricount = [], [], [], [], [], []
@@ -112,7 +129,6 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     notes: list[str] = []
     stuck_reasons: dict[str, int] = {}
     throwaway = 0
-    bar = _progress(progress, tris.shape[0])
 
     for level in range(config.max_levels):
         pts = store.all()
@@ -167,7 +183,9 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
         stuck = np.zeros(n_gr, dtype=bool)
         next_tris, next_gen = [], []
         if not terminal_level:
-            results, subs, new_pts_all = _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config)
+            results, bounds, subs, new_pts_all = _simplify_level(
+                pts, level_tris, grp_of_tri, n_gr, scale, config, workers
+            )
             ok = np.array([r.ok for r in results])
             for r in results:
                 throwaway += r.throwaway
@@ -185,7 +203,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
                 stuck = ~ok
                 err64 = child_err.copy()
                 # Round and place the new vertices of the whole level at once.
-                new_ids = store.add(new_pts_all) if new_pts_all.shape[0] else np.zeros(0, dtype=np.int64)
+                new_ids, nudged = store.add(new_pts_all)
                 allp = store.all()
                 starts = np.concatenate([[0], np.cumsum([r.new_points.shape[0] for r in results])])
                 tri_start = np.concatenate([[0], np.cumsum(g_tri)])
@@ -203,7 +221,9 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
                             terminal[g] = True
                         continue
                     ids = np.concatenate([sub_v, new_ids[starts[g] : starts[g + 1]]])
-                    err64[g] += deviation_bound(allp[sub_v], local, allp[ids], r.faces, r.root, r.new_source)
+                    if nudged[starts[g] : starts[g + 1]].any():
+                        bounds[g] = deviation_bound(allp[sub_v], local, allp[ids], r.faces, r.root, r.new_source)
+                    err64[g] += bounds[g]
                     out_faces = ids[r.faces]
                     next_tris.append(out_faces)
                     next_gen.append(np.full(out_faces.shape[0], gid))
@@ -233,9 +253,6 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
             break
         level_tris = np.concatenate(next_tris).astype(np.int64)
         level_gen = np.concatenate(next_gen).astype(np.int64)
-    if bar is not None:
-        bar.close()
-
     return _assemble(
         store.all(),
         cl_tris,
@@ -278,12 +295,52 @@ def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int)
     return np.where(size[comp] >= min_triangles, comp, -1).astype(np.int64)
 
 
-def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config):
-    """Simplify every group of a level. Returns (results, (sub_vertices, local_faces) per group,
-    the new points of all groups in group order)."""
+def _simplify_one(task) -> tuple[GroupResult, float]:
+    """Simplify one group and bound its deviation (run in a worker process when asked).
+
+    The bound is measured with the new vertices rounded to float32, as the asset stores
+    them; the caller re-measures the rare group whose vertices had to be nudged."""
+    p, local, locked, target, centre, scale, agg, stuck_ratio = task
+    r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio)
+    if not r.ok:
+        return r, 0.0
+    out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
+    return r, deviation_bound(p, local, out, r.faces, r.root, r.new_source)
+
+
+class _Workers:
+    """A process pool for group simplification (fast-simplification keeps global state, so
+    threads would race). Forks when JAX is not loaded in this process, else spawns."""
+
+    def __init__(self, processes: int):
+        self.pool = None
+        if processes > 1:
+            import multiprocessing
+            import sys
+            from concurrent.futures import ProcessPoolExecutor
+
+            method = "spawn" if "jax" in sys.modules else "fork"
+            self.pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context(method))
+
+    def map(self, fn, tasks):
+        if self.pool is None or len(tasks) < 2:
+            return [fn(t) for t in tasks]
+        # Largest groups first, so the last task to finish is a small one.
+        order = sorted(range(len(tasks)), key=lambda i: -tasks[i][1].shape[0])
+        done = dict(zip(order, self.pool.map(fn, [tasks[i] for i in order])))
+        return [done[i] for i in range(len(tasks))]
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
+    """Simplify every group of a level. Returns (results, deviation bounds, (sub_vertices,
+    local_faces) per group, the new points of all groups in group order)."""
     nv = pts.shape[0]
     # Locked vertices: used by two or more groups, or on an open / non-manifold edge of the level.
-    pair = np.unique(level_tris.reshape(-1).astype(np.int64) * n_gr + np.repeat(grp_of_tri, 3))
+    pair = unique_ints(level_tris.reshape(-1).astype(np.int64) * n_gr + np.repeat(grp_of_tri, 3))
     groups_per_vertex = np.bincount(pair // n_gr, minlength=nv)
     locked = groups_per_vertex > 1
     keys, counts = edge_counts(level_tris, nv)
@@ -292,8 +349,7 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config):
     locked[odd % nv] = True
     g_tri = np.bincount(grp_of_tri, minlength=n_gr)
     tri_start = np.concatenate([[0], np.cumsum(g_tri)])
-    results: list[GroupResult] = []
-    subs = []
+    subs, tasks = [], []
     for g in range(n_gr):
         ftri = level_tris[tri_start[g] : tri_start[g + 1]]
         sub_v, local = np.unique(ftri, return_inverse=True)
@@ -302,13 +358,12 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config):
         p = pts[sub_v]
         centre = (p.min(axis=0) + p.max(axis=0)) * 0.5
         target = max(1, int(ftri.shape[0] * config.decimation))
-        results.append(
-            simplify_group(
-                p, local, locked[sub_v], target, centre, scale, config.simplify_aggressiveness, config.stuck_ratio
-            )
-        )
+        tasks.append((p, local, locked[sub_v], target, centre, scale, config.simplify_aggressiveness, config.stuck_ratio))
+    done = workers.map(_simplify_one, tasks)
+    results = [r for r, _ in done]
+    bounds = np.array([b for _, b in done], dtype=np.float64)
     new_pts = np.concatenate([r.new_points for r in results]) if results else np.zeros((0, 3))
-    return results, subs, new_pts
+    return results, bounds, subs, new_pts
 
 
 def _assemble(
@@ -338,7 +393,7 @@ def _assemble(
     n_cl = tri_count.size
     tri_off = np.concatenate([[0], np.cumsum(tri_count)[:-1]]).astype(np.int32)
     cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
-    vkeys = np.unique(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
+    vkeys = unique_ints(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
     vert_count = np.bincount(vkeys // vertices.shape[0], minlength=n_cl).astype(np.int32)
     cluster_sphere = face_segment_spheres(vertices, triangles, cl_of_tri, n_cl)
     group_sphere = np.concatenate(g_sphere)

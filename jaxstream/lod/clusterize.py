@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .mesh import unique_ints
+
 __all__ = ["clusterize"]
 
 
 def _unique_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int, num_vertices: int) -> np.ndarray:
-    keys = np.unique(np.repeat(seg.astype(np.int64), 3) * num_vertices + faces.reshape(-1))
+    keys = unique_ints(np.repeat(seg.astype(np.int64), 3) * num_vertices + faces.reshape(-1))
     return np.bincount(keys // num_vertices, minlength=num_segments)
 
 

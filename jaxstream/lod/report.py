@@ -195,13 +195,13 @@ def build_report(asset) -> LodReport:
     notes = _builder_notes(info)
     if last is not None and not totals["single_root"]:
         notes.append(
-            f"reduction stopped at level {last.level}: {last.triangles} triangles in {last.clusters} clusters "
-            f"and {last.groups} groups remain (not a single cluster)"
+            f"reduction stopped at level {last.level}: {_count(last.triangles, 'triangle')} in "
+            f"{_count(last.clusters, 'cluster')} and {_count(last.groups, 'group')} remain (not a single cluster)"
         )
     if totals["stuck_triangles"]:
         levels_with = [s.level for s in levels if s.stuck_triangles]
         notes.append(
-            f"{totals['stuck_triangles']} stuck triangles in {totals['stuck_groups']} groups "
+            f"{_count(totals['stuck_triangles'], 'stuck triangle')} in {_count(totals['stuck_groups'], 'group')} "
             f"(levels {', '.join(map(str, levels_with))}; stuck_policy={asset.config.stuck_policy!r})"
         )
     return LodReport(
@@ -233,6 +233,10 @@ def _builder_notes(info: dict) -> list[str]:
             value = ", ".join(f"{k}={_jsonable(v)}" for k, v in value.items())
         notes.append(f"{key}: {value}")
     return notes
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _short_float(value: float | None) -> str:

@@ -28,7 +28,7 @@ import fast_simplification
 import numpy as np
 
 from .bounds import point_triangle_distance
-from .mesh import edge_counts
+from .mesh import unique_ints, edge_counts
 
 __all__ = ["GroupResult", "simplify_group", "deviation_bound", "remove_doubled_triangles"]
 
@@ -54,8 +54,15 @@ def remove_doubled_triangles(faces: np.ndarray) -> tuple[np.ndarray, int]:
     """
     if faces.shape[0] < 2:
         return faces, 0
-    s = np.sort(faces, axis=1)
-    _, inv, cnt = np.unique(s, axis=0, return_inverse=True, return_counts=True)
+    s = np.sort(faces, axis=1).astype(np.int64)
+    n = int(s.max()) + 1
+    if n < (1 << 21):  # NOTE: a packed int64 key is much faster than np.unique(axis=0)
+        key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
+        if unique_ints(key).size == key.size:
+            return faces, 0
+        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    else:
+        _, inv, cnt = np.unique(s, axis=0, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     if cnt.max() == 1:
         return faces, 0
@@ -130,7 +137,7 @@ def simplify_group(
         parent = nxt
     mapped = parent[sim_faces]
     alive = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 2] != mapped[:, 0])
-    survivors = np.unique(mapped[alive])
+    survivors = unique_ints(mapped[alive])
     empty = np.zeros((0, 3), dtype=np.int64)
 
     def fail(reason: str) -> GroupResult:
@@ -166,7 +173,7 @@ def simplify_group(
     if res_faces.shape[0] > stuck_ratio * f_in:
         return fail("did not reduce")
     # Vertices whose position changed become new vertices; unmoved survivors keep their ids.
-    used = np.unique(res_faces)
+    used = unique_ints(res_faces)
     pos_used = np.asarray(out_pts)[np.searchsorted(survivors, used)]
     moved = ~np.all(pos_used == local[used], axis=1)
     new_src = used[moved]
@@ -225,7 +232,7 @@ def deviation_bound(
             # other surface lies on it, so its distance is an upper bound.
             from scipy.spatial import cKDTree
 
-            used = np.unique(faces)
+            used = unique_ints(faces)
             d, _ = cKDTree(pts[used]).query(query[lost])
             res[lost] = d
         return res
