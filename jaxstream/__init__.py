@@ -1,11 +1,41 @@
 """jaxstream: simulate cluster LoD streaming (vk_lod_clusters) end to end.
 
-The offline builder (`jaxstream.lod`) is NumPy only; names that need JAX are loaded lazily,
-so `import jaxstream.lod` never imports JAX.
+The offline builder (`jaxstream.lod`) and the scene layer (`jaxstream.scene`) are NumPy
+only; names that need JAX (the runtime) load lazily on first use, so `import jaxstream.lod`
+never imports JAX.
 """
 
 from .lod import LodAsset, LodConfig, build_lod, select_clusters
+from .scene import Camera, CameraPath, Scene, demo_path, demo_scene
 
 __version__ = "0.1.0"
 
-__all__ = ["LodAsset", "LodConfig", "build_lod", "select_clusters", "__version__"]
+_LAZY = {
+    "RuntimeConfig": "jaxstream.runtime",
+    "RenderList": "jaxstream.runtime",
+    "PreloadedRenderer": "jaxstream.runtime",
+    "render_preloaded": "jaxstream.runtime",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'jaxstream' has no attribute {name!r}")
+
+
+__all__ = [
+    "Camera",
+    "CameraPath",
+    "LodAsset",
+    "LodConfig",
+    "Scene",
+    "build_lod",
+    "demo_path",
+    "demo_scene",
+    "select_clusters",
+    "__version__",
+    *_LAZY,
+]

@@ -1,0 +1,223 @@
+"""The LoD traversal (SPEC section 5; the sample's `traversal_run`) as a pure JAX pass.
+
+Two work lists, each walked by a `lax.while_loop` that takes a fixed chunk per iteration, so
+the cost follows the work actually done (the number of iterations), not the capacity:
+
+1. Node items (instance, node), seeded with every instance's root. Each item tests its up to
+   `max_children` children with `coarse_enough`; passing inner nodes are appended to the node
+   list, passing group leaves to the group list.
+2. Traversed groups (instance, group). Each tests its clusters: a cluster is rendered when it
+   has no generating group, or its generating group does not pass `coarse_enough` (it is fine
+   enough), or -- when streaming -- that group is not resident (the finest detail available).
+
+Order (documented, deterministic): lists are filled in item order, and within an item in
+child (or cluster) order, by exclusive prefix sums. The render list is therefore the order in
+which a breadth-first traversal meets the clusters.
+
+Capacities: items beyond a list's capacity are dropped (scatter with `mode="drop"` to an index
+past the end), counters keep counting, and `error_bits` records the overflow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from .metric import FLT_MAX, coarse_enough, metric_distance
+from .types import ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View
+
+__all__ = ["SceneShape", "Workspace", "traversal_run", "make_workspace"]
+
+
+@dataclass(frozen=True)
+class SceneShape:
+    """Static facts of a scene that shape the traversal (changing them recompiles)."""
+
+    max_children: int  # widest node of any geometry
+    max_group_clusters: int  # most clusters in any group
+
+
+def exclusive_cumsum(x: jax.Array) -> jax.Array:
+    # NOTE: on XLA:CPU `lax.associative_scan` measured 4-6x faster than `jnp.cumsum` (STYLE.md).
+    inc = jax.lax.associative_scan(jnp.add, x)
+    return inc - x
+
+
+def _append(buffers, values, mask, count, capacity):
+    """Append values[mask] (in order) at position `count` of each buffer; drop past capacity.
+
+    Returns (buffers, new unclamped count)."""
+    flat = mask.reshape(-1)
+    pos = count + exclusive_cumsum(flat.astype(jnp.int32))
+    size = buffers[0].shape[0]
+    # NOTE: a negative index would wrap before mode="drop" applies; rejected writes go to `size`.
+    dst = jnp.where(flat & (pos < capacity), pos, size)
+    out = tuple(b.at[dst].set(v.reshape(-1), mode="drop") for b, v in zip(buffers, values))
+    return out, count + jnp.sum(flat, dtype=jnp.int32)
+
+
+def _chunked_loop(make_body, carry, left, big: int, small: int):
+    """Run `make_body(k)` until `left(carry)` is 0, taking `big` items per iteration while at
+    least that many are waiting and `small` ones otherwise, so a short queue does not pay
+    for a wide chunk.
+
+    NOTE: choosing the chunk with `lax.cond`/`lax.switch` made XLA copy the big buffers on
+    every iteration (STYLE.md); nested while loops over the same carry keep them in place.
+    """
+    if small >= big:
+        return jax.lax.while_loop(lambda c: left(c) > 0, make_body(big), carry)
+    big_body, small_body = make_body(big), make_body(small)
+
+    def outer(c):
+        c = jax.lax.while_loop(lambda c: left(c) >= big, big_body, c)
+        return jax.lax.while_loop(lambda c: (left(c) > 0) & (left(c) < big), small_body, c)
+
+    return jax.lax.while_loop(lambda c: left(c) > 0, outer, carry)
+
+
+def make_workspace(scene: SceneArrays, config: RuntimeConfig) -> "Workspace":
+    """Zeroed work lists; reuse (donate) them frame after frame so they are allocated once."""
+    cap, rcap = config.max_traversal_items, config.max_render_clusters
+    z = lambda n: jnp.zeros((n,), jnp.int32)  # noqa: E731
+    return Workspace(
+        node_instance=z(cap + max(config.node_chunk, config.node_chunk_small)),
+        node_node=z(cap + max(config.node_chunk, config.node_chunk_small)),
+        group_instance=z(cap + max(config.group_chunk, config.group_chunk_small)),
+        group_group=z(cap + max(config.group_chunk, config.group_chunk_small)),
+        render_instance=z(rcap),
+        render_cluster=z(rcap),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Workspace:
+    """The traversal's fixed-capacity lists; after a traversal they hold its results:
+    `render_instance/render_cluster[:render_count]` (the render list, global cluster ids) and
+    `group_instance/group_group[:group_items]` (the traversed groups). Entries past the
+    counters are left over from earlier frames."""
+
+    node_instance: jax.Array
+    node_node: jax.Array
+    group_instance: jax.Array
+    group_group: jax.Array
+    render_instance: jax.Array
+    render_cluster: jax.Array
+
+
+def traversal_run(
+    scene: SceneArrays,
+    view: View,
+    work: Workspace,
+    config: RuntimeConfig,
+    shape: SceneShape,
+    resident: jax.Array | None = None,
+) -> TraversalResult:
+    """One traversal. `resident` (G,) bool, or None when everything is resident (preloaded)."""
+    cap, rcap = config.max_traversal_items, config.max_render_clusters
+    W, C = shape.max_children, shape.max_group_clusters
+    i32 = jnp.int32
+    n_inst = scene.instance_geometry.shape[0]
+    eye, thr, near, es, zero = view.eye, view.threshold, view.near, view.error_scale, view.zero
+
+    # Seed: every instance's root.
+    inst0 = jnp.arange(n_inst, dtype=i32)
+    root0 = scene.geometry_root[scene.instance_geometry]
+    (node_inst, node_node), n_write = _append(
+        (work.node_instance, work.node_node), (inst0, root0), jnp.ones(n_inst, bool), i32(0), cap
+    )
+
+    # 1. Node items.
+    def node_body(K):
+        def body(c):
+            read, write, q_inst, q_node, g_count, g_inst, g_grp = c
+            it_inst = jax.lax.dynamic_slice(q_inst, (read,), (K,))
+            it_node = jax.lax.dynamic_slice(q_node, (read,), (K,))
+            end = jnp.minimum(write, cap)  # items appended now are taken by later iterations
+            valid = read + jnp.arange(K, dtype=i32) < end
+            link = scene.node_link[it_node]
+            j = jnp.arange(W, dtype=i32)
+            live = valid[:, None] & (j[None, :] < link[:, 1:2])
+            child = jnp.where(live, link[:, 0:1] + j[None, :], 0)
+            metric = scene.node_metric[child]
+            transform = scene.instance_transform[it_inst][:, None]
+            scale = scene.instance_scale[it_inst][:, None]
+            ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, es, zero)
+            passes = live & ok
+            group = scene.node_link[child, 2]
+            leaf = group >= 0
+            inst = jnp.broadcast_to(it_inst[:, None], (K, W))
+            (q_inst, q_node), write = _append((q_inst, q_node), (inst, child), passes & ~leaf, write, cap)
+            (g_inst, g_grp), g_count = _append((g_inst, g_grp), (inst, group), passes & leaf, g_count, cap)
+            return jnp.minimum(read + K, end), write, q_inst, q_node, g_count, g_inst, g_grp
+
+        return body
+
+    carry = (i32(0), n_write, node_inst, node_node, i32(0), work.group_instance, work.group_group)
+    node_left = lambda c: jnp.minimum(c[1], cap) - c[0]  # noqa: E731
+    carry = _chunked_loop(node_body, carry, node_left, config.node_chunk, config.node_chunk_small)
+    _, n_write, node_inst, node_node, g_count, g_inst, g_grp = carry
+
+    # 2. Traversed groups: their clusters.
+    pixel = view.pixel_scale
+
+    def group_body(Kg):
+        def body(c):
+            read, r_count, r_inst, r_cl, tris, err_max, err_sum = c
+            gi = jax.lax.dynamic_slice(g_inst, (read,), (Kg,))
+            gg = jax.lax.dynamic_slice(g_grp, (read,), (Kg,))
+            valid = read + jnp.arange(Kg, dtype=i32) < jnp.minimum(g_count, cap)
+            glink = scene.group_link[gg]
+            j = jnp.arange(C, dtype=i32)
+            live = valid[:, None] & (j[None, :] < glink[:, 1:2])
+            cluster = jnp.where(live, glink[:, 0:1] + j[None, :], 0)
+            clink = scene.cluster_link[cluster]
+            gen = clink[..., 0]
+            has_gen = gen >= 0
+            gen_safe = jnp.maximum(gen, 0)
+            gm = scene.group_metric[gen_safe]
+            transform = scene.instance_transform[gi][:, None]
+            scale = scene.instance_scale[gi][:, None]
+            distance = metric_distance(gm[..., :4], eye, transform, scale, near, zero)
+            err_world = jnp.minimum(gm[..., 4] * scale, FLT_MAX)
+            gen_pass = err_world >= (thr * es) * distance  # coarse_enough, sharing `distance`
+            fine = ~has_gen | ~gen_pass
+            if resident is not None:
+                fine = fine | ~resident[gen_safe]
+            render = live & fine
+            inst = jnp.broadcast_to(gi[:, None], (Kg, C))
+            (r_inst, r_cl), r_count = _append((r_inst, r_cl), (inst, cluster), render, r_count, rcap)
+            tris = tris + jnp.sum(jnp.where(render, clink[..., 1], 0), dtype=i32)
+            px = jnp.where(render & has_gen, err_world / distance, 0.0) / pixel
+            return jnp.minimum(read + Kg, jnp.minimum(g_count, cap)), r_count, r_inst, r_cl, tris, jnp.maximum(
+                err_max, px.max()
+            ), err_sum + px.sum()
+
+        return body
+
+    f0 = jnp.float32(0.0)
+    carry = (i32(0), i32(0), work.render_instance, work.render_cluster, i32(0), f0, f0)
+    group_left = lambda c: jnp.minimum(g_count, cap) - c[0]  # noqa: E731
+    carry = _chunked_loop(group_body, carry, group_left, config.group_chunk, config.group_chunk_small)
+    _, r_count, r_inst, r_cl, tris, err_max, err_sum = carry
+
+    bits = (
+        jnp.where(n_write > cap, ERROR_BITS["traversal_overflow"], 0)
+        | jnp.where(g_count > cap, ERROR_BITS["group_overflow"], 0)
+        | jnp.where(r_count > rcap, ERROR_BITS["render_overflow"], 0)
+    ).astype(i32)
+    new_work = Workspace(node_inst, node_node, g_inst, g_grp, r_inst, r_cl)
+    return (
+        TraversalResult(
+            render_count=r_count,
+            render_triangles=tris,
+            node_items=n_write,
+            group_items=g_count,
+            error_bits=bits,
+            error_max_px=err_max,
+            error_sum_px=err_sum,
+        ),
+        new_work,
+    )

@@ -1,0 +1,165 @@
+"""The runtime's data model: static capacities, the scene's device arrays, per-frame inputs.
+
+Everything a jitted frame reads is here. Static values (capacities, chunk sizes) live in
+frozen, hashable configs: changing one recompiles. Everything else is a traced leaf: the
+camera, thresholds and instance transforms change every frame without recompiling, and the
+scene's big tables are arguments, never compiled constants.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["RuntimeConfig", "SceneArrays", "View", "TraversalResult", "ERROR_BITS", "pytree_dataclass"]
+
+
+def pytree_dataclass(cls):
+    """A frozen dataclass whose fields are all pytree leaves (or sub-trees)."""
+    cls = dataclass(frozen=True)(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+# Error / overflow bits of a readback (SPEC section 8: overflow is data).
+ERROR_BITS = {
+    "traversal_overflow": 1 << 0,  # more node items than max_traversal_items
+    "group_overflow": 1 << 1,  # more traversed groups than max_traversal_items
+    "render_overflow": 1 << 2,  # more rendered clusters than max_render_clusters
+}
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Static capacities of the device passes. Changing any field recompiles.
+
+    The sample uses 2^20 traversal items and 2^20 render clusters. Lists never grow: items
+    past a capacity are dropped and counted, and an error bit is set.
+    """
+
+    max_traversal_items: int = 1 << 20  # node items (and, separately, traversed groups) per frame
+    max_render_clusters: int = 1 << 20  # rendered (instance, cluster) pairs per frame
+    node_chunk: int = 1024  # node items taken per loop iteration while the queue is long
+    node_chunk_small: int = 64  # ... and while it is short (the cost then follows the work)
+    group_chunk: int = 256  # traversed groups whose clusters are tested per iteration
+    group_chunk_small: int = 16  # ... for the last groups
+
+    def __post_init__(self) -> None:
+        for name in (
+            "max_traversal_items",
+            "max_render_clusters",
+            "node_chunk",
+            "node_chunk_small",
+            "group_chunk",
+            "group_chunk_small",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"RuntimeConfig: {name} must be a positive int, got {value!r}")
+        if self.max_traversal_items >= 1 << 30 or self.max_render_clusters >= 1 << 30:
+            raise ValueError("RuntimeConfig: capacities must stay below 2^30 (int32 counters)")
+
+
+@pytree_dataclass
+class SceneArrays:
+    """The scene on the device: metrics, counts, links and instances; no vertex data.
+
+    All geometries are concatenated; ids below are global (a geometry's local id plus its
+    offset). Attributes:
+      node_metric          (N, 5) float32  sphere x, y, z, radius and error of each node
+      node_link            (N, 3) int32    first child node, child count, group (-1: inner)
+      group_metric         (G, 5) float32  sphere and error E of each group
+      group_link           (G, 3) int32    first cluster, cluster count, geometry
+      cluster_link         (C, 2) int32    generating group (-1 at level 0), triangle count
+      geometry_root        (Gg,)  int32    root node of each geometry
+      geometry_cluster_offset (Gg,) int32  first global cluster id of each geometry
+      geometry_group_offset   (Gg,) int32  first global group id of each geometry
+      instance_geometry    (I,)   int32
+      instance_transform   (I, 3, 4) float32  object to world, row-major [R | t]
+      instance_scale       (I,)   float32  largest column length of R (float32, fixed order)
+    """
+
+    node_metric: jax.Array
+    node_link: jax.Array
+    group_metric: jax.Array
+    group_link: jax.Array
+    cluster_link: jax.Array
+    geometry_root: jax.Array
+    geometry_cluster_offset: jax.Array
+    geometry_group_offset: jax.Array
+    instance_geometry: jax.Array
+    instance_transform: jax.Array
+    instance_scale: jax.Array
+
+    @property
+    def num_instances(self) -> int:
+        return int(self.instance_geometry.shape[0])
+
+    @property
+    def num_groups(self) -> int:
+        return int(self.group_link.shape[0])
+
+    @property
+    def num_clusters(self) -> int:
+        return int(self.cluster_link.shape[0])
+
+
+@pytree_dataclass
+class View:
+    """Per-frame inputs of the traversal, all traced (a new camera never recompiles).
+
+      eye          (3,) float32  camera position, world space
+      threshold    ()   float32  LoD threshold: tan(fov_y / 2) * pixel_error / height
+      near         ()   float32  distance clamp of the traversal metric
+      pixel_scale  ()   float32  tan(fov_y / 2) / height: one pixel of error, for readbacks
+      error_scale  ()   float32  1 (2 for instances outside the view when ray tracing)
+      zero         ()   int32    always 0; see `runtime.metric` (keeps float32 rounding exact)
+    """
+
+    eye: jax.Array
+    threshold: jax.Array
+    near: jax.Array
+    pixel_scale: jax.Array
+    error_scale: jax.Array
+    zero: jax.Array
+
+    @staticmethod
+    def make(eye, threshold, near, pixel_scale, error_scale=1.0) -> "View":
+        f = np.float32
+        return View(
+            eye=jnp.asarray(np.asarray(eye, dtype=f).reshape(3)),
+            threshold=jnp.asarray(f(threshold)),
+            near=jnp.asarray(f(near)),
+            pixel_scale=jnp.asarray(f(pixel_scale)),
+            error_scale=jnp.asarray(f(error_scale)),
+            zero=jnp.asarray(np.int32(0)),
+        )
+
+
+@pytree_dataclass
+class TraversalResult:
+    """The counters of one traversal; its lists are in the `Workspace` it returns.
+
+    (Returning a list both here and in the workspace would make XLA copy it: two outputs
+    cannot share a buffer.)
+
+      render_count      ()    int32  rendered clusters, counted past the capacity
+      render_triangles  ()    int32  triangles of the rendered clusters (all, also past capacity)
+      node_items        ()    int32  node items pushed, counted past the capacity
+      group_items       ()    int32  traversed groups, counted past the capacity
+      error_bits        ()    int32  ERROR_BITS
+      error_max_px      ()    float32  delivered screen-space error of the rendered clusters, pixels
+      error_sum_px      ()    float32  sum of the same (mean = sum / render_count)
+    """
+
+    render_count: jax.Array
+    render_triangles: jax.Array
+    node_items: jax.Array
+    group_items: jax.Array
+    error_bits: jax.Array
+    error_max_px: jax.Array
+    error_sum_px: jax.Array

@@ -1,0 +1,730 @@
+"""Benchmark of the offline LoD builder (SPEC section 3) against the targets of its issue.
+
+    python scripts/bench_build.py [--meshes DIR] [--out docs/build.md] [--repeat N]
+
+For every mesh in `../shared/data/meshes` (relative to the repository root; skipped with a
+message when the folder is absent) plus the built-in procedural `demo_mesh()`, it measures,
+in this one process and interleaved so that machine noise hits every variant alike:
+
+- the full `build_lod` and one fast-simplification 50% decimation of the whole welded mesh
+  (the yardstick of the issue), as medians of N runs, and their ratio;
+- the two stuck policies ("carry" and "terminal") side by side;
+- `processes=1` against `processes=2` on the two largest meshes;
+- the peak memory of one build, in a fresh subprocess per mesh;
+- quality from the report: level-0 fill, kept fraction per level, stuck triangles, root.
+
+It writes a markdown page (`--out`, default docs/build.md) and the same numbers as JSON
+next to it (docs/build.json). The builder is NumPy only, so there is no compile step to
+separate; one small warm-up build runs first so that import and first-call costs stay out
+of the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import gc
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+import tracemalloc
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import fast_simplification  # noqa: E402
+
+from jaxstream.lod import LodConfig, build_lod  # noqa: E402
+from jaxstream.lod.mesh import prepare_mesh  # noqa: E402
+from jaxstream.lod.meshio import SUPPORTED_EXTENSIONS, load_mesh  # noqa: E402
+from jaxstream.lod.procedural import demo_mesh  # noqa: E402
+
+DEMO = "demo_mesh()"
+DEMO_TRIANGLES = 100_000
+# The issue's targets.
+RATIO_MESHES = ("nefertiti-lowres.obj", "turbineblade.ply")
+RATIO_LIMIT = 12.0
+FILL_LIMIT = 100  # mean triangles per level-0 cluster, of 128
+KEPT_LIMIT = 0.6
+STUCK_LIMIT = 0.01
+# Closed meshes named by the issue; the procedural torus is closed too and is checked with them.
+CLOSED_MESHES = ("nefertiti-lowres.obj", "koala.obj", "turbineblade.ply", "bunny.off", DEMO)
+
+
+# ---------------------------------------------------------------- measuring
+
+
+def _timed(fn):
+    """(result, wall seconds, CPU seconds of this process) of one call."""
+    gc.collect()
+    c0, t0 = time.process_time(), time.perf_counter()
+    result = fn()
+    return result, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _stats(values: list[float]) -> dict:
+    return {
+        "median": statistics.median(values),
+        "min": min(values),
+        "max": max(values),
+        "runs": [round(v, 6) for v in values],
+    }
+
+
+def _decimate(points: np.ndarray, faces: np.ndarray):
+    return fast_simplification.simplify(points, faces, target_reduction=0.5)
+
+
+def _load(name: str, path: Path | None):
+    if path is None:
+        return demo_mesh(DEMO_TRIANGLES)
+    return load_mesh(path)
+
+
+def _persistent_triangles(asset) -> int:
+    return int(asset.group_triangle_count[asset.group_terminal].astype(np.int64).sum())
+
+
+def _quality(asset) -> dict:
+    """The numbers of the issue's quality targets, from the asset's report."""
+    report = asset.report()
+    t = report.totals
+    kept = [s.kept for s in report.levels[1:] if s.kept is not None]
+    repairs = dict(report.repairs)
+    facts = {k: repairs.get(k) for k in ("vertices", "triangles", "open_edges", "non_manifold_edges")}
+    done = {k: v for k, v in repairs.items() if v and k not in facts and k not in ("input_vertices", "input_triangles")}
+    return {
+        "input_triangles": t["input_triangles"],
+        "levels": t["levels"],
+        "level0_fill": t["level0_fill"],
+        "level0_tris_per_cluster": report.levels[0].tris_per_cluster,
+        "kept_per_level": kept,
+        "kept_mean": float(np.mean(kept)) if kept else None,
+        # (top / input) ** (1 / steps): what a constant per-level fraction would have been
+        "kept_geomean": (t["last_level_triangles"] / t["input_triangles"]) ** (1 / len(kept)) if kept else None,
+        "stuck_triangles": t["stuck_triangles"],
+        "stuck_groups": t["stuck_groups"],
+        "stuck_fraction": t["stuck_triangles"] / t["input_triangles"] if t["input_triangles"] else 0.0,
+        "persistent_triangles": _persistent_triangles(asset),
+        "persistent_bytes": t["persistent_bytes"],
+        "terminal_groups": t["terminal_groups"],
+        "single_root": t["single_root"],
+        "last_level": t["last_level"],
+        "last_level_groups": t["last_level_groups"],
+        "last_level_clusters": t["last_level_clusters"],
+        "last_level_triangles": t["last_level_triangles"],
+        "closed": facts["open_edges"] == 0 and facts["non_manifold_edges"] == 0,
+        "mesh": facts,
+        "repairs": done,
+        "stuck_reasons": dict((asset.build_info or {}).get("stuck_reasons") or {}),
+        "notes": list(report.notes),
+    }
+
+
+def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
+    """Decimation, carry build and terminal build of one mesh, interleaved, `repeat` times."""
+    out: dict = {"name": name, "file": str(path) if path else None}
+    try:
+        vertices, faces = _load(name, path)
+        points, welded, _ = prepare_mesh(vertices, faces)
+    except Exception as error:  # noqa: BLE001 (an unloadable mesh is a result, not a crash)
+        out["error"] = f"load: {type(error).__name__}: {error}"
+        return out
+    out["file_triangles"] = int(len(faces))
+    configs = {"carry": LodConfig(stuck_policy="carry"), "terminal": LodConfig(stuck_policy="terminal")}
+    runs = {"decimate": [], "carry": [], "terminal": []}
+    cpu = {"decimate": [], "carry": [], "terminal": []}
+    assets: dict = {}
+    decimated = None
+    steps = ["decimate", "carry", "terminal"]
+    for rep in range(repeat):
+        # Alternate the order so that no variant always runs first (or right after another).
+        for step in steps if rep % 2 == 0 else steps[::-1]:
+            try:
+                if step == "decimate":
+                    result, wall, cpu_s = _timed(lambda: _decimate(points, welded))
+                    decimated = result
+                else:
+                    result, wall, cpu_s = _timed(lambda: build_lod(vertices, faces, config=configs[step]))
+                    assets[step] = result
+            except Exception as error:  # noqa: BLE001
+                out.setdefault("errors", {})[step] = f"{type(error).__name__}: {error}"
+                continue
+            runs[step].append(wall)
+            cpu[step].append(cpu_s)
+    out["timing"] = {k: _stats(v) for k, v in runs.items() if v}
+    out["cpu"] = {k: _stats(v) for k, v in cpu.items() if v}
+    if decimated is not None:
+        out["decimated_triangles"] = int(len(decimated[1]))
+    out["quality"] = {k: _quality(a) for k, a in assets.items()}
+    out["reports"] = {k: a.report().to_dict() for k, a in assets.items()}
+    if "carry" in assets:
+        out["table"] = assets["carry"].report().table()
+    t = out["timing"]
+    if "carry" in t and "decimate" in t:
+        out["ratio"] = t["carry"]["median"] / t["decimate"]["median"]
+        out["ratio_cpu"] = out["cpu"]["carry"]["median"] / out["cpu"]["decimate"]["median"]
+        out["triangles_per_second"] = out["file_triangles"] / t["carry"]["median"]
+        # The extreme pairings of single runs: how far the ratio can move with this noise.
+        out["ratio_range"] = [t["carry"]["min"] / t["decimate"]["max"], t["carry"]["max"] / t["decimate"]["min"]]
+    out["welded_triangles"] = int(len(welded))
+    return out
+
+
+def bench_processes(name: str, path: Path | None, repeat: int) -> dict:
+    """processes=1 against processes=2 (default config otherwise), interleaved."""
+    vertices, faces = _load(name, path)
+    runs: dict[int, list[float]] = {1: [], 2: []}
+    assets = {}
+    for rep in range(repeat):
+        for procs in (1, 2) if rep % 2 == 0 else (2, 1):
+            asset, wall, _ = _timed(lambda: build_lod(vertices, faces, config=LodConfig(processes=procs)))
+            runs[procs].append(wall)
+            assets[procs] = asset
+    same = bool(
+        np.array_equal(assets[1].triangles, assets[2].triangles)
+        and np.array_equal(assets[1].vertices, assets[2].vertices)
+        and np.array_equal(assets[1].group_error, assets[2].group_error)
+    )
+    return {
+        "name": name,
+        "triangles": int(len(faces)),
+        "p1": _stats(runs[1]),
+        "p2": _stats(runs[2]),
+        "speedup": statistics.median(runs[1]) / statistics.median(runs[2]),
+        "identical_assets": same,
+    }
+
+
+def _proc_status_kib(field: str) -> int | None:
+    """A `VmRSS` / `VmHWM` line of /proc/self/status, in KiB (None where there is no /proc)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _memory_child(spec: str) -> None:
+    """Run in a fresh interpreter: the resident-set peak of one build, and the peak of the
+    allocations tracemalloc sees during a second build. Prints one JSON line.
+
+    NOTE: `getrusage(RUSAGE_SELF).ru_maxrss` is kept across exec on Linux, so in a child it
+    starts at the size of the (large) benchmark process that forked it. The kernel's
+    per-process high-water mark (VmHWM) is not, and writing 5 to /proc/self/clear_refs
+    resets it to the current RSS, so the peak is the build's own."""
+    name, _, path = spec.partition("=")
+    vertices, faces = _load(name, Path(path) if path else None)
+    gc.collect()
+    kib = 1024
+    reset = True
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        reset = False
+    before = _proc_status_kib("VmRSS")
+    build_lod(vertices, faces)
+    peak = _proc_status_kib("VmHWM")
+    gc.collect()
+    tracemalloc.start()
+    build_lod(vertices, faces)
+    _, traced_peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    result = {"traced_peak": traced_peak, "hwm_reset": reset}
+    if before is not None and peak is not None:
+        result.update(rss_before=before * kib, rss_peak=peak * kib)
+    else:  # no /proc: the rusage peak, which may include the parent's size (see above)
+        result.update(rss_before=0, rss_peak=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * kib)
+    print(json.dumps(result))
+
+
+def bench_memory(name: str, path: Path | None) -> dict:
+    spec = f"{name}={path}" if path else f"{name}="
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), "--memory-child", spec],
+        capture_output=True,
+        text=True,
+        cwd=str(ROOT),
+    )
+    if proc.returncode != 0:
+        return {"error": (proc.stderr.strip().splitlines() or ["exit code %d" % proc.returncode])[-1]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------- the machine
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+
+    def version(dist: str) -> str:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    commit = dirty = None
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True).stdout.strip())
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "fast_simplification": version("fast-simplification"),
+        "scipy": version("scipy"),
+        "trimesh": version("trimesh"),
+        "platform": platform.platform(),
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "load_average_start": list(os.getloadavg()),
+    }
+
+
+# ---------------------------------------------------------------- targets
+
+
+def targets(results: list[dict]) -> list[dict]:
+    rows = []
+    by_name = {r["name"]: r for r in results}
+
+    def row(target, mesh, measured, limit, ok, note=""):
+        rows.append({"target": target, "mesh": mesh, "measured": measured, "limit": limit, "pass": bool(ok), "note": note})
+
+    for name in RATIO_MESHES:
+        r = by_name.get(name)
+        if r is None:
+            row("build time <= 12x one 50% decimation", name, "not measured (mesh absent)", "<= 12.0x", False)
+        elif "ratio" not in r:
+            row("build time <= 12x one 50% decimation", name, "build failed", "<= 12.0x", False)
+        else:
+            lo, hi = r["ratio_range"]
+            note = f"CPU-time ratio {r['ratio_cpu']:.1f}x; single runs pair to {lo:.1f}x-{hi:.1f}x"
+            if lo <= RATIO_LIMIT < hi:
+                note += ", so the verdict is within the noise"
+            row("build time <= 12x one 50% decimation", name, f"{r['ratio']:.1f}x", "<= 12.0x", r["ratio"] <= RATIO_LIMIT, note)
+    for r in results:
+        q = r.get("quality", {}).get("carry")
+        if q is None:
+            continue
+        fill = q["level0_tris_per_cluster"]
+        note = ""
+        if fill < FILL_LIMIT and q["mesh"]["triangles"] and q["mesh"]["vertices"] >= 3 * q["mesh"]["triangles"] * 0.99:
+            note = "disconnected triangles: 128 vertices hold at most 42 of them"
+        row("level-0 mean fill >= 100 of 128", r["name"], f"{fill:.1f}", ">= 100", fill >= FILL_LIMIT, note)
+    for r in results:
+        q = r.get("quality", {}).get("carry")
+        if q is None:
+            continue
+        if q["kept_mean"] is None:
+            row("mean kept per level <= 0.6", r["name"], "one level only", "<= 0.60", False,
+                "nothing was simplified: " + "; ".join(q["notes"][:1]))
+        else:
+            row("mean kept per level <= 0.6", r["name"], f"{q['kept_mean']:.3f}", "<= 0.60", q["kept_mean"] <= KEPT_LIMIT,
+                f"geometric mean {q['kept_geomean']:.3f}")
+    for name in CLOSED_MESHES:
+        r = by_name.get(name)
+        q = (r or {}).get("quality", {}).get("carry")
+        if q is None:
+            row("stuck <= 1% (closed meshes)", name, "not measured", "<= 1%", False)
+            continue
+        row("stuck <= 1% (closed meshes)", name, f"{100 * q['stuck_fraction']:.2f}% ({q['stuck_triangles']})", "<= 1%",
+            q["stuck_fraction"] <= STUCK_LIMIT)
+    for name in CLOSED_MESHES:
+        r = by_name.get(name)
+        q = (r or {}).get("quality", {}).get("carry")
+        if q is None:
+            row("single root cluster (closed meshes)", name, "not measured", "1 group, 1 cluster", False)
+            continue
+        top = f"{q['last_level_groups']} group(s), {q['last_level_clusters']} cluster(s), {q['last_level_triangles']} tri"
+        row("single root cluster (closed meshes)", name, top, "1 group, 1 cluster", q["single_root"])
+    failed = [r["name"] for r in results if "error" in r or "errors" in r]
+    row("every mesh builds without an exception", f"all {len(results)}", "failed: " + ", ".join(failed) if failed else "no exception",
+        "no exception", not failed)
+    return rows
+
+
+# ---------------------------------------------------------------- the page
+
+
+def _fmt_s(x: float) -> str:
+    return f"{x * 1000:.1f} ms" if x < 1 else f"{x:.2f} s"
+
+
+def _mib(x: float) -> str:
+    return f"{x / 2**20:.0f}"
+
+
+def _table(header: list[str], rows: list[list]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def summary(data: dict) -> list[str]:
+    """'What this shows', written from the numbers."""
+    results, rows = data["meshes"], data["targets"]
+    by_name = {r["name"]: r for r in results}
+    lines = []
+    ratios = [f"{n} {by_name[n]['ratio']:.1f}x" for n in RATIO_MESHES if n in by_name and "ratio" in by_name[n]]
+    all_ratios = [r["ratio"] for r in results if "ratio" in r and r["file_triangles"] >= 10_000]
+    if ratios:
+        s = f"Build time against one whole-mesh 50% decimation: {', '.join(ratios)} (target 12x)"
+        if all_ratios:
+            s += f"; over the meshes of 10k triangles or more the ratio ranges {min(all_ratios):.1f}x to {max(all_ratios):.1f}x"
+        lines.append(s + ".")
+    failed = [r for r in rows if not r["pass"]]
+    if failed:
+        missed: dict[str, list[str]] = {}
+        for r in failed:
+            missed.setdefault(r["target"], []).append(f"{r['mesh']} ({r['measured']})")
+        lines.append(
+            f"{len(rows) - len(failed)} of {len(rows)} target checks pass. Missed: "
+            + "; ".join(f"*{target}* on {', '.join(where)}" for target, where in missed.items())
+            + "."
+        )
+    else:
+        lines.append(f"All {len(rows)} target checks pass.")
+    big = [r for r in results if "ratio" in r and r["file_triangles"] >= 10_000]
+    if big:
+        dec = {r["name"]: r["welded_triangles"] / r["timing"]["decimate"]["median"] for r in big}
+        bld = {r["name"]: r["triangles_per_second"] for r in big}
+        slow, fast = min(dec, key=dec.get), max(dec, key=dec.get)
+        lines.append(
+            f"The yardstick itself varies: on meshes of 10k triangles or more the decimation runs at "
+            f"{dec[slow] / 1000:.0f}k ({slow}) to {dec[fast] / 1000:.0f}k ({fast}) triangles/s, while the build runs at "
+            f"{min(bld.values()) / 1000:.0f}k to {max(bld.values()) / 1000:.0f}k input triangles/s, so a low ratio can "
+            "mean a slow decimation as much as a fast build."
+        )
+    stuck = [r for r in results if r.get("quality", {}).get("carry", {}).get("stuck_triangles")]
+    if stuck:
+        lines.append(
+            "Stuck triangles appear on "
+            + ", ".join(
+                f"{r['name']} ({r['quality']['carry']['stuck_triangles']}, "
+                f"{100 * r['quality']['carry']['stuck_fraction']:.1f}% of input, reasons: "
+                + ", ".join(f"{k} {v}" for k, v in r["quality"]["carry"]["stuck_reasons"].items())
+                + ")"
+                for r in stuck
+            )
+            + " and nowhere else."
+        )
+    open_top = [r for r in results if "carry" in r.get("quality", {}) and not r["quality"]["carry"]["single_root"]]
+    if open_top:
+        lines.append(
+            "Meshes that do not end in a single root cluster: "
+            + "; ".join(
+                f"{r['name']} ({'closed' if r['quality']['carry']['closed'] else 'open'}) stops at level "
+                f"{r['quality']['carry']['last_level']} with {r['quality']['carry']['last_level_triangles']} triangles in "
+                f"{r['quality']['carry']['last_level_clusters']} clusters"
+                for r in open_top
+            )
+            + "."
+        )
+    # Stuck policies.
+    carry_stuck = sum(r["quality"]["carry"]["stuck_triangles"] for r in results if "carry" in r.get("quality", {}))
+    term_stuck = sum(r["quality"]["terminal"]["stuck_triangles"] for r in results if "terminal" in r.get("quality", {}))
+    carry_pers = sum(r["quality"]["carry"]["persistent_triangles"] for r in results if "carry" in r.get("quality", {}))
+    term_pers = sum(r["quality"]["terminal"]["persistent_triangles"] for r in results if "terminal" in r.get("quality", {}))
+    differ = [
+        r["name"]
+        for r in results
+        if {"carry", "terminal"} <= set(r.get("quality", {}))
+        and (r["quality"]["carry"]["stuck_triangles"], r["quality"]["carry"]["persistent_triangles"])
+        != (r["quality"]["terminal"]["stuck_triangles"], r["quality"]["terminal"]["persistent_triangles"])
+    ]
+    s = (
+        f"Stuck policies over all meshes: \"carry\" counts {carry_stuck} stuck and {carry_pers} persistent triangles, "
+        f"\"terminal\" {term_stuck} stuck and {term_pers} persistent"
+    )
+    if differ:
+        s += f"; they differ on {', '.join(differ)} only"
+        better = "carry" if carry_pers < term_pers else "terminal" if term_pers < carry_pers else None
+        if better:
+            s += f". Fewer persistent triangles (what streaming must keep resident) come from \"{better}\""
+    else:
+        s += "; no group got stuck in a way that tells them apart"
+    lines.append(s + ".")
+    for p in data["processes"]:
+        lines.append(
+            f"processes=2 on {p['name']}: {p['speedup']:.2f}x the speed of processes=1 "
+            f"({_fmt_s(p['p1']['median'])} vs {_fmt_s(p['p2']['median'])}; assets "
+            f"{'identical' if p['identical_assets'] else 'DIFFERENT'})."
+        )
+    load = data["machine"]
+    lines.append(
+        f"Load average was {load['load_average_start'][0]:.2f} at the start and {load['load_average_end'][0]:.2f} at the end "
+        f"on {load['cores_usable']} usable cores shared with other jobs: single runs are noisy (see the min-max columns), "
+        "so read the ratios as medians with the spread shown, not as exact values."
+    )
+    return lines
+
+
+def _cpu_gap_text(results: list[dict]) -> str:
+    """How far wall time exceeded CPU time in the builds (waiting for a core), in words."""
+    gaps = [
+        1 - r["cpu"]["carry"]["median"] / r["timing"]["carry"]["median"]
+        for r in results
+        if "carry" in r.get("cpu", {}) and r["timing"]["carry"]["median"] > 0.1
+    ]
+    if not gaps:
+        return ""
+    worst = max(gaps)
+    if worst < 0.05:
+        return (
+            f"here wall time exceeded CPU time by at most {100 * max(worst, 0):.1f}% (builds over 100 ms), so the "
+            "run-to-run spread is the CPU itself running slower while other jobs share the machine (shared cores and "
+            "caches), which waiting-free CPU time cannot remove and which hits the decimation too."
+        )
+    return f"here wall time exceeded CPU time by up to {100 * worst:.0f}% (builds over 100 ms): the process waited for a core."
+
+
+def page(data: dict) -> str:
+    m = data["machine"]
+    results = data["meshes"]
+    out = [
+        "# LoD build benchmark",
+        "",
+        f"Generated by `scripts/bench_build.py --repeat {data['repeat']}` on {m['date']}.",
+        "",
+        f"- Machine: {m['cpu']}, {m['cores']} cores ({m['cores_usable']} usable), shared with other work; "
+        f"load average {m['load_average_start'][0]:.2f} at start, {m['load_average_end'][0]:.2f} at end",
+        f"- Python {m['python']}, NumPy {m['numpy']}, fast-simplification {m['fast_simplification']}, "
+        f"SciPy {m['scipy']}, trimesh {m['trimesh']} ({m['platform']})",
+        f"- Code: git {m['git_commit']}{' with uncommitted changes' if m['git_dirty'] else ''}",
+        f"- Meshes: {data['meshes_dir']}" + ("" if data["meshes_found"] else " (absent: only the procedural mesh was measured)"),
+        "",
+        "Method. Times are wall-clock medians of "
+        f"{data['repeat']} runs in one process (after one warm-up build), with the decimation, the \"carry\" build and the "
+        "\"terminal\" build of a mesh interleaved (order reversed every other run). \"Decimation\" is one "
+        "`fast_simplification.simplify(points, faces, target_reduction=0.5)` of the whole mesh after welding it with "
+        "`prepare_mesh` (welding not timed); \"build\" is `build_lod` with the default `LodConfig` (stuck_policy "
+        "\"carry\", processes=1), loading the file not timed, welding included. The CPU ratio uses process CPU seconds "
+        f"instead, which leave out time spent waiting for the CPU; {_cpu_gap_text(results)} \"ratio range\" pairs the "
+        "fastest build with the slowest decimation and the reverse, to show how far single runs move the ratio. Peak memory: each mesh is built in a fresh subprocess; "
+        "\"RSS before\" is its resident set just before the build (interpreter, imports, the loaded mesh), \"RSS peak\" "
+        "the kernel's high-water mark (VmHWM of /proc/self/status, reset with /proc/self/clear_refs just before the build) "
+        "after it, and \"traced peak\" the `tracemalloc` peak during a second build in the same subprocess (NumPy arrays "
+        "and Python objects; fast-simplification's C++ memory is not traced). `getrusage` is not used: on Linux its "
+        "ru_maxrss survives exec, so a child reports the size of the benchmark process that started it.",
+        "",
+        "## Targets",
+        "",
+    ]
+    out += _table(
+        ["target", "mesh", "measured", "limit", "pass", "note"],
+        [[r["target"], r["mesh"], r["measured"], r["limit"], "pass" if r["pass"] else "**FAIL**", r["note"]] for r in data["targets"]],
+    )
+    out += ["", "## What this shows", ""]
+    out += [" ".join(summary(data))]
+    out += ["", "## Build time", ""]
+    rows = []
+    for r in results:
+        if "timing" not in r or "carry" not in r["timing"]:
+            rows.append([r["name"], r.get("file_triangles", "-"), "failed", "", "", "", "", "", ""])
+            continue
+        t = r["timing"]
+        rows.append([
+            r["name"], r["file_triangles"],
+            f"{_fmt_s(t['carry']['median'])} ({_fmt_s(t['carry']['min'])}-{_fmt_s(t['carry']['max'])})",
+            f"{_fmt_s(t['decimate']['median'])} ({_fmt_s(t['decimate']['min'])}-{_fmt_s(t['decimate']['max'])})",
+            f"{r['ratio']:.1f}x", f"{r['ratio_range'][0]:.1f}-{r['ratio_range'][1]:.1f}x", f"{r['ratio_cpu']:.1f}x",
+            f"{r['triangles_per_second'] / 1000:.0f}k",
+            r.get("decimated_triangles", "-"),
+        ])  # fmt: skip
+    out += _table(
+        ["mesh", "triangles", "build median (min-max)", "decimation median (min-max)", "ratio", "ratio range", "CPU ratio",
+         "input tri/s", "decimated to"], rows)  # fmt: skip
+    out += ["", "## Peak memory of one build", ""]
+    rows = []
+    for r in results:
+        mem = r.get("memory", {})
+        if "rss_peak" not in mem:
+            rows.append([r["name"], r.get("file_triangles", "-"), "failed: " + mem.get("error", "?"), "", "", ""])
+            continue
+        rows.append([
+            r["name"], r.get("file_triangles", "-"), _mib(mem["rss_before"]), _mib(mem["rss_peak"]),
+            _mib(mem["rss_peak"] - mem["rss_before"]), _mib(mem["traced_peak"]),
+        ])  # fmt: skip
+    out += _table(["mesh", "triangles", "RSS before (MiB)", "RSS peak (MiB)", "peak - before (MiB)", "traced peak (MiB)"], rows)
+    out += ["", "## Quality (stuck_policy \"carry\", the default)", ""]
+    rows = []
+    for r in results:
+        q = r.get("quality", {}).get("carry")
+        if q is None:
+            rows.append([r["name"], "failed: " + (r.get("error") or json.dumps(r.get("errors"))), "", "", "", "", "", "", ""])
+            continue
+        top = "single root" if q["single_root"] else (
+            f"stopped at level {q['last_level']}: {q['last_level_triangles']} tri in {q['last_level_clusters']} cl / "
+            f"{q['last_level_groups']} gr")  # fmt: skip
+        rows.append([
+            r["name"], "yes" if q["closed"] else f"no ({q['mesh']['open_edges']} open, {q['mesh']['non_manifold_edges']} non-manifold edges)",
+            f"{q['level0_tris_per_cluster']:.1f} ({100 * q['level0_fill']:.0f}%)",
+            "-" if q["kept_mean"] is None else f"{q['kept_mean']:.3f} / {q['kept_geomean']:.3f}",
+            f"{q['stuck_triangles']} ({100 * q['stuck_fraction']:.2f}%)",
+            q["persistent_triangles"], q["levels"], top,
+            ", ".join(f"{k}={v}" for k, v in q["repairs"].items()) or "-",
+        ])  # fmt: skip
+    out += _table(
+        ["mesh", "closed", "level-0 tri/cluster (fill)", "kept mean / geomean", "stuck tri (% of input)",
+         "persistent tri", "levels", "top", "repairs"], rows)  # fmt: skip
+    out += [
+        "",
+        "\"kept mean\" is the mean over levels of triangles / triangles of the level below; \"geomean\" is "
+        "(top triangles / input triangles) ^ (1 / steps). Stuck triangles are summed over levels: with \"carry\" a "
+        "group's triangles that stay stuck on the next level too are counted again there. Persistent triangles are "
+        "those of terminal groups (the top, and groups never simplified again), which streaming keeps resident.",
+        "",
+        "## Stuck policies side by side",
+        "",
+    ]
+    rows = []
+    for r in results:
+        q = r.get("quality", {})
+        if not {"carry", "terminal"} <= set(q):
+            continue
+        c, t = q["carry"], q["terminal"]
+        tc, tt = r["timing"]["carry"]["median"], r["timing"]["terminal"]["median"]
+        rows.append([
+            r["name"],
+            c["stuck_triangles"], t["stuck_triangles"],
+            c["persistent_triangles"], t["persistent_triangles"],
+            c["levels"], t["levels"],
+            "yes" if c["single_root"] else "no", "yes" if t["single_root"] else "no",
+            _fmt_s(tc), _fmt_s(tt), f"{tt / tc:.2f}",
+        ])  # fmt: skip
+    out += _table(
+        ["mesh", "stuck carry", "stuck terminal", "persistent carry", "persistent terminal", "levels carry",
+         "levels terminal", "root carry", "root terminal", "build carry", "build terminal", "terminal / carry"], rows)  # fmt: skip
+    out += ["", "## processes=1 vs processes=2", ""]
+    rows = [
+        [p["name"], p["triangles"], _fmt_s(p["p1"]["median"]), _fmt_s(p["p2"]["median"]), f"{p['speedup']:.2f}x",
+         "yes" if p["identical_assets"] else "**no**"]
+        for p in data["processes"]
+    ]  # fmt: skip
+    out += _table(["mesh", "triangles", "processes=1", "processes=2", "speed-up", "identical assets"], rows)
+    out += [
+        "",
+        "Each median of the same number of interleaved runs; the worker pool (fork) is started inside `build_lod` "
+        "and its start-up is part of the time.",
+        "",
+        "## Per-level reports",
+        "",
+    ]
+    for r in results:
+        out += [f"### {r['name']}", ""]
+        if "table" not in r:
+            out += ["Build failed: " + (r.get("error") or json.dumps(r.get("errors"))), ""]
+            continue
+        out += ["```", r["table"], "```"]
+        notes = r["quality"]["carry"]["notes"]
+        reasons = r["quality"]["carry"]["stuck_reasons"]
+        if reasons:
+            out.append("- stuck reasons: " + ", ".join(f"{k}={v}" for k, v in reasons.items()))
+        out += [f"- note: {n}" for n in notes]
+        out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+# ---------------------------------------------------------------- main
+
+
+def _mesh_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SUPPORTED_EXTENSIONS)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--meshes", default=str(ROOT.parent / "shared" / "data" / "meshes"), help="folder of mesh files")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "build.md"), help="markdown page; the JSON goes next to it")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per measurement (the median is reported)")
+    parser.add_argument("--only", nargs="*", help="only these mesh file names (and 'demo' for the procedural mesh)")
+    parser.add_argument("--memory-child", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.memory_child:
+        _memory_child(args.memory_child)
+        return 0
+    if args.repeat < 1:
+        parser.error("--repeat must be at least 1")
+
+    folder = Path(args.meshes)
+    meshes: list[tuple[str, Path | None]] = []
+    found = folder.is_dir()
+    if found:
+        meshes += [(p.name, p) for p in _mesh_files(folder)]
+    else:
+        print(f"bench_build: mesh folder {folder} is absent: skipping the real meshes, measuring {DEMO} only")
+    meshes.append((DEMO, None))
+    if args.only:
+        meshes = [(n, p) for n, p in meshes if n in args.only or (p is None and "demo" in args.only)]
+
+    data = {"repeat": args.repeat, "meshes_dir": str(folder), "meshes_found": found, "machine": machine()}
+    print(f"bench_build: {data['machine']['cpu']}, {len(meshes)} meshes, {args.repeat} runs each")
+    build_lod(*demo_mesh(3000))  # warm-up: imports and first calls out of the medians
+
+    results = []
+    for name, path in meshes:
+        t0 = time.perf_counter()
+        r = bench_mesh(name, path, args.repeat)
+        if "error" not in r:
+            r["memory"] = bench_memory(name, path)
+        results.append(r)
+        msg = r.get("error") or (f"ratio {r['ratio']:.1f}x" if "ratio" in r else f"errors {r.get('errors')}")
+        print(f"  {name}: {msg} ({time.perf_counter() - t0:.1f} s)")
+    data["meshes"] = results
+
+    # The two largest meshes, real ones first (the procedural torus only where files are missing).
+    sized = sorted((r for r in results if "ratio" in r), key=lambda r: (r["file"] is None, -r["file_triangles"]))[:2]
+    by_name = dict(meshes)
+    data["processes"] = []
+    for r in sized:
+        p = bench_processes(r["name"], by_name[r["name"]], args.repeat)
+        data["processes"].append(p)
+        print(f"  processes 1 vs 2 on {r['name']}: {p['speedup']:.2f}x")
+    data["machine"]["load_average_end"] = list(os.getloadavg())
+    data["targets"] = targets(results)
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page(data))
+    json_path = out.with_suffix(".json")
+    json_path.write_text(json.dumps(data, indent=1, default=_json_default) + "\n")
+    passed = sum(r["pass"] for r in data["targets"])
+    print(f"bench_build: {passed}/{len(data['targets'])} target checks pass; wrote {out} and {json_path}")
+    return 0
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
