@@ -48,6 +48,51 @@ def _cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_scene(source: str | None):
+    """The demo scene, a saved asset (.npz), or a mesh / scene file."""
+    from .scene import Scene, demo_scene
+
+    if source is None:
+        return demo_scene()
+    if source.endswith(".npz"):
+        from .lod.assetio import load_asset
+
+        return Scene.from_assets([load_asset(source)])
+    return Scene.from_file(source)
+
+
+def _load_path(scene, path: str | None):
+    from .scene import CameraPath, demo_path
+
+    if path is not None:
+        return CameraPath.load(path)
+    return scene.default_path or demo_path(scene)
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    from .runtime import PreloadedRenderer, RuntimeConfig, readback, view_of
+
+    scene = _load_scene(args.scene)
+    path = _load_path(scene, args.path)
+    config = RuntimeConfig(max_traversal_items=args.max_traversal_items, max_render_clusters=args.max_render_clusters)
+    renderer = PreloadedRenderer(scene, config)
+    print(
+        f"jaxstream preview: {scene.num_instances} instances of {scene.num_geometries} geometries, "
+        f"{args.frames} frames, pixel error {args.pixel_error}, everything resident"
+    )
+    print(f"{'frame':>5} {'clusters':>9} {'triangles':>11} {'items':>7} {'groups':>7} {'err max px':>10} {'err mean px':>11}  flags")
+    t0 = time.perf_counter()
+    for f, cam in enumerate(path.cameras(args.frames, height=args.height, width=args.width)):
+        s = readback(renderer.run(view_of(cam, args.pixel_error)))
+        flags = ",".join(k for k in ("traversal_overflow", "group_overflow", "render_overflow") if s[k])
+        print(
+            f"{f:>5} {s['rendered_clusters']:>9} {s['rendered_triangles']:>11} {s['traversal_items']:>7} "
+            f"{s['traversed_groups']:>7} {s['delivered_error_max_px']:>10.3f} {s['delivered_error_mean_px']:>11.3f}  {flags}"
+        )
+    print(f"{args.frames} frames in {time.perf_counter() - t0:.2f} s (the first includes compiling)")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxstream",
@@ -68,6 +113,17 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="also write the report as JSON to this file")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(run=_cmd_build)
+
+    p = sub.add_parser("preview", help="replay a camera path with everything resident (no streaming) and print each frame")
+    p.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
+    p.add_argument("--path", help="camera path in the sample's format (default: the scene's own path)")
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--pixel-error", type=float, default=1.0)
+    p.add_argument("--height", type=int, default=1080)
+    p.add_argument("--width", type=int, default=1920)
+    p.add_argument("--max-traversal-items", type=int, default=1 << 20)
+    p.add_argument("--max-render-clusters", type=int, default=1 << 20)
+    p.set_defaults(run=_cmd_preview)
     return parser
 
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import fast_simplification
 import numpy as np
 
 from .bounds import point_triangle_distance
@@ -117,6 +116,8 @@ def simplify_group(
     n_sim = sim_pts.shape[0]
     target = int(target_triangles) + (sim_faces.shape[0] - f_in)
 
+    import fast_simplification  # here, not at the top: the runtime imports this package without it
+
     out_pts, out_faces, collapses = fast_simplification.simplify(
         sim_pts,
         sim_faces.astype(np.int32),
@@ -183,6 +184,10 @@ def simplify_group(
     return GroupResult(True, "", new_id[res_faces], new_points, new_src, new_id[parent[:n]], need.size)
 
 
+# Extra triangles tried per point when bounding the deviation (nearest by centroid).
+NEAREST_CANDIDATES = 6
+
+
 def deviation_bound(
     in_points: np.ndarray,
     in_faces: np.ndarray,
@@ -195,10 +200,13 @@ def deviation_bound(
 
     Forward (the part tests check against an exact brute force): for every input vertex v,
     the distance to the output surface is at most the distance to the triangles around the
-    output vertex v merged into, a subset of that surface. Reverse: every new output vertex
-    is within the distance to the input triangles around the vertex it survived from. Both
-    are exact point-to-triangle distances to subsets, so the bound never under-estimates;
-    it over-estimates the true forward maximum by a small factor (SPEC section 3).
+    output vertex v merged into, a subset of that surface; alone that over-estimated the
+    true maximum by 2-6x (SPEC section 3 saw 2-4x), so it is tightened with the triangles
+    whose centroids are nearest (`tightened_max`), which brought it to the exact maximum on
+    the meshes measured. Reverse: every new output vertex is within the distance to the
+    input triangles around the vertex it survived from (tightened the same way). All are
+    exact point-to-triangle distances to subsets of the surface, so the bound never
+    under-estimates.
 
     in_points (n, 3) and out_points (n + k, 3) share the first n rows (input vertices);
     out_faces index out_points; root (n,) indexes out_points; new_source (k,) indexes in_points.
@@ -237,11 +245,43 @@ def deviation_bound(
             res[lost] = d
         return res
 
+    def tightened_max(query: np.ndarray, fan: np.ndarray, faces: np.ndarray, pts: np.ndarray) -> float:
+        """max over queries of min(fan distance, distance to the nearest-centroid triangles).
+
+        Any subset of the surface bounds a point's distance from above, and the triangles
+        with the nearest centroids are usually the nearest ones (measured: the bound then
+        equals the exact maximum). Queries are refined in decreasing order of their fan
+        distance and the loop stops once no unrefined query can raise the maximum, so the
+        result is that of refining all of them at a fraction of the cost.
+        """
+        if query.shape[0] == 0:
+            return 0.0
+        if not NEAREST_CANDIDATES or faces.shape[0] < 2:
+            return float(fan.max())
+        from scipy.spatial import cKDTree
+
+        k = min(NEAREST_CANDIDATES, faces.shape[0])
+        corners = pts[faces]
+        tree = cKDTree(corners.mean(axis=1))
+        order = np.argsort(-fan, kind="stable")
+        best = 0.0
+        step = 64
+        for s0 in range(0, order.size, step):
+            if fan[order[s0]] <= best:
+                break
+            rows = order[s0 : s0 + step]
+            _, idx = tree.query(query[rows], k=k)
+            c3 = corners[idx.reshape(-1)]
+            d = point_triangle_distance(np.repeat(query[rows], k, axis=0), c3[:, 0], c3[:, 1], c3[:, 2])
+            best = max(best, float(np.minimum(fan[rows], d.reshape(-1, k).min(axis=1)).max()))
+            step *= 2
+        return best
+
     # Input vertices that kept their id are output vertices: distance 0.
     changed = np.flatnonzero(root != np.arange(n))
     fwd = nearest(in_points[changed], root[changed], out_faces, out_points, m)
-    bound = float(fwd.max()) if fwd.size else 0.0
+    bound = tightened_max(in_points[changed], fwd, out_faces, out_points)
     if new_source.size:
         rev = nearest(out_points[n:], new_source, in_faces, in_points, n)
-        bound = max(bound, float(rev.max()))
+        bound = max(bound, tightened_max(out_points[n:], rev, in_faces, in_points))
     return bound

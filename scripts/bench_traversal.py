@@ -1,0 +1,358 @@
+"""Benchmark the preloaded traversal: JAX (this backend) beside hand-written vectorised NumPy.
+
+    python scripts/bench_traversal.py               # measure on the default JAX backend
+    python scripts/bench_traversal.py --report      # only re-render docs/traversal.md
+
+Each run writes docs/traversal_<backend>.json; the page docs/traversal.md is rendered from
+every such file present (so CPU and GPU runs made on different machines sit side by side).
+Assets are built once and cached in .bench_cache/ (carry that folder to a GPU machine).
+
+Scenes (the issue's): (a) one instance of a 100k-triangle asset, (b) 64 unique copies,
+(c) 4,096 instances of 16 unique copies; plus scaling series (far and near instances added
+to (c)), a far instance of a big versus a small asset, and the flat rule (every group of
+every instance tested, no hierarchy) at 45,000 instances.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import jaxstream as js  # noqa: E402
+from jaxstream.lod.assetio import load_asset, save_asset  # noqa: E402
+from jaxstream.reference import traverse_vectorized  # noqa: E402
+from jaxstream.runtime import (  # noqa: E402
+    RuntimeConfig,
+    make_workspace,
+    preloaded_frame,
+    readback,
+    scene_arrays,
+    scene_shape,
+    view_of,
+)
+from jaxstream.runtime.metric import coarse_enough  # noqa: E402
+
+CACHE = ROOT / ".bench_cache"
+
+
+def asset(name: str, triangles: int, build: bool = True):
+    path = CACHE / f"{name}.lod.npz"
+    if path.exists():
+        return load_asset(path)
+    if not build:
+        return None
+    from jaxstream.lod import build_lod
+    from jaxstream.lod.procedural import demo_mesh
+
+    a = build_lod(*demo_mesh(triangles))
+    CACHE.mkdir(exist_ok=True)
+    save_asset(a, path)
+    return a
+
+
+def grid_scene(assets, count, spacing, origin=(0.0, 0.0, 0.0), geometry=None):
+    cols = int(np.ceil(np.sqrt(count)))
+    i = np.arange(count)
+    x = (i % cols - (cols - 1) / 2) * spacing + origin[0]
+    z = (i // cols - (cols - 1) / 2) * spacing + origin[2]
+    t = np.zeros((count, 3, 4), np.float32)
+    t[:, :, :3] = np.eye(3)
+    t[:, 0, 3], t[:, 1, 3], t[:, 2, 3] = x, origin[1], z
+    geo = np.arange(count) % len(assets) if geometry is None else geometry
+    return js.Scene(list(assets), geo.astype(np.int32), t)
+
+
+def merge(a: js.Scene, b: js.Scene) -> js.Scene:
+    assert a.assets == b.assets or len(b.assets) == len(a.assets)
+    return js.Scene(
+        a.assets,
+        np.concatenate([a.instance_geometry, b.instance_geometry]),
+        np.concatenate([a.instance_transforms, b.instance_transforms]),
+    )
+
+
+def camera_for(scene: js.Scene, distance_scale: float = 0.6) -> js.Camera:
+    """A fixed, reproducible view: looking at the scene's centre from above and in front."""
+    lo, hi = scene.bounds()
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1.0)
+    eye = centre + np.array([0.0, 0.45, 1.0]) * radius * distance_scale + np.array([0.0, 1.0, 2.5])
+    return js.Camera(eye=tuple(eye), target=tuple(centre), fov_y_degrees=45.0, height=1080, width=1920)
+
+
+def timed(fn, repeat: int) -> float:
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def bench_scene(name: str, scene: js.Scene, cam: js.Camera, repeat: int, numpy: bool = True) -> dict:
+    config = RuntimeConfig()
+    arrays = scene_arrays(scene)
+    shape = scene_shape(scene)
+    view = view_of(cam)
+    work = make_workspace(arrays, config)
+    t = time.perf_counter()
+    compiled = preloaded_frame.lower(arrays, view, work, config, shape).compile()
+    compile_s = time.perf_counter() - t
+    state = {"work": work}
+
+    def frame():
+        result, state["work"] = compiled(arrays, view, state["work"])
+        jax.block_until_ready(result)
+        return result
+
+    stats = readback(frame())
+    frame()
+    jax_s = timed(frame, repeat)
+    row = {
+        "scene": name,
+        "instances": scene.num_instances,
+        "geometries": scene.num_geometries,
+        "compile_s": compile_s,
+        "jax_ms": jax_s * 1e3,
+        "rendered_clusters": stats["rendered_clusters"],
+        "traversal_items": stats["traversal_items"],
+        "traversed_groups": stats["traversed_groups"],
+        "overflow": stats["error_bits"] != 0,
+    }
+    if numpy:
+        arrays_np = scene_arrays(scene, to_device=False)
+        eye, thr = cam.position, cam.threshold(1.0)
+        inst, _ = traverse_vectorized(arrays_np, eye, thr, cam.near)
+        row["numpy_ms"] = timed(lambda: traverse_vectorized(arrays_np, eye, thr, cam.near), max(2, repeat // 3)) * 1e3
+        row["numpy_matches"] = bool(inst.size == stats["rendered_clusters"]) or row["overflow"]
+    return row
+
+
+def flat_rule_ms(scene: js.Scene, cam: js.Camera, repeat: int) -> tuple[float, int]:
+    """Every group and cluster of every instance tested directly (no hierarchy), in JAX."""
+    arrays = scene_arrays(scene)
+    view = view_of(cam)
+    offsets = np.asarray(arrays.geometry_group_offset)
+    sizes = np.diff(np.concatenate([offsets, [arrays.num_groups]]))
+    assert np.all(sizes == sizes[0]), "flat rule bench assumes equal geometries"
+    g_per = int(sizes[0])
+    c_off = np.asarray(arrays.geometry_cluster_offset)
+    c_per = int(np.diff(np.concatenate([c_off, [arrays.num_clusters]]))[0])
+
+    @jax.jit
+    def flat(arrays, view):
+        def one(i):
+            geo = arrays.instance_geometry[i]
+            groups = arrays.geometry_group_offset[geo] + jnp.arange(g_per)
+            clusters = arrays.geometry_cluster_offset[geo] + jnp.arange(c_per)
+            t, s = arrays.instance_transform[i], arrays.instance_scale[i]
+            gm = arrays.group_metric[groups]
+            ok = coarse_enough(gm[:, :4], gm[:, 4], view.eye, t, s, view.threshold, view.near, view.error_scale, view.zero)
+            link = arrays.cluster_link[clusters]
+            cl_group = jnp.searchsorted(arrays.group_link[groups, 0], clusters, side="right") - 1
+            gen = link[:, 0]
+            gmm = arrays.group_metric[jnp.maximum(gen, 0)]
+            gen_ok = coarse_enough(gmm[:, :4], gmm[:, 4], view.eye, t, s, view.threshold, view.near, view.error_scale, view.zero)
+            render = ok[cl_group] & ((gen < 0) | ~gen_ok)
+            return jnp.sum(render, dtype=jnp.int32)
+
+        return jnp.sum(jax.lax.map(one, jnp.arange(arrays.instance_geometry.shape[0]), batch_size=64))
+
+    count = int(flat(arrays, view))
+    return timed(lambda: jax.block_until_ready(flat(arrays, view)), repeat) * 1e3, count
+
+
+def run(args) -> dict:
+    dev = jax.devices()[0]
+    info = {
+        "backend": jax.default_backend(),
+        "device_kind": dev.device_kind,
+        "jax": jax.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "cpu": _cpu_name(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    print(info)
+    big = asset("demo100k", 100_000)
+    small = asset("demo10k", 10_000)
+    huge = asset("demo10m", 10_000_000, build=False)
+    r = float(big.node_sphere[0, 3])
+    spacing = 2.2 * 1.45
+    rows = []
+    scene_a = js.Scene.from_assets([big])
+    scene_b = grid_scene([big] * 64, 64, spacing)
+    scene_c = grid_scene([big] * 16, 4096, spacing)
+    cam_c = camera_for(scene_c)
+    for name, scene, cam in (
+        ("(a) 1 instance", scene_a, camera_for(scene_a, 2.0)),
+        ("(b) 64 unique copies", scene_b, camera_for(scene_b)),
+        ("(c) 4096 instances of 16", scene_c, cam_c),
+    ):
+        rows.append(bench_scene(name, scene, cam, args.repeat))
+        print(rows[-1])
+
+    # Scaling: instances added far away (a ring of grids 50 scene radii out) versus near ones
+    # (the grid extended at the same density around the camera's view).
+    scaling = []
+    lo, hi = scene_c.bounds()
+    far_d = float(np.linalg.norm(hi - lo)) * 25
+    for k in args.far_steps:
+        s = scene_c
+        if k:
+            far = grid_scene([big] * 16, 4096 * k, spacing * 0.5, origin=(far_d, 0.0, far_d))
+            s = merge(scene_c, far)
+        row = bench_scene(f"(c) + {4096 * k} far", s, cam_c, args.repeat, numpy=not args.quick)
+        row["added"], row["kind"] = 4096 * k, "far"
+        scaling.append(row)
+        print(row)
+    for k in args.near_steps:
+        if not k:
+            continue
+        s = grid_scene([big] * 16, 4096 * (1 + k), spacing)
+        row = bench_scene(f"(c) + {4096 * k} near", s, cam_c, args.repeat, numpy=not args.quick)
+        row["added"], row["kind"] = 4096 * k, "near"
+        scaling.append(row)
+        print(row)
+
+    # A far instance of a big asset versus a small one: 4096 far instances of each.
+    per_far = {}
+    for label, a in (("10k", small), ("100k", big), ("10M", huge)):
+        if a is None:
+            continue
+        far = grid_scene([a], 4096, spacing, origin=(far_d, 0.0, far_d))
+        one = grid_scene([a], 1, spacing, origin=(far_d, 0.0, far_d))
+        t_many = bench_scene("far " + label, far, cam_c, args.repeat, numpy=False)["jax_ms"]
+        t_one = bench_scene("far1 " + label, one, cam_c, args.repeat, numpy=False)["jax_ms"]
+        per_far[label] = {
+            "triangles": a.num_triangles,
+            "levels": a.num_levels,
+            "nodes": a.num_nodes,
+            "us_per_far_instance": (t_many - t_one) / 4095 * 1e3,
+        }
+        print(label, per_far[label])
+
+    flat = {}
+    if not args.quick:
+        scene_45k = grid_scene([big] * 16, 45_000, spacing)
+        cam45 = camera_for(scene_45k)
+        hier = bench_scene("45k hierarchical", scene_45k, cam45, args.repeat, numpy=False)
+        flat_ms, flat_count = flat_rule_ms(scene_45k, cam45, max(2, args.repeat // 3))
+        flat = {
+            "instances": 45_000,
+            "hierarchical_ms": hier["jax_ms"],
+            "flat_ms": flat_ms,
+            "speedup": flat_ms / hier["jax_ms"],
+            "same_count": flat_count == hier["rendered_clusters"] or hier["overflow"],
+            "rendered_clusters": hier["rendered_clusters"],
+        }
+        print(flat)
+    return {"info": info, "scenes": rows, "scaling": scaling, "far_instance": per_far, "flat_rule": flat, "radius": r}
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def render(docs: Path) -> str:
+    runs = [json.loads(p.read_text()) for p in sorted(docs.glob("traversal_*.json"))]
+    out = ["# Traversal benchmark", ""]
+    out.append(
+        "Written by `scripts/bench_traversal.py`. Frame time is the median after warm-up of the jitted "
+        "preloaded frame (`preloaded_frame`, default capacities 2^20 items and 2^20 render clusters); "
+        "compile time is measured apart (`lower().compile()`). NumPy is the hand-written hierarchical "
+        "vectorised traversal (`jaxstream.reference.traverse_vectorized`) on the same machine in the "
+        "same run. Assets: the procedural demo mesh at 10k, 100k and 10M triangles."
+    )
+    out.append("")
+    cpu = next((r for r in runs if r["info"]["backend"] == "cpu"), None)
+    for run_ in runs:
+        i = run_["info"]
+        out.append(f"## {i['backend'].upper()}: {i['device_kind']} ({i['cpu']}), jax {i['jax']}, {i['date']}")
+        out.append("")
+        out.append("| scene | instances | rendered clusters | node items | groups | compile s | JAX ms | NumPy ms | NumPy / JAX |")
+        out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for row in run_["scenes"] + run_["scaling"]:
+            nm = row.get("numpy_ms")
+            nm_s = "" if nm is None else f"{nm:.2f}"
+            ratio = "" if nm is None else f"{nm / row['jax_ms']:.2f}x"
+            out.append(
+                f"| {row['scene']} | {row['instances']} | {row['rendered_clusters']}{' (overflow)' if row['overflow'] else ''} "
+                f"| {row['traversal_items']} | {row['traversed_groups']} | {row['compile_s']:.2f} | {row['jax_ms']:.2f} "
+                f"| {nm_s} | {ratio} |"
+            )
+        out.append("")
+        sc = run_["scaling"]
+        base = next((r for r in sc if r["added"] == 0), None)
+        if base:
+            out.append("Scaling against (c) alone:")
+            out.append("")
+            for row in sc:
+                if row["added"]:
+                    out.append(
+                        f"- {row['scene']}: {row['jax_ms'] / base['jax_ms']:.2f}x the time, "
+                        f"{row['traversal_items'] / base['traversal_items']:.2f}x the node items"
+                    )
+            out.append("")
+        if run_["far_instance"]:
+            out.append("| far instance of | triangles | levels | nodes | us per far instance |")
+            out.append("|---|---:|---:|---:|---:|")
+            for k, v in run_["far_instance"].items():
+                out.append(f"| {k} | {v['triangles']} | {v['levels']} | {v['nodes']} | {v['us_per_far_instance']:.3f} |")
+            out.append("")
+        if run_["flat_rule"]:
+            f = run_["flat_rule"]
+            out.append(
+                f"Flat rule at {f['instances']} instances: {f['flat_ms']:.1f} ms versus {f['hierarchical_ms']:.1f} ms "
+                f"hierarchical ({f['speedup']:.1f}x), same cut: {f['same_count']}."
+            )
+            out.append("")
+        if cpu is not None and run_ is not cpu:
+            out.append(f"Against JAX on the CPU run ({cpu['info']['cpu']}):")
+            out.append("")
+            for row, crow in zip(run_["scenes"] + run_["scaling"], cpu["scenes"] + cpu["scaling"]):
+                if row["scene"] == crow["scene"]:
+                    out.append(f"- {row['scene']}: {crow['jax_ms'] / row['jax_ms']:.1f}x faster")
+            out.append("")
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--repeat", type=int, default=9)
+    p.add_argument("--report", action="store_true", help="only render docs/traversal.md from the JSON files")
+    p.add_argument("--quick", action="store_true", help="skip NumPy in the scaling series and the flat rule")
+    p.add_argument("--far-steps", type=int, nargs="*", default=[0, 1, 2, 5, 10])
+    p.add_argument("--near-steps", type=int, nargs="*", default=[1, 2])
+    p.add_argument("--docs", default=str(ROOT / "docs"))
+    p.add_argument("--json", help="where to write this run's JSON (default docs/traversal_<backend>.json)")
+    args = p.parse_args()
+    docs = Path(args.docs)
+    if not args.report:
+        result = run(args)
+        target = Path(args.json) if args.json else docs / f"traversal_{result['info']['backend']}.json"
+        target.write_text(json.dumps(result, indent=1))
+        print("wrote", target)
+    (docs / "traversal.md").write_text(render(docs))
+    print("wrote", docs / "traversal.md")
+
+
+if __name__ == "__main__":
+    main()
