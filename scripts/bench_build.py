@@ -133,7 +133,7 @@ def _quality(asset) -> dict:
 
 def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
     """Decimation, carry build and terminal build of one mesh, interleaved, `repeat` times."""
-    out: dict = {"name": name, "file": str(path) if path else None}
+    out: dict = {"name": name, "file": str(path) if path else None, "load_average": os.getloadavg()[0]}
     try:
         vertices, faces = _load(name, path)
         points, welded, _ = prepare_mesh(vertices, faces)
@@ -142,8 +142,8 @@ def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
         return out
     out["file_triangles"] = int(len(faces))
     configs = {"carry": LodConfig(stuck_policy="carry"), "terminal": LodConfig(stuck_policy="terminal")}
-    runs = {"decimate": [], "carry": [], "terminal": []}
-    cpu = {"decimate": [], "carry": [], "terminal": []}
+    runs = {"decimate": [], "decimate_cold": [], "carry": [], "terminal": []}
+    cpu = {"decimate": [], "decimate_cold": [], "carry": [], "terminal": []}
     assets: dict = {}
     decimated = None
     steps = ["decimate", "carry", "terminal"]
@@ -152,6 +152,12 @@ def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
         for step in steps if rep % 2 == 0 else steps[::-1]:
             try:
                 if step == "decimate":
+                    # NOTE: a decimation right after a build measured up to 1.7x slower than the next
+                    # one on nefertiti (likely first touch of freshly allocated memory). Run two back to back: the
+                    # second ("warm") is the yardstick, the first is reported as "cold".
+                    _, wall_cold, cpu_cold = _timed(lambda: _decimate(points, welded))
+                    runs["decimate_cold"].append(wall_cold)
+                    cpu["decimate_cold"].append(cpu_cold)
                     result, wall, cpu_s = _timed(lambda: _decimate(points, welded))
                     decimated = result
                 else:
@@ -177,6 +183,10 @@ def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
         out["triangles_per_second"] = out["file_triangles"] / t["carry"]["median"]
         # The extreme pairings of single runs: how far the ratio can move with this noise.
         out["ratio_range"] = [t["carry"]["min"] / t["decimate"]["max"], t["carry"]["max"] / t["decimate"]["min"]]
+        out["ratio_cold"] = t["carry"]["median"] / t["decimate_cold"]["median"]
+        if len(runs["carry"]) == len(runs["decimate"]):
+            # Each build against the decimation next to it in time: slow drift of the machine cancels.
+            out["ratio_paired"] = statistics.median(b / d for b, d in zip(runs["carry"], runs["decimate"]))
     out["welded_triangles"] = int(len(welded))
     return out
 
@@ -313,17 +323,23 @@ def targets(results: list[dict]) -> list[dict]:
     by_name = {r["name"]: r for r in results}
 
     def row(target, mesh, measured, limit, ok, note=""):
-        rows.append({"target": target, "mesh": mesh, "measured": measured, "limit": limit, "pass": bool(ok), "note": note})
+        # ok None: the mesh is absent, so the target could not be checked (neither pass nor fail).
+        rows.append({"target": target, "mesh": mesh, "measured": measured, "limit": limit,
+                     "pass": None if ok is None else bool(ok), "note": note})  # fmt: skip
+
+    def unmeasured(target, name, limit):
+        absent = name not in by_name
+        row(target, name, "mesh absent" if absent else "build failed", limit, None if absent else False)
 
     for name in RATIO_MESHES:
         r = by_name.get(name)
-        if r is None:
-            row("build time <= 12x one 50% decimation", name, "not measured (mesh absent)", "<= 12.0x", False)
-        elif "ratio" not in r:
-            row("build time <= 12x one 50% decimation", name, "build failed", "<= 12.0x", False)
+        if r is None or "ratio" not in r:
+            unmeasured("build time <= 12x one 50% decimation", name, "<= 12.0x")
         else:
             lo, hi = r["ratio_range"]
             note = f"CPU-time ratio {r['ratio_cpu']:.1f}x; single runs pair to {lo:.1f}x-{hi:.1f}x"
+            if "ratio_paired" in r:
+                note += f" (median of neighbouring pairs {r['ratio_paired']:.1f}x)"
             if lo <= RATIO_LIMIT < hi:
                 note += ", so the verdict is within the noise"
             row("build time <= 12x one 50% decimation", name, f"{r['ratio']:.1f}x", "<= 12.0x", r["ratio"] <= RATIO_LIMIT, note)
@@ -350,7 +366,7 @@ def targets(results: list[dict]) -> list[dict]:
         r = by_name.get(name)
         q = (r or {}).get("quality", {}).get("carry")
         if q is None:
-            row("stuck <= 1% (closed meshes)", name, "not measured", "<= 1%", False)
+            unmeasured("stuck <= 1% (closed meshes)", name, "<= 1%")
             continue
         row("stuck <= 1% (closed meshes)", name, f"{100 * q['stuck_fraction']:.2f}% ({q['stuck_triangles']})", "<= 1%",
             q["stuck_fraction"] <= STUCK_LIMIT)
@@ -358,7 +374,7 @@ def targets(results: list[dict]) -> list[dict]:
         r = by_name.get(name)
         q = (r or {}).get("quality", {}).get("carry")
         if q is None:
-            row("single root cluster (closed meshes)", name, "not measured", "1 group, 1 cluster", False)
+            unmeasured("single root cluster (closed meshes)", name, "1 group, 1 cluster")
             continue
         top = f"{q['last_level_groups']} group(s), {q['last_level_clusters']} cluster(s), {q['last_level_triangles']} tri"
         row("single root cluster (closed meshes)", name, top, "1 group, 1 cluster", q["single_root"])
@@ -397,18 +413,38 @@ def summary(data: dict) -> list[str]:
         if all_ratios:
             s += f"; over the meshes of 10k triangles or more the ratio ranges {min(all_ratios):.1f}x to {max(all_ratios):.1f}x"
         lines.append(s + ".")
-    failed = [r for r in rows if not r["pass"]]
+    shaky = [
+        by_name[n] for n in RATIO_MESHES
+        if n in by_name and "ratio_range" in by_name[n] and by_name[n]["ratio_range"][0] <= RATIO_LIMIT < by_name[n]["ratio_range"][1]
+    ]  # fmt: skip
+    if shaky:
+        lines.append(
+            "That verdict is within this machine's noise: "
+            + "; ".join(
+                f"{r['name']} pairs single runs to {r['ratio_range'][0]:.1f}x-{r['ratio_range'][1]:.1f}x"
+                + (f" and the median over neighbouring build/decimation pairs is {r['ratio_paired']:.1f}x" if "ratio_paired" in r else "")
+                for r in shaky
+            )
+            + ", so a quieter machine is needed to call it either way."
+        )
+    checked = [r for r in rows if r["pass"] is not None]
+    failed = [r for r in checked if not r["pass"]]
     if failed:
         missed: dict[str, list[str]] = {}
         for r in failed:
             missed.setdefault(r["target"], []).append(f"{r['mesh']} ({r['measured']})")
         lines.append(
-            f"{len(rows) - len(failed)} of {len(rows)} target checks pass. Missed: "
+            f"{len(checked) - len(failed)} of {len(checked)} target checks pass"
+            + (f" ({len(rows) - len(checked)} not checked: mesh absent)" if len(checked) < len(rows) else "")
+            + ". Missed: "
             + "; ".join(f"*{target}* on {', '.join(where)}" for target, where in missed.items())
             + "."
         )
     else:
-        lines.append(f"All {len(rows)} target checks pass.")
+        lines.append(
+            f"All {len(checked)} target checks pass"
+            + (f" ({len(rows) - len(checked)} not checked: mesh absent)." if len(checked) < len(rows) else ".")
+        )
     big = [r for r in results if "ratio" in r and r["file_triangles"] >= 10_000]
     if big:
         dec = {r["name"]: r["welded_triangles"] / r["timing"]["decimate"]["median"] for r in big}
@@ -438,7 +474,7 @@ def summary(data: dict) -> list[str]:
         lines.append(
             "Meshes that do not end in a single root cluster: "
             + "; ".join(
-                f"{r['name']} ({'closed' if r['quality']['carry']['closed'] else 'open'}) stops at level "
+                f"{r['name']} ({_shape(r['quality']['carry'])}) stops at level "
                 f"{r['quality']['carry']['last_level']} with {r['quality']['carry']['last_level_triangles']} triangles in "
                 f"{r['quality']['carry']['last_level_clusters']} clusters"
                 for r in open_top
@@ -466,6 +502,19 @@ def summary(data: dict) -> list[str]:
         better = "carry" if carry_pers < term_pers else "terminal" if term_pers < carry_pers else None
         if better:
             s += f". Fewer persistent triangles (what streaming must keep resident) come from \"{better}\""
+        costs = []
+        for name in differ:
+            c, t = by_name[name]["quality"]["carry"], by_name[name]["quality"]["terminal"]
+            tc, tt = by_name[name]["timing"]["carry"]["median"], by_name[name]["timing"]["terminal"]["median"]
+            costs.append(
+                f"on {name} \"carry\" keeps {c['persistent_triangles']} persistent triangles against "
+                f"{t['persistent_triangles']}, in {c['levels']} levels against {t['levels']}, and its build takes "
+                f"{tc / tt:.1f}x the time of \"terminal\" ({_fmt_s(tc)} vs {_fmt_s(tt)}); neither reaches a single root there"
+                if not (c["single_root"] or t["single_root"])
+                else f"on {name} \"carry\" keeps {c['persistent_triangles']} persistent triangles against "
+                f"{t['persistent_triangles']}, and its build takes {tc / tt:.1f}x the time of \"terminal\""
+            )
+        s += "; " + "; ".join(costs)
     else:
         s += "; no group got stuck in a way that tells them apart"
     lines.append(s + ".")
@@ -482,6 +531,17 @@ def summary(data: dict) -> list[str]:
         "so read the ratios as medians with the spread shown, not as exact values."
     )
     return lines
+
+
+def _shape(q: dict) -> str:
+    if q["closed"]:
+        return "closed"
+    parts = []
+    if q["mesh"]["open_edges"]:
+        parts.append("open")
+    if q["mesh"]["non_manifold_edges"]:
+        parts.append("non-manifold")
+    return ", ".join(parts)
 
 
 def _cpu_gap_text(results: list[dict]) -> str:
@@ -522,10 +582,15 @@ def page(data: dict) -> str:
         f"{data['repeat']} runs in one process (after one warm-up build), with the decimation, the \"carry\" build and the "
         "\"terminal\" build of a mesh interleaved (order reversed every other run). \"Decimation\" is one "
         "`fast_simplification.simplify(points, faces, target_reduction=0.5)` of the whole mesh after welding it with "
-        "`prepare_mesh` (welding not timed); \"build\" is `build_lod` with the default `LodConfig` (stuck_policy "
+        "`prepare_mesh` (welding not timed), timed as the second of two calls back to back (\"cold decimation\", the "
+        "first call right after a build, was up to 1.7x slower in a separate check on nefertiti-lowres.obj, likely from "
+        "touching freshly allocated memory, though not in every run here; the warm call is the yardstick the target "
+        "uses, and the ratio to the cold one is shown too); \"build\" is `build_lod` with the default `LodConfig` (stuck_policy "
         "\"carry\", processes=1), loading the file not timed, welding included. The CPU ratio uses process CPU seconds "
         f"instead, which leave out time spent waiting for the CPU; {_cpu_gap_text(results)} \"ratio range\" pairs the "
-        "fastest build with the slowest decimation and the reverse, to show how far single runs move the ratio. Peak memory: each mesh is built in a fresh subprocess; "
+        "fastest build with the slowest decimation and the reverse, to show how far single runs move the ratio; "
+        "\"load\" is the 1-minute load average when the mesh's runs began. Peak memory: each mesh is built in a fresh "
+        "subprocess; "
         "\"RSS before\" is its resident set just before the build (interpreter, imports, the loaded mesh), \"RSS peak\" "
         "the kernel's high-water mark (VmHWM of /proc/self/status, reset with /proc/self/clear_refs just before the build) "
         "after it, and \"traced peak\" the `tracemalloc` peak during a second build in the same subprocess (NumPy arrays "
@@ -537,7 +602,7 @@ def page(data: dict) -> str:
     ]
     out += _table(
         ["target", "mesh", "measured", "limit", "pass", "note"],
-        [[r["target"], r["mesh"], r["measured"], r["limit"], "pass" if r["pass"] else "**FAIL**", r["note"]] for r in data["targets"]],
+        [[r["target"], r["mesh"], r["measured"], r["limit"], {True: "pass", False: "**FAIL**", None: "n/a"}[r["pass"]], r["note"]] for r in data["targets"]],
     )
     out += ["", "## What this shows", ""]
     out += [" ".join(summary(data))]
@@ -545,20 +610,23 @@ def page(data: dict) -> str:
     rows = []
     for r in results:
         if "timing" not in r or "carry" not in r["timing"]:
-            rows.append([r["name"], r.get("file_triangles", "-"), "failed", "", "", "", "", "", ""])
+            rows.append([r["name"], r.get("file_triangles", "-"), "failed", "", "", "", "", "", "", "", "", ""])
             continue
         t = r["timing"]
         rows.append([
             r["name"], r["file_triangles"],
             f"{_fmt_s(t['carry']['median'])} ({_fmt_s(t['carry']['min'])}-{_fmt_s(t['carry']['max'])})",
             f"{_fmt_s(t['decimate']['median'])} ({_fmt_s(t['decimate']['min'])}-{_fmt_s(t['decimate']['max'])})",
-            f"{r['ratio']:.1f}x", f"{r['ratio_range'][0]:.1f}-{r['ratio_range'][1]:.1f}x", f"{r['ratio_cpu']:.1f}x",
+            f"{_fmt_s(t['decimate_cold']['median'])}",
+            f"{r['ratio']:.1f}x", f"{r['ratio_range'][0]:.1f}-{r['ratio_range'][1]:.1f}x", f"{r['ratio_cold']:.1f}x",
+            f"{r['ratio_cpu']:.1f}x",
             f"{r['triangles_per_second'] / 1000:.0f}k",
-            r.get("decimated_triangles", "-"),
+            r.get("decimated_triangles", "-"), f"{r['load_average']:.2f}",
         ])  # fmt: skip
     out += _table(
-        ["mesh", "triangles", "build median (min-max)", "decimation median (min-max)", "ratio", "ratio range", "CPU ratio",
-         "input tri/s", "decimated to"], rows)  # fmt: skip
+        ["mesh", "triangles", "build median (min-max)", "decimation median (min-max)", "cold decimation", "ratio",
+         "ratio range", "ratio to cold", "CPU ratio",
+         "input tri/s", "decimated to", "load"], rows)  # fmt: skip
     out += ["", "## Peak memory of one build", ""]
     rows = []
     for r in results:
@@ -663,6 +731,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(ROOT / "docs" / "build.md"), help="markdown page; the JSON goes next to it")
     parser.add_argument("--repeat", type=int, default=3, help="runs per measurement (the median is reported)")
     parser.add_argument("--only", nargs="*", help="only these mesh file names (and 'demo' for the procedural mesh)")
+    parser.add_argument("--render", metavar="JSON", help="only rewrite the page from a JSON file this script wrote")
     parser.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.memory_child:
@@ -670,6 +739,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.repeat < 1:
         parser.error("--repeat must be at least 1")
+    if args.render:
+        data = json.loads(Path(args.render).read_text())
+        data["targets"] = targets(data["meshes"])
+        Path(args.out).write_text(page(data))
+        print(f"bench_build: rewrote {args.out} from {args.render} (measured {data['machine']['date']})")
+        return 0
 
     folder = Path(args.meshes)
     meshes: list[tuple[str, Path | None]] = []
@@ -713,8 +788,9 @@ def main(argv: list[str] | None = None) -> int:
     out.write_text(page(data))
     json_path = out.with_suffix(".json")
     json_path.write_text(json.dumps(data, indent=1, default=_json_default) + "\n")
-    passed = sum(r["pass"] for r in data["targets"])
-    print(f"bench_build: {passed}/{len(data['targets'])} target checks pass; wrote {out} and {json_path}")
+    passed = sum(r["pass"] is True for r in data["targets"])
+    checked = sum(r["pass"] is not None for r in data["targets"])
+    print(f"bench_build: {passed}/{checked} target checks pass ({len(data['targets']) - checked} not checked); wrote {out} and {json_path}")
     return 0
 
 

@@ -101,8 +101,19 @@ def timed(fn, repeat: int) -> float:
     return float(np.median(ts))
 
 
+NUMPY = True  # run the NumPy yardstick beside JAX
+CHUNKS = None  # (node_chunk, node_chunk_small, group_chunk, group_chunk_small), set from --chunks
+
+
+def runtime_config() -> RuntimeConfig:
+    if CHUNKS is None:
+        return RuntimeConfig()
+    a, b, c, d = CHUNKS
+    return RuntimeConfig(node_chunk=a, node_chunk_small=b, group_chunk=c, group_chunk_small=d)
+
+
 def bench_scene(name: str, scene: js.Scene, cam: js.Camera, repeat: int, numpy: bool = True) -> dict:
-    config = RuntimeConfig()
+    config = runtime_config()
     arrays = scene_arrays(scene)
     shape = scene_shape(scene)
     view = view_of(cam)
@@ -131,7 +142,7 @@ def bench_scene(name: str, scene: js.Scene, cam: js.Camera, repeat: int, numpy: 
         "traversed_groups": stats["traversed_groups"],
         "overflow": stats["error_bits"] != 0,
     }
-    if numpy:
+    if numpy and NUMPY:
         arrays_np = scene_arrays(scene, to_device=False)
         eye, thr = cam.position, cam.threshold(1.0)
         inst, _ = traverse_vectorized(arrays_np, eye, thr, cam.near)
@@ -176,7 +187,9 @@ def flat_rule_ms(scene: js.Scene, cam: js.Camera, repeat: int) -> tuple[float, i
 
 def run(args) -> dict:
     dev = jax.devices()[0]
+    c = runtime_config().resolved()
     info = {
+        "chunks": [c.node_chunk, c.node_chunk_small, c.group_chunk, c.group_chunk_small],
         "backend": jax.default_backend(),
         "device_kind": dev.device_kind,
         "jax": jax.__version__,
@@ -282,10 +295,13 @@ def render(docs: Path) -> str:
         "same run. Assets: the procedural demo mesh at 10k, 100k and 10M triangles."
     )
     out.append("")
-    cpu = next((r for r in runs if r["info"]["backend"] == "cpu"), None)
+    cpu = next((r for r in runs if r["info"]["backend"] == "cpu" and not r.get("tag")), None)
     for run_ in runs:
         i = run_["info"]
-        out.append(f"## {i['backend'].upper()}: {i['device_kind']} ({i['cpu']}), jax {i['jax']}, {i['date']}")
+        out.append(
+            f"## {i['backend'].upper()}: {i['device_kind']} ({i['cpu']}), jax {i['jax']}, {i['date']}, "
+            f"chunks {i.get('chunks')}"
+        )
         out.append("")
         out.append("| scene | instances | rendered clusters | node items | groups | compile s | JAX ms | NumPy ms | NumPy / JAX |")
         out.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -343,11 +359,20 @@ def main() -> None:
     p.add_argument("--near-steps", type=int, nargs="*", default=[1, 2])
     p.add_argument("--docs", default=str(ROOT / "docs"))
     p.add_argument("--json", help="where to write this run's JSON (default docs/traversal_<backend>.json)")
+    p.add_argument("--chunks", help="node_chunk,node_chunk_small,group_chunk,group_chunk_small (default: RuntimeConfig's)")
+    p.add_argument("--tag", default="", help="suffix of the JSON file name (for variants)")
+    p.add_argument("--no-numpy", action="store_true", help="skip the NumPy yardstick (for GPU runs)")
     args = p.parse_args()
+    global CHUNKS
+    if args.chunks:
+        CHUNKS = tuple(int(x) for x in args.chunks.split(","))
+    global NUMPY
+    NUMPY = not args.no_numpy
     docs = Path(args.docs)
     if not args.report:
         result = run(args)
-        target = Path(args.json) if args.json else docs / f"traversal_{result['info']['backend']}.json"
+        result["tag"] = args.tag
+        target = Path(args.json) if args.json else docs / f"traversal_{result['info']['backend']}{args.tag}.json"
         target.write_text(json.dumps(result, indent=1))
         print("wrote", target)
     (docs / "traversal.md").write_text(render(docs))

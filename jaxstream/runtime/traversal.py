@@ -79,6 +79,7 @@ def _chunked_loop(make_body, carry, left, big: int, small: int):
 
 def make_workspace(scene: SceneArrays, config: RuntimeConfig) -> "Workspace":
     """Zeroed work lists; reuse (donate) them frame after frame so they are allocated once."""
+    config = config.resolved()
     cap, rcap = config.max_traversal_items, config.max_render_clusters
     z = lambda n: jnp.zeros((n,), jnp.int32)  # noqa: E731
     return Workspace(
@@ -116,6 +117,7 @@ def traversal_run(
     resident: jax.Array | None = None,
 ) -> TraversalResult:
     """One traversal. `resident` (G,) bool, or None when everything is resident (preloaded)."""
+    config = config.resolved()
     cap, rcap = config.max_traversal_items, config.max_render_clusters
     W, C = shape.max_children, shape.max_group_clusters
     i32 = jnp.int32

@@ -43,10 +43,11 @@ class RuntimeConfig:
 
     max_traversal_items: int = 1 << 20  # node items (and, separately, traversed groups) per frame
     max_render_clusters: int = 1 << 20  # rendered (instance, cluster) pairs per frame
-    node_chunk: int = 1024  # node items taken per loop iteration while the queue is long
-    node_chunk_small: int = 64  # ... and while it is short (the cost then follows the work)
-    group_chunk: int = 256  # traversed groups whose clusters are tested per iteration
-    group_chunk_small: int = 16  # ... for the last groups
+    # Work taken per loop iteration; None picks the backend's default (`CHUNK_DEFAULTS`).
+    node_chunk: int | None = None  # node items per iteration while the queue is long
+    node_chunk_small: int | None = None  # ... and while it is short (the cost follows the work)
+    group_chunk: int | None = None  # traversed groups whose clusters are tested per iteration
+    group_chunk_small: int | None = None  # ... for the last groups
 
     def __post_init__(self) -> None:
         for name in (
@@ -58,10 +59,28 @@ class RuntimeConfig:
             "group_chunk_small",
         ):
             value = getattr(self, name)
+            if value is None and name.endswith(("chunk", "small")):
+                continue
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"RuntimeConfig: {name} must be a positive int, got {value!r}")
         if self.max_traversal_items >= 1 << 30 or self.max_render_clusters >= 1 << 30:
             raise ValueError("RuntimeConfig: capacities must stay below 2^30 (int32 counters)")
+
+
+    def resolved(self, backend: str | None = None) -> "RuntimeConfig":
+        """The config with every chunk size filled in for `backend` (default: JAX's)."""
+        backend = backend or jax.default_backend()
+        defaults = CHUNK_DEFAULTS.get(backend, CHUNK_DEFAULTS["cpu"])
+        fill = {k: v for k, v in defaults.items() if getattr(self, k) is None}
+        return dataclasses.replace(self, **fill) if fill else self
+
+
+# Measured (docs/traversal.md): on XLA:CPU wide chunks waste work on short queues; on a GPU
+# every loop iteration is a handful of kernel launches, so chunks are 64x wider there.
+CHUNK_DEFAULTS = {
+    "cpu": dict(node_chunk=1024, node_chunk_small=64, group_chunk=256, group_chunk_small=16),
+    "gpu": dict(node_chunk=65536, node_chunk_small=4096, group_chunk=16384, group_chunk_small=1024),
+}
 
 
 @pytree_dataclass
