@@ -15,6 +15,12 @@ _LAZY = {
     "RenderList": "jaxstream.runtime",
     "PreloadedRenderer": "jaxstream.runtime",
     "render_preloaded": "jaxstream.runtime",
+    "StreamingConfig": "jaxstream.runtime.streaming",
+    "StreamingBudgets": "jaxstream.runtime.streaming",
+    "Streamer": "jaxstream.host",
+    "StreamingError": "jaxstream.host",
+    "replay": "jaxstream.host",
+    "sweep": "jaxstream.host",
 }
 
 

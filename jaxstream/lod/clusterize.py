@@ -41,7 +41,9 @@ def clusterize(
     seg = seg.reshape(-1).astype(np.int64)
     num = int(seg.max()) + 1
     cnt = np.bincount(seg, minlength=num)
-    k = -(-cnt // max_triangles)
+    # Plan enough clusters for both limits (a soup of separate triangles is vertex-bound).
+    verts = _unique_vertex_counts(faces, seg, num, positions.shape[0])
+    k = np.maximum(-(-cnt // max_triangles), -(-verts // max_vertices))
     # Keep triangles sorted by segment: every round's permutation keeps that true, so
     # per-segment boxes are reduceat calls and the result maps back through `perm`.
     perm = np.argsort(seg, kind="stable")

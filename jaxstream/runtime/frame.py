@@ -23,7 +23,7 @@ def preloaded_frame(
     scene: SceneArrays, view: View, work: Workspace, config: RuntimeConfig, shape: SceneShape
 ) -> tuple[TraversalResult, Workspace]:
     """One preloaded frame: the traversal with every group resident. Pure; `work` is donated."""
-    return traversal_run(scene, view, work, config, shape, resident=None)
+    return traversal_run(scene, view, work, config, shape)
 
 
 def view_of(camera: Camera, pixel_error: float = 1.0, error_scale: float = 1.0) -> View:

@@ -20,6 +20,7 @@ past the end), counters keep counting, and `error_bits` records the overflow.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 from .metric import FLT_MAX, coarse_enough, metric_distance
 from .types import ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View
 
-__all__ = ["SceneShape", "Workspace", "traversal_run", "make_workspace"]
+__all__ = ["Residency", "SceneShape", "Workspace", "traversal_run", "make_workspace"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,26 @@ def make_workspace(scene: SceneArrays, config: RuntimeConfig) -> "Workspace":
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
+class Residency:
+    """What the streaming traversal reads and writes (a view of the streaming state).
+
+      address    (G,) int32  >= 0 resident id; -1 never requested; -(f + 2) requested in frame f
+      age        (R,) int32  resident table ages (reset to 0 when traversed)
+      scratch    (G,) int32  per-group scratch for deduplicating requests within an iteration
+      load_list  (max_loads,) int32, load_count () int32 (unclamped)
+      frame      () int32
+    """
+
+    address: jax.Array
+    age: jax.Array
+    scratch: jax.Array
+    load_list: jax.Array
+    load_count: jax.Array
+    frame: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
 class Workspace:
     """The traversal's fixed-capacity lists; after a traversal they hold its results:
     `render_instance/render_cluster[:render_count]` (the render list, global cluster ids) and
@@ -114,9 +135,13 @@ def traversal_run(
     work: Workspace,
     config: RuntimeConfig,
     shape: SceneShape,
-    resident: jax.Array | None = None,
+    residency: "Residency | None" = None,
 ) -> TraversalResult:
-    """One traversal. `resident` (G,) bool, or None when everything is resident (preloaded)."""
+    """One traversal. With `residency` None everything is resident (preloaded); otherwise
+    groups are resident where `residency.address >= 0`, traversed resident groups get their
+    age reset, and missing groups are requested (docs/streaming_model.md, step 3).
+
+    Returns (result, workspace), or (result, workspace, residency) when streaming."""
     config = config.resolved()
     cap, rcap = config.max_traversal_items, config.max_render_clusters
     W, C = shape.max_children, shape.max_group_clusters
@@ -131,10 +156,20 @@ def traversal_run(
         (work.node_instance, work.node_node), (inst0, root0), jnp.ones(n_inst, bool), i32(0), cap
     )
 
+    streaming = residency is not None
+    if streaming:
+        G = scene.group_link.shape[0]
+        R = residency.age.shape[0]
+        marker = -(residency.frame + 2)  # "last requested in this frame"
+        load_cap = residency.load_list.shape[0]
+
     # 1. Node items.
     def node_body(K):
         def body(c):
-            read, write, q_inst, q_node, g_count, g_inst, g_grp = c
+            if streaming:
+                read, write, q_inst, q_node, g_count, g_inst, g_grp, res = c
+            else:
+                read, write, q_inst, q_node, g_count, g_inst, g_grp = c
             it_inst = jax.lax.dynamic_slice(q_inst, (read,), (K,))
             it_node = jax.lax.dynamic_slice(q_node, (read,), (K,))
             end = jnp.minimum(write, cap)  # items appended now are taken by later iterations
@@ -152,22 +187,48 @@ def traversal_run(
             leaf = group >= 0
             inst = jnp.broadcast_to(it_inst[:, None], (K, W))
             (q_inst, q_node), write = _append((q_inst, q_node), (inst, child), passes & ~leaf, write, cap)
-            (g_inst, g_grp), g_count = _append((g_inst, g_grp), (inst, group), passes & leaf, g_count, cap)
-            return jnp.minimum(read + K, end), write, q_inst, q_node, g_count, g_inst, g_grp
+            hit = passes & leaf
+            if streaming:
+                gsafe = jnp.where(hit, group, 0)
+                addr = res.address[gsafe]
+                present = addr >= 0
+                # Age reset of traversed resident groups.
+                age = res.age.at[jnp.where(hit & present, addr, R)].set(0, mode="drop")
+                # Requests: not resident, not yet requested this frame; of several requests of
+                # one group in this iteration only the first (in item, child order) counts.
+                want = hit & ~present & (addr != marker)
+                flat = jnp.arange(K * W, dtype=i32).reshape(K, W)
+                tgt = jnp.where(want, group, G)
+                scratch = res.scratch.at[tgt].set(K * W, mode="drop").at[tgt].min(flat, mode="drop")
+                first = want & (scratch[gsafe] == flat)
+                address = res.address.at[jnp.where(first, group, G)].set(marker, mode="drop")
+                (loads,), n_loads = _append((res.load_list,), (group,), first, res.load_count, load_cap)
+                res = dataclasses.replace(
+                    res, address=address, age=age, scratch=scratch, load_list=loads, load_count=n_loads
+                )
+                hit = hit & present
+            (g_inst, g_grp), g_count = _append((g_inst, g_grp), (inst, group), hit, g_count, cap)
+            out = (jnp.minimum(read + K, end), write, q_inst, q_node, g_count, g_inst, g_grp)
+            return out + (res,) if streaming else out
 
         return body
 
     carry = (i32(0), n_write, node_inst, node_node, i32(0), work.group_instance, work.group_group)
+    if streaming:
+        carry = carry + (residency,)
     node_left = lambda c: jnp.minimum(c[1], cap) - c[0]  # noqa: E731
     carry = _chunked_loop(node_body, carry, node_left, config.node_chunk, config.node_chunk_small)
-    _, n_write, node_inst, node_node, g_count, g_inst, g_grp = carry
+    _, n_write, node_inst, node_node, g_count, g_inst, g_grp = carry[:7]
+    if streaming:
+        residency = carry[7]
+        resident = residency.address >= 0
 
     # 2. Traversed groups: their clusters.
     pixel = view.pixel_scale
 
     def group_body(Kg):
         def body(c):
-            read, r_count, r_inst, r_cl, tris, err_max, err_sum = c
+            read, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = c
             gi = jax.lax.dynamic_slice(g_inst, (read,), (Kg,))
             gg = jax.lax.dynamic_slice(g_grp, (read,), (Kg,))
             valid = read + jnp.arange(Kg, dtype=i32) < jnp.minimum(g_count, cap)
@@ -186,24 +247,33 @@ def traversal_run(
             err_world = jnp.minimum(gm[..., 4] * scale, FLT_MAX)
             gen_pass = err_world >= (thr * es) * distance  # coarse_enough, sharing `distance`
             fine = ~has_gen | ~gen_pass
-            if resident is not None:
-                fine = fine | ~resident[gen_safe]
+            if streaming:
+                missing = ~resident[gen_safe]
+                forced = forced + jnp.sum(live & has_gen & gen_pass & missing, dtype=i32)
+                fine = fine | missing
             render = live & fine
             inst = jnp.broadcast_to(gi[:, None], (Kg, C))
             (r_inst, r_cl), r_count = _append((r_inst, r_cl), (inst, cluster), render, r_count, rcap)
             tris = tris + jnp.sum(jnp.where(render, clink[..., 1], 0), dtype=i32)
             px = jnp.where(render & has_gen, err_world / distance, 0.0) / pixel
-            return jnp.minimum(read + Kg, jnp.minimum(g_count, cap)), r_count, r_inst, r_cl, tris, jnp.maximum(
-                err_max, px.max()
-            ), err_sum + px.sum()
+            return (
+                jnp.minimum(read + Kg, jnp.minimum(g_count, cap)),
+                r_count,
+                r_inst,
+                r_cl,
+                tris,
+                jnp.maximum(err_max, px.max()),
+                err_sum + px.sum(),
+                forced,
+            )
 
         return body
 
     f0 = jnp.float32(0.0)
-    carry = (i32(0), i32(0), work.render_instance, work.render_cluster, i32(0), f0, f0)
+    carry = (i32(0), i32(0), work.render_instance, work.render_cluster, i32(0), f0, f0, i32(0))
     group_left = lambda c: jnp.minimum(g_count, cap) - c[0]  # noqa: E731
     carry = _chunked_loop(group_body, carry, group_left, config.group_chunk, config.group_chunk_small)
-    _, r_count, r_inst, r_cl, tris, err_max, err_sum = carry
+    _, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = carry
 
     bits = (
         jnp.where(n_write > cap, ERROR_BITS["traversal_overflow"], 0)
@@ -220,6 +290,7 @@ def traversal_run(
             error_bits=bits,
             error_max_px=err_max,
             error_sum_px=err_sum,
+            forced_clusters=forced,
         ),
         new_work,
-    )
+    ) + ((residency,) if streaming else ())

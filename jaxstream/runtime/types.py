@@ -173,6 +173,7 @@ class TraversalResult:
       error_bits        ()    int32  ERROR_BITS
       error_max_px      ()    float32  delivered screen-space error of the rendered clusters, pixels
       error_sum_px      ()    float32  sum of the same (mean = sum / render_count)
+      forced_clusters   ()    int32  rendered only because their generating group is missing
     """
 
     render_count: jax.Array
@@ -182,3 +183,4 @@ class TraversalResult:
     error_bits: jax.Array
     error_max_px: jax.Array
     error_sum_px: jax.Array
+    forced_clusters: jax.Array

@@ -1,0 +1,316 @@
+"""The host's decisions between frames (SPEC 6.4), as one pure function over arrays.
+
+`host_begin` takes the host's small state, the requests in flight and the budgets, and
+returns the update task to apply this frame. It is jitted on its own by the `Streamer`
+(stepping) and traced inside the `lax.scan` of `replay` (one compiled call): the same code
+either way. docs/streaming_model.md gives the exact rules; SPEC 6.4 the reasons.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..runtime.metric import exact_product
+from ..runtime.streaming import (
+    Request,
+    SceneTables,
+    StreamingBudgets,
+    StreamingStatic,
+    UpdateTask,
+)
+from ..runtime.types import pytree_dataclass
+
+__all__ = ["HostState", "init_host", "host_begin", "empty_request", "FAIL_CAUSES"]
+
+FAIL_CAUSES = ("transfer", "storage", "groups", "clusters")
+STOP_BELOW_CLUSTERS = 8  # a load that does not fit stops the request when smaller than this
+
+
+@pytree_dataclass
+class HostState:
+    """The host's bookkeeping (Q = max_tasks queued update tasks, L = latency).
+
+      in_table (G,) bool, host_rid (G,) int32   loaded or being loaded, and its resident id
+      id_free (R,) bool                         free resident ids
+      storage_units, clusters_used, groups_used ()  (the last two include persistent groups)
+      q_* (Q, ...)                              the FIFO of update tasks with apply frames
+      free_frame, free_units (L + 1,)           storage freed when an applied task completes
+      requests                                  the L requests in flight (Request, batched)
+      ema, pixel_error ()  float32              adaptive error (constant when off)
+    """
+
+    in_table: jax.Array
+    host_rid: jax.Array
+    id_free: jax.Array
+    storage_units: jax.Array
+    clusters_used: jax.Array
+    groups_used: jax.Array
+    q_unload_group: jax.Array
+    q_unload_rid: jax.Array
+    q_unload_count: jax.Array
+    q_unload_units: jax.Array
+    q_load_group: jax.Array
+    q_load_rid: jax.Array
+    q_load_count: jax.Array
+    q_apply_frame: jax.Array
+    q_head: jax.Array
+    q_size: jax.Array
+    last_apply: jax.Array
+    free_frame: jax.Array
+    free_units: jax.Array
+    requests: Request
+    ema: jax.Array
+    pixel_error: jax.Array
+
+
+def empty_request(static: StreamingStatic) -> Request:
+    z = jnp.int32(0)
+    return Request(
+        load_list=jnp.zeros(static.max_loads, jnp.int32),
+        load_count=z,
+        unload_list=jnp.zeros(static.max_unloads, jnp.int32),
+        unload_count=z,
+        error_bits=z,
+        frame=jnp.int32(-1),
+    )
+
+
+def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float = 1.0) -> HostState:
+    persistent = np.asarray(tables.group_persistent)
+    clusters = np.asarray(tables.group_clusters)
+    G = persistent.size
+    R = static.max_groups
+    P = int(persistent.sum())
+    rid = np.full(G, -1, np.int32)
+    rid[persistent] = np.arange(P, dtype=np.int32)
+    id_free = np.ones(R, bool)
+    id_free[:P] = False
+    Q, L = static.max_tasks, static.latency_frames
+    zq = lambda *shape: jnp.zeros((Q,) + shape, jnp.int32)  # noqa: E731
+    req = empty_request(static)
+    return HostState(
+        in_table=jnp.asarray(persistent),
+        host_rid=jnp.asarray(rid),
+        id_free=jnp.asarray(id_free),
+        storage_units=jnp.int32(0),
+        clusters_used=jnp.int32(int(clusters[persistent].sum())),
+        groups_used=jnp.int32(P),
+        q_unload_group=zq(static.max_unloads),
+        q_unload_rid=zq(static.max_unloads),
+        q_unload_count=zq(),
+        q_unload_units=zq(),
+        q_load_group=zq(static.max_loads),
+        q_load_rid=zq(static.max_loads),
+        q_load_count=zq(),
+        q_apply_frame=zq(),
+        q_head=jnp.int32(0),
+        q_size=jnp.int32(0),
+        last_apply=jnp.int32(-1),
+        free_frame=jnp.full(L + 1, -1, jnp.int32),
+        free_units=jnp.zeros(L + 1, jnp.int32),
+        requests=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (L,) + x.shape), req),
+        ema=jnp.float32(0.0),
+        pixel_error=jnp.float32(pixel_error),
+    )
+
+
+def host_begin(
+    host: HostState,
+    tables: SceneTables,
+    budgets: StreamingBudgets,
+    frame: jax.Array,
+    configured_pixel_error: jax.Array,
+    static: StreamingStatic,
+):
+    """The host at the start of `frame`: frees, the completed request, the task to apply.
+
+    Returns (host, task to apply this frame (counts 0 when none), stats dict of scalars)."""
+    i32 = jnp.int32
+    L, Q = static.latency_frames, static.max_tasks
+    R = host.id_free.shape[0]
+    f = frame
+
+    # a. Completed updates free the storage of the groups they unloaded.
+    done = (host.free_frame >= 0) & (host.free_frame <= f)
+    storage = host.storage_units - jnp.sum(jnp.where(done, host.free_units, 0), dtype=i32)
+    free_frame = jnp.where(done, -1, host.free_frame)
+    free_units = jnp.where(done, 0, host.free_units)
+
+    # b. The request made L frames ago (the latest completed one).
+    slot = f % L
+    req = jax.tree_util.tree_map(lambda x: x[slot], host.requests)
+    valid = (f >= L) & (req.frame == f - L)
+    room = host.q_size < Q
+    handle = valid & room
+    dropped = valid & ~room
+
+    # Unloads first (vectorised: the unload list holds each group once).
+    nu = jnp.where(handle, jnp.minimum(req.unload_count, static.max_unloads), 0)
+    k = jnp.arange(static.max_unloads, dtype=i32)
+    ug = req.unload_list
+    cand = (k < nu) & host.in_table[ug] & ~tables.group_persistent[ug]
+    served_u = cand & (jnp.cumsum(cand.astype(i32)) <= budgets.unloads_per_frame)
+    (u_group, u_rid), n_unload = _compact((ug, host.host_rid[ug]), served_u, static.max_unloads)
+    in_table = host.in_table.at[jnp.where(served_u, ug, in_table_size(host))].set(False, mode="drop")
+    u_units = jnp.sum(jnp.where(served_u, tables.group_units[ug], 0), dtype=i32)
+    u_clusters = jnp.sum(jnp.where(served_u, tables.group_clusters[ug], 0), dtype=i32)
+
+    # Loads in list order, sequentially (fit checks and the stop rule depend on what came first).
+    nl = jnp.where(handle, jnp.minimum(req.load_count, static.max_loads), 0)
+    free_ids = jnp.nonzero(host.id_free, size=static.max_loads, fill_value=R)[0].astype(i32)
+    group_budget = jnp.where(budgets.resident_groups < 0, R, budgets.resident_groups)
+    cluster_budget = jnp.where(budgets.resident_clusters < 0, jnp.iinfo(jnp.int32).max, budgets.resident_clusters)
+    cluster_budget = jnp.minimum(cluster_budget, static.max_clusters)
+
+    def load_one(k, c):
+        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr) = c
+        g = req.load_list[k]
+        units = tables.group_units[g]
+        ncl = tables.group_clusters[g]
+        active = ~stop & (n < budgets.loads_per_frame) & ~in_tab[g]
+        ok_t = transfer + units <= budgets.transfer_units
+        ok_s = stor + units <= budgets.geometry_units
+        ok_g = (free_ids[n] < R) & (groups < group_budget)
+        ok_c = clusters + ncl <= cluster_budget
+        fits = ok_t & ok_s & ok_g & ok_c
+        serve = active & fits
+        fail = active & ~fits
+        cause = jnp.where(~ok_t, 0, jnp.where(~ok_s, 1, jnp.where(~ok_g, 2, 3)))
+        fails = fails.at[cause].add(fail.astype(i32))
+        stop = stop | (fail & (ncl < STOP_BELOW_CLUSTERS)) | (n + serve >= budgets.loads_per_frame)
+        r = free_ids[n]
+        lg = lg.at[n].set(jnp.where(serve, g, lg[n]))
+        lr = lr.at[n].set(jnp.where(serve, r, lr[n]))
+        in_tab = in_tab.at[g].set(in_tab[g] | serve)
+        rid = rid.at[g].set(jnp.where(serve, r, rid[g]))
+        s = serve.astype(i32)
+        return (
+            in_tab,
+            rid,
+            transfer + s * units,
+            stor + s * units,
+            groups + s,
+            clusters + s * ncl,
+            n + s,
+            stop,
+            fails,
+            lg,
+            lr,
+        )
+
+    zeros_l = jnp.zeros(static.max_loads, i32)
+    c = (in_table, host.host_rid, i32(0), storage, host.groups_used, host.clusters_used, i32(0),
+         budgets.loads_per_frame <= 0, jnp.zeros(4, i32), zeros_l, zeros_l)  # fmt: skip
+    in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, l_group, l_rid = jax.lax.fori_loop(
+        0, nl, load_one, c
+    )
+    # The unloads' ids and clusters are released only now, after this task's loads.
+    id_free = host.id_free.at[jnp.where(served_u, host.host_rid[ug], R)].set(True, mode="drop")
+    id_free = id_free.at[jnp.where(jnp.arange(static.max_loads) < n_load, l_rid, R)].set(False, mode="drop")
+    groups = groups - n_unload
+    clusters = clusters - u_clusters
+
+    # Queue the task (if it has any patch).
+    make = handle & (n_unload + n_load > 0)
+    if static.async_transfer:
+        delay = jnp.maximum(1, (transfer + budgets.bandwidth_units - 1) // budgets.bandwidth_units)
+    else:
+        delay = i32(0)
+    apply_at = jnp.maximum(f + delay, host.last_apply + 1)
+    tail = (host.q_head + host.q_size) % Q
+
+    def put(qarr, value):
+        return qarr.at[tail].set(jnp.where(make, value, qarr[tail]))
+
+    host = dataclasses.replace(
+        host,
+        q_unload_group=put(host.q_unload_group, u_group),
+        q_unload_rid=put(host.q_unload_rid, u_rid),
+        q_unload_count=put(host.q_unload_count, n_unload),
+        q_unload_units=put(host.q_unload_units, u_units),
+        q_load_group=put(host.q_load_group, l_group),
+        q_load_rid=put(host.q_load_rid, l_rid),
+        q_load_count=put(host.q_load_count, n_load),
+        q_apply_frame=put(host.q_apply_frame, apply_at),
+        q_size=host.q_size + make.astype(i32),
+        last_apply=jnp.where(make, apply_at, host.last_apply),
+    )
+
+    # c. Apply the head of the queue when its transfer is done.
+    h = host.q_head
+    apply = (host.q_size > 0) & (host.q_apply_frame[h] <= f)
+    task = UpdateTask(
+        unload_group=host.q_unload_group[h],
+        unload_rid=host.q_unload_rid[h],
+        unload_count=jnp.where(apply, host.q_unload_count[h], 0),
+        load_group=host.q_load_group[h],
+        load_rid=host.q_load_rid[h],
+        load_count=jnp.where(apply, host.q_load_count[h], 0),
+    )
+    fslot = f % (L + 1)
+    free_frame = free_frame.at[fslot].set(jnp.where(apply, f + L, free_frame[fslot]))
+    free_units = free_units.at[fslot].set(jnp.where(apply, host.q_unload_units[h], free_units[fslot]))
+    q_head = jnp.where(apply, (h + 1) % Q, h)
+    q_size = host.q_size - apply.astype(i32)
+    idx = (q_head + jnp.arange(Q)) % Q
+    pending = jnp.sum(jnp.where(jnp.arange(Q) < q_size, host.q_load_count[idx], 0), dtype=i32)
+
+    # d. Adaptive error (traced only when on).
+    ema, pixel_error = host.ema, host.pixel_error
+    if static.adaptive_error:
+        load = storage.astype(jnp.float32) / jnp.maximum(budgets.geometry_units, 1).astype(jnp.float32)
+        zero = jnp.int32(0)
+        ema = exact_product(jnp.float32(0.95), ema, zero) + exact_product(jnp.float32(0.05), load, zero)
+        up = exact_product(pixel_error, jnp.float32(1.02), zero)
+        down = exact_product(pixel_error, jnp.float32(0.995), zero)
+        pixel_error = jnp.where(ema > 0.85, up, jnp.where(ema < 0.70, down, pixel_error))
+        pixel_error = jnp.maximum(pixel_error, configured_pixel_error)
+    else:
+        pixel_error = jnp.asarray(configured_pixel_error, jnp.float32)
+
+    host = dataclasses.replace(
+        host,
+        in_table=in_table,
+        host_rid=host_rid,
+        id_free=id_free,
+        storage_units=storage,
+        clusters_used=clusters,
+        groups_used=groups,
+        q_head=q_head,
+        q_size=q_size,
+        free_frame=free_frame,
+        free_units=free_units,
+        ema=ema,
+        pixel_error=pixel_error,
+    )
+    stats = {
+        "loads_served": n_load,
+        "unloads_served": n_unload,
+        "load_fail_transfer": fails[0],
+        "load_fail_storage": fails[1],
+        "load_fail_groups": fails[2],
+        "load_fail_clusters": fails[3],
+        "requests_dropped": dropped.astype(i32),
+        "request_error_bits": jnp.where(valid, req.error_bits, 0),
+        "transfer_units": jnp.where(make, transfer, 0),
+        "geometry_units": storage,
+        "pending_loads": pending,
+        "pixel_error": pixel_error,
+    }
+    return host, task, stats
+
+
+def in_table_size(host: HostState) -> int:
+    return host.in_table.shape[0]
+
+
+def _compact(values, mask, size):
+    """values[mask] moved to the front (in order), padded with zeros; and their count."""
+    pos = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    dst = jnp.where(mask, pos, size)
+    out = tuple(jnp.zeros(size, jnp.int32).at[dst].set(v, mode="drop") for v in values)
+    return out, jnp.sum(mask, dtype=jnp.int32)

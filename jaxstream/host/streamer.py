@@ -1,0 +1,335 @@
+"""The thin stateful wrapper (`Streamer`) and whole replays in one compiled call.
+
+One frame is `host_step` (the host's pure decisions) then `device_step` (the device's pure
+frame). The `Streamer` jits the two separately and calls them in turn, reading the small
+stats between frames; `replay` runs the same two functions inside one `lax.scan`; `sweep`
+vmaps that replay over budget settings. Nothing of the logic exists twice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..runtime.frame import RenderList
+from ..runtime.metric import exact_product
+from ..runtime.scene_arrays import geometry_offsets, scene_arrays, scene_shape
+from ..runtime.streaming import (
+    UNIT_BYTES,
+    StreamingBudgets,
+    StreamingConfig,
+    StreamingState,
+    device_frame,
+    init_state,
+    scene_tables,
+)
+from ..runtime.traversal import SceneShape, Workspace, make_workspace
+from ..runtime.types import ERROR_BITS, View, pytree_dataclass
+from .plan import HostState, host_begin, init_host
+
+__all__ = ["Streamer", "replay", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
+
+
+class StreamingError(RuntimeError):
+    """The device reported an error bit, or an invariant is broken."""
+
+
+@pytree_dataclass
+class FrameInputs:
+    """Per-frame inputs (batched over frames for a replay): eye (3,), pixel_scale
+    (tan(fov/2) / height), near, and the configured pixel error."""
+
+    eye: jax.Array
+    pixel_scale: jax.Array
+    near: jax.Array
+    pixel_error: jax.Array
+
+
+def frame_inputs(cameras, pixel_error=1.0) -> FrameInputs:
+    """Stack cameras (a list, or one camera) into FrameInputs with a leading frame axis."""
+    cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
+    n = len(cams)
+    pe = np.broadcast_to(np.asarray(pixel_error, np.float32), (n,))
+    return FrameInputs(
+        eye=jnp.asarray(np.array([c.position for c in cams], np.float32)),
+        pixel_scale=jnp.asarray(np.array([c.threshold(1.0) for c in cams], np.float32)),
+        near=jnp.asarray(np.array([c.near for c in cams], np.float32)),
+        pixel_error=jnp.asarray(pe.copy()),
+    )
+
+
+@pytree_dataclass
+class Carry:
+    state: StreamingState
+    work: Workspace
+    host: HostState
+
+
+def host_step(carry: Carry, tables, budgets: StreamingBudgets, inp: FrameInputs, static):
+    host, task, hstats = host_begin(carry.host, tables, budgets, carry.state.frame, inp.pixel_error, static)
+    return dataclasses.replace(carry, host=host), task, hstats
+
+
+def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hstats, static, shape: SceneShape):
+    zero = jnp.int32(0)
+    view = View(
+        eye=inp.eye,
+        threshold=exact_product(inp.pixel_scale, carry.host.pixel_error, zero),
+        near=inp.near,
+        pixel_scale=inp.pixel_scale,
+        error_scale=jnp.float32(1.0),
+        zero=zero,
+    )
+    state, work, request, result = device_frame(
+        scene, tables, carry.state, carry.work, task, view, budgets, static, shape
+    )
+    L = static.latency_frames
+    slot = request.frame % L
+    requests = jax.tree_util.tree_map(lambda ring, x: ring.at[slot].set(x), carry.host.requests, request)
+    host = dataclasses.replace(carry.host, requests=requests)
+    R = state.resident_group.shape[0]
+    rg = state.resident_group
+    resident_clusters = jnp.sum(jnp.where(rg >= 0, tables.group_clusters[jnp.maximum(rg, 0)], 0), dtype=jnp.int32)
+    stats = dict(hstats)
+    stats.update(
+        frame=request.frame,
+        loads_requested=request.load_count,
+        unloads_requested=request.unload_count,
+        error_bits=request.error_bits,
+        resident_groups=jnp.sum(rg >= 0, dtype=jnp.int32),
+        active_groups=state.active_count,
+        resident_clusters=resident_clusters,
+        rendered_clusters=result.render_count,
+        rendered_triangles=result.render_triangles,
+        forced_clusters=result.forced_clusters,
+        traversal_items=result.node_items,
+        delivered_error_max_px=result.error_max_px,
+        delivered_error_sum_px=result.error_sum_px,
+    )
+    del R
+    return Carry(state=state, work=work, host=host), stats
+
+
+def _frame(scene, tables, carry, inp, budgets, static, shape):
+    carry, task, hstats = host_step(carry, tables, budgets, inp, static)
+    return device_step(scene, tables, carry, task, inp, budgets, hstats, static, shape)
+
+
+def finish_stats(raw: dict) -> dict:
+    """Device/host scalars (or per-frame arrays) -> the public stats: bytes as int64, the
+    mean delivered error, failure total."""
+    out = {}
+    for k, v in raw.items():
+        v = np.asarray(v)
+        if k.endswith("_units"):
+            out[k[: -len("_units")] + "_bytes"] = v.astype(np.int64) * UNIT_BYTES
+        elif k == "delivered_error_sum_px":
+            n = np.asarray(raw["rendered_clusters"]).astype(np.float64)
+            out["delivered_error_mean_px"] = np.where(n > 0, v / np.maximum(n, 1), 0.0)
+        else:
+            out[k] = v
+    out["load_failures"] = sum(out[f"load_fail_{c}"] for c in ("transfer", "storage", "groups", "clusters"))
+    return out
+
+
+class Streamer:
+    """Holds the streaming state of one scene and steps it frame by frame.
+
+    `step(camera)` runs the host's decisions and one device frame and returns that frame's
+    stats; `history` collects them as NumPy arrays; `check()` verifies every invariant.
+    """
+
+    def __init__(self, scene, config: StreamingConfig | None = None, budgets: StreamingBudgets | None = None):
+        self.scene = scene
+        self.config = config or StreamingConfig()
+        tables_np = scene_tables(scene, to_device=False)
+        self.static = self.config.static(tables_np)
+        self.budgets = budgets if budgets is not None else self.config.budgets()
+        _check_budgets(self.budgets, self.static)
+        self.arrays = scene_arrays(scene)
+        self.tables = scene_tables(scene)
+        self.shape = scene_shape(scene)
+        self.carry = initial_carry(self.arrays, self.tables, self.static)
+        self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
+        self._host = jax.jit(host_step, static_argnames=("static",), donate_argnums=(0,))
+        self._device = jax.jit(device_step, static_argnames=("static", "shape"), donate_argnames=("carry",))
+        self._rows: list[dict] = []
+
+    @property
+    def state(self) -> StreamingState:
+        return self.carry.state
+
+    @property
+    def host(self) -> HostState:
+        return self.carry.host
+
+    def step(self, camera, pixel_error: float = 1.0) -> dict:
+        inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([camera], pixel_error))
+        carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
+        self.carry, raw = self._device(
+            self.arrays, self.tables, carry, task, inp, self.budgets, hstats, static=self.static, shape=self.shape
+        )
+        stats = {k: v.item() for k, v in finish_stats(jax.device_get(raw)).items()}
+        self._rows.append(stats)
+        if stats["request_error_bits"]:
+            raise StreamingError(f"frame {stats['frame']}: the device reported {describe_bits(stats['request_error_bits'])}")
+        return stats
+
+    def run(self, cameras, pixel_error: float = 1.0) -> dict:
+        for cam in cameras:
+            self.step(cam, pixel_error)
+        return self.history
+
+    @property
+    def history(self) -> dict:
+        if not self._rows:
+            return {}
+        return {k: np.array([r[k] for r in self._rows]) for k in self._rows[0]}
+
+    def rendered(self) -> RenderList:
+        """The render list of the last frame (cluster ids index each instance's asset)."""
+        n = min(int(self._rows[-1]["rendered_clusters"]), self.static.runtime.max_render_clusters) if self._rows else 0
+        inst = np.asarray(self.carry.work.render_instance)[:n]
+        glob = np.asarray(self.carry.work.render_cluster)[:n]
+        geom = np.asarray(self.scene.instance_geometry)[inst]
+        stats = dict(self._rows[-1]) if self._rows else {}
+        return RenderList(inst.astype(np.int32), (glob - self._cluster_offset[geom]).astype(np.int32), stats)
+
+    def check(self) -> None:
+        check_invariants(self.scene, self.carry, self.tables, self.static, self.budgets, self._rows[-1] if self._rows else None)
+
+
+def describe_bits(bits: int) -> str:
+    from ..runtime.streaming import REQUEST_BITS
+
+    names = [k for k, v in {**ERROR_BITS, **REQUEST_BITS}.items() if bits & v]
+    return ", ".join(names) + " (raise the matching capacity in StreamingConfig / RuntimeConfig)"
+
+
+def _check_budgets(b: StreamingBudgets, static) -> None:
+    if int(b.loads_per_frame) > static.max_loads or int(b.unloads_per_frame) > static.max_unloads:
+        raise ValueError(
+            f"budgets: loads_per_frame {int(b.loads_per_frame)} / unloads_per_frame {int(b.unloads_per_frame)} "
+            f"exceed the capacities max_loads {static.max_loads} / max_unloads {static.max_unloads}"
+        )
+    if int(b.loads_per_frame) < 0 or int(b.geometry_units) < 0 or int(b.transfer_units) < 0:
+        raise ValueError("budgets must not be negative")
+
+
+def initial_carry(arrays, tables, static) -> Carry:
+    return Carry(
+        state=init_state(tables, static),
+        work=make_workspace(arrays, static.runtime),
+        host=init_host(tables, static),
+    )
+
+
+def _replay_scan(arrays, tables, carry, inputs, budgets, static, shape):
+    def body(c, inp):
+        return _frame(arrays, tables, c, inp, budgets, static, shape)
+
+    return jax.lax.scan(body, carry, inputs)
+
+
+_replay = jax.jit(_replay_scan, static_argnames=("static", "shape"))
+
+
+def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error=1.0, budgets=None) -> dict:
+    """N frames of streaming in one compiled call (`lax.scan`); the per-frame stats as a
+    dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras."""
+    config = config or StreamingConfig()
+    tables_np = scene_tables(scene, to_device=False)
+    static = config.static(tables_np)
+    budgets = budgets if budgets is not None else config.budgets()
+    _check_budgets(budgets, static)
+    arrays, tables = scene_arrays(scene), scene_tables(scene)
+    carry = initial_carry(arrays, tables, static)
+    _, raw = _replay(arrays, tables, carry, frame_inputs(list(cameras), pixel_error), budgets, static, scene_shape(scene))
+    return finish_stats(jax.device_get(raw))
+
+
+@partial(jax.jit, static_argnames=("static", "shape"))
+def _sweep(arrays, tables, carry, inputs, budgets, static, shape):
+    def one(b):
+        return _replay_scan(arrays, tables, carry, inputs, b, static, shape)[1]
+
+    return jax.vmap(one)(budgets)
+
+
+def sweep(scene, configs_or_budgets, cameras, config: StreamingConfig | None = None, pixel_error=1.0) -> list[dict]:
+    """Replays under several budget settings at once (`vmap`); one stats dict per setting.
+
+    `configs_or_budgets`: StreamingBudgets, StreamingConfig (their budgets are used; their
+    static parts must equal `config`'s), or dicts of `StreamingBudgets.make` arguments. New
+    budget values never recompile."""
+    config = config or StreamingConfig()
+    tables_np = scene_tables(scene, to_device=False)
+    static = config.static(tables_np)
+    items = []
+    for b in configs_or_budgets:
+        if isinstance(b, StreamingConfig):
+            if b.static(tables_np) != static:
+                raise ValueError("sweep: every StreamingConfig must share the static settings of `config`")
+            b = b.budgets()
+        elif isinstance(b, dict):
+            b = config.budgets(**b)
+        _check_budgets(b, static)
+        items.append(b)
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)
+    arrays, tables = scene_arrays(scene), scene_tables(scene)
+    carry = initial_carry(arrays, tables, static)
+    raw = _sweep(arrays, tables, carry, frame_inputs(list(cameras), pixel_error), stacked, static, scene_shape(scene))
+    raw = jax.device_get(raw)
+    return [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(len(items))]
+
+
+def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | None) -> None:
+    """Raise StreamingError naming the first broken invariant (host-side, NumPy)."""
+    s = jax.device_get(carry.state)
+    h = jax.device_get(carry.host)
+    t = jax.device_get(tables)
+
+    def fail(msg):
+        raise StreamingError(f"invariant broken: {msg}")
+
+    addr, rg = s.address, s.resident_group
+    res = np.flatnonzero(addr >= 0)
+    if np.any(rg[addr[res]] != res):
+        fail("a group's address names a resident id that does not hold it")
+    held = np.flatnonzero(rg >= 0)
+    if np.any(addr[rg[held]] != held):
+        fail("a resident-table entry's group does not point back to it")
+    n = int(s.active_count)
+    act = s.active[:n]
+    if np.unique(act).size != n or np.any(s.resident_active_pos[act] != np.arange(n)):
+        fail("the active list and resident_active_pos disagree")
+    if np.any(t.group_persistent[rg[act]]):
+        fail("a persistent group is in the active list")
+    if np.any(addr[t.group_persistent] < 0):
+        fail("a persistent group is not resident")
+    if (np.sum(rg >= 0) - n) != int(t.group_persistent.sum()):
+        fail("resident groups outside the active list are not exactly the persistent ones")
+    in_t = h.in_table & ~t.group_persistent
+    queued = (h.q_head + np.arange(static.max_tasks)) % static.max_tasks
+    q_live = np.arange(static.max_tasks) < int(h.q_size)
+    pending_free = int(h.q_unload_units[queued][q_live].sum()) + int(h.free_units[h.free_frame >= 0].sum())
+    if int(h.storage_units) != int(t.group_units[in_t].sum()) + pending_free:
+        fail(
+            f"storage used {int(h.storage_units)} units is not the sum of resident active groups "
+            f"({int(t.group_units[in_t].sum())}) plus storage still to be freed ({pending_free})"
+        )
+    if int(np.sum(~h.id_free)) != int(h.groups_used):
+        fail("used resident ids and groups_used disagree")
+    if last is not None:
+        if last["loads_served"] > int(budgets.loads_per_frame) or last["unloads_served"] > int(budgets.unloads_per_frame):
+            fail("more loads or unloads served than the per-frame budget")
+        if last["transfer_bytes"] > int(budgets.transfer_units) * UNIT_BYTES:
+            fail("the frame's transfer exceeds its budget")
+        if last["geometry_bytes"] > int(budgets.geometry_units) * UNIT_BYTES:
+            fail("storage used exceeds the geometry budget")
+        if int(h.groups_used) > static.max_groups:
+            fail("the resident table is over capacity")

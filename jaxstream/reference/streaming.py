@@ -1,0 +1,658 @@
+"""The streaming frame of SPEC section 6 as a sequential NumPy oracle (docs/streaming_model.md).
+
+`ReferenceStreamer` runs one frame at a time, exactly in the order of docs/streaming_model.md:
+host begin (completed updates, the request of frame f - L, apply, adaptive error), the
+device update, the traversal with residency, the age filter, and the end of the frame (the
+request is stored for the host, `frame += 1`). Everything is written as plain Python loops
+over lists so that it can be read against the model line by line; it is the oracle the JAX
+passes and the host plan are tested against, not a fast implementation.
+
+Numbers: every integer decision is made on Python ints (no overflow; the model's values all
+fit int32), stored in int32 arrays. Byte quantities are int32 units of 16 bytes: a group's
+size is ceil(bytes / 16), a budget given in bytes is floor(bytes / 16). Floats are float32:
+the traversal test is `jaxstream.lod.select.coarse_enough` (its float32 order), the delivered
+error, the load factor EMA and the pixel error are float32 scalars, each operation rounded on
+its own.
+
+Readings of the model where its text leaves a choice (the simplest one was taken):
+
+- Traversal. A passing group leaf that is resident is appended to the group list (and counts
+  for its overflow); its age is reset to 0 when the leaf passes, even if the group list is full.
+  A passing leaf that is not resident is *not* put on the group list (it is not traversed); its
+  request is made when the leaf passes, independently of the group list's capacity. Persistent
+  groups get their age reset too (harmless: they are never aged).
+- The traversal's `resident` is `address >= 0` as left by this frame's update; requests change
+  only non-resident entries, so it is the same before and after the traversal.
+- Delivered error: for a rendered cluster, `px = (min(e * s, FLT_MAX) / distance) / pixel_scale`
+  with e and the distance of its generating group and instance (0 / pixel_scale for a cluster
+  without one), float32; the max starts at 0, the sum is accumulated one cluster at a time in
+  render order (clusters past the render list's capacity included, as their counter is), and
+  the mean is `sum / float32(rendered_clusters)` in float32 (0 when nothing is rendered).
+  A chunked reduction (the JAX pass) may differ from this sum in the last bits; the max is exact.
+- `error_bits` in the stats of frame f are those of the request the host read in frame f (the
+  request of frame f - L; 0 while f < L), as step b says. This frame's own device bits are the
+  attribute `request_error_bits`.
+- `requests_dropped` is 1 in a frame whose request was dropped because the task queue was full
+  at the start of step b (before step c applies a task), else 0. All stats are per frame.
+- `unloads_per_frame` / `loads_per_frame` limit *served* entries; skipped entries do not count,
+  and reaching the limit is not a failure cause.
+- A task's unloaded storage is freed at the start of frame `apply + L`, where `apply` is its
+  apply frame. (Tasks are applied exactly at their apply frame: apply frames strictly increase
+  and one task is applied per frame.) The pending free is recorded when the task is queued.
+- "The previous queued task" is the last task ever queued (applied or not); before the first,
+  there is no lower bound.
+- Budgets above their capacity are clamped: `resident_groups` to R, `resident_clusters` to CS.
+  The budgets are plain attributes (in bytes where the name says bytes) and may be changed
+  between frames.
+- Adaptive error: `load = float32(storage_units) / float32(max(geometry units, 1))`; the
+  EMA starts at 0 and the pixel error at the configured value; the configured value is the
+  `pixel_error` argument of each `step` (`current = max(configured, current * factor)`; the
+  factor is 1 between 0.70 and 0.85 inclusive). Off: the current pixel error is the argument.
+- `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
+  at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
+
+The scene's global tables come from `jaxstream.runtime.scene_arrays(scene, to_device=False)`
+(which imports JAX); this module's import itself does not.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..lod.select import FLT_MAX, coarse_enough
+
+__all__ = ["ReferenceStreamer", "Request", "Task", "STREAMING_ERROR_BITS", "STATS_KEYS", "UNIT_BYTES"]
+
+f32 = np.float32
+UNIT_BYTES = 16
+AGE_MAX = 65535
+STOP_BELOW_CLUSTERS = 8  # a failing load of a group with fewer clusters stops the request's loads
+
+# The traversal's bits (as jaxstream.runtime.types.ERROR_BITS) and the request lists' overflows.
+STREAMING_ERROR_BITS = {
+    "traversal_overflow": 1 << 0,
+    "group_overflow": 1 << 1,
+    "render_overflow": 1 << 2,
+    "load_overflow": 1 << 3,
+    "unload_overflow": 1 << 4,
+}
+
+STATS_KEYS = (
+    "loads_requested",
+    "unloads_requested",
+    "loads_served",
+    "unloads_served",
+    "load_fail_transfer",
+    "load_fail_storage",
+    "load_fail_groups",
+    "load_fail_clusters",
+    "requests_dropped",
+    "transfer_bytes",
+    "geometry_bytes",
+    "resident_groups",
+    "resident_clusters",
+    "pending_loads",
+    "rendered_clusters",
+    "rendered_triangles",
+    "forced_clusters",
+    "delivered_error_max_px",
+    "delivered_error_mean_px",
+    "pixel_error",
+    "error_bits",
+)
+
+
+@dataclass
+class Request:
+    """What the device hands to the host at the end of frame `frame`."""
+
+    frame: int
+    loads: list  # group ids, at most max_loads
+    unloads: list  # group ids, at most max_unloads
+    load_count: int  # unclamped
+    unload_count: int  # unclamped
+    error_bits: int
+
+
+@dataclass
+class Task:
+    """An update task: patches (group, resident id), unloads applied before loads."""
+
+    made: int  # frame whose host step made it
+    apply: int  # frame in which the device applies it
+    unloads: list = field(default_factory=list)
+    loads: list = field(default_factory=list)
+    transfer_units: int = 0
+    free_units: int = 0  # storage of its unloads, freed at apply + L
+
+
+def _units_ceil(nbytes: int) -> int:
+    return -(-int(nbytes) // UNIT_BYTES)
+
+
+def _units_floor(nbytes: int) -> int:
+    return int(nbytes) // UNIT_BYTES
+
+
+def _metric_distance(sphere, eye, w, s, near):
+    """max(near, |eye - W(c)| - r * s) in `coarse_enough`'s float32 order (readbacks only)."""
+    cx, cy, cz, r = sphere[:, 0], sphere[:, 1], sphere[:, 2], sphere[:, 3]
+    with np.errstate(over="ignore"):
+        wx = ((w[0, 0] * cx + w[0, 1] * cy) + w[0, 2] * cz) + w[0, 3]
+        wy = ((w[1, 0] * cx + w[1, 1] * cy) + w[1, 2] * cz) + w[1, 3]
+        wz = ((w[2, 0] * cx + w[2, 1] * cy) + w[2, 2] * cz) + w[2, 3]
+        dx, dy, dz = eye[0] - wx, eye[1] - wy, eye[2] - wz
+        dist_centre = np.sqrt((dx * dx + dy * dy) + dz * dz)
+        return np.maximum(near, dist_centre - r * s)
+
+
+def _check_int(name, value, low):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"ReferenceStreamer: {name} must be an int >= {low}, got {value!r}")
+    return int(value)
+
+
+class ReferenceStreamer:
+    """The whole streaming frame (device passes and host), sequential NumPy. See the module doc.
+
+    Public state after each `step` (names of docs/streaming_model.md): device `address`,
+    `resident_group`, `resident_age`, `resident_level`, `resident_active_pos`, `active` (the
+    first `active_count` entries), `frame`; host `in_table`, `host_rid`, `free_ids` (sorted),
+    `storage_units`, `clusters_used`, `groups_used`, `pixel_error`, `load_factor_ema`,
+    `task_queue`, `pending_frees` [(complete frame, units)]; this frame's `render_instance`,
+    `render_cluster` (clamped), `load_list`, `unload_list` (clamped), `load_count`,
+    `unload_count` (unclamped), `request_error_bits`, `last_task` (made this frame, or None),
+    `applied_task` (applied this frame, or None).
+    """
+
+    def __init__(
+        self,
+        scene,
+        *,
+        max_groups=65536,
+        max_clusters=1 << 20,
+        max_loads=128,
+        max_unloads=1024,
+        latency_frames=2,
+        async_transfer=False,
+        adaptive_error=False,
+        max_tasks=8,
+        max_traversal_items=1 << 20,
+        max_render_clusters=1 << 20,
+        loads_per_frame=128,
+        unloads_per_frame=1024,
+        transfer_bytes_per_frame=32 << 20,
+        geometry_bytes=2 << 30,
+        age_threshold=16,
+        transfer_bandwidth=64 << 20,
+        resident_groups=None,
+        resident_clusters=None,
+    ):
+        from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
+
+        self.max_groups = _check_int("max_groups", max_groups, 1)
+        self.max_clusters = _check_int("max_clusters", max_clusters, 1)
+        self.max_loads = _check_int("max_loads", max_loads, 1)
+        self.max_unloads = _check_int("max_unloads", max_unloads, 1)
+        self.latency_frames = _check_int("latency_frames", latency_frames, 1)
+        self.max_tasks = _check_int("max_tasks", max_tasks, 1)
+        self.max_traversal_items = _check_int("max_traversal_items", max_traversal_items, 1)
+        self.max_render_clusters = _check_int("max_render_clusters", max_render_clusters, 1)
+        self.async_transfer = bool(async_transfer)
+        self.adaptive_error = bool(adaptive_error)
+        # Dynamic budgets (may be changed between frames).
+        self.loads_per_frame = _check_int("loads_per_frame", loads_per_frame, 0)
+        self.unloads_per_frame = _check_int("unloads_per_frame", unloads_per_frame, 0)
+        self.transfer_bytes_per_frame = _check_int("transfer_bytes_per_frame", transfer_bytes_per_frame, 0)
+        self.geometry_bytes = _check_int("geometry_bytes", geometry_bytes, 0)
+        self.age_threshold = _check_int("age_threshold", age_threshold, 0)
+        self.transfer_bandwidth = _check_int("transfer_bandwidth", transfer_bandwidth, 0)
+        if self.async_transfer and _units_floor(self.transfer_bandwidth) < 1:
+            raise ValueError("ReferenceStreamer: transfer_bandwidth must be at least 16 bytes per frame")
+
+        # ---- scene tables (global ids)
+        self.scene = scene
+        self.arrays = a = scene_arrays(scene, to_device=False)
+        self.num_groups = G = int(a.group_link.shape[0])
+        self.num_instances = int(a.instance_geometry.shape[0])
+        units, level, persistent = [], [], []
+        for asset in scene.assets:
+            units.extend(_units_ceil(b) for b in asset.group_bytes)
+            level.extend(int(x) for x in asset.group_lod_level)
+            persistent.extend(bool(x) for x in asset.group_terminal)
+        self.group_units = np.array(units, dtype=np.int64)
+        self.group_level = np.array(level, dtype=np.int32)
+        self.group_persistent = np.array(persistent, dtype=bool)
+        self.group_clusters = a.group_link[:, 1].astype(np.int64)
+        assert self.group_units.size == G
+        self.num_persistent = P = int(self.group_persistent.sum())
+        self.persistent_clusters = Pc = int(self.group_clusters[self.group_persistent].sum())
+        self.R = R = max(self.max_groups, P)
+        self.CS = max(self.max_clusters, Pc)
+        self.cluster_stride = int(self.group_clusters.max())  # resident id r owns slots [r*S, r*S+n)
+        self.resident_groups = R if resident_groups is None else _check_int("resident_groups", resident_groups, 0)
+        self.resident_clusters = (
+            self.CS if resident_clusters is None else _check_int("resident_clusters", resident_clusters, 0)
+        )
+
+        # ---- device state
+        self.address = np.full(G, -1, dtype=np.int32)
+        self.resident_group = np.full(R, -1, dtype=np.int32)
+        self.resident_age = np.zeros(R, dtype=np.int32)
+        self.resident_level = np.zeros(R, dtype=np.int32)
+        self.resident_active_pos = np.full(R, -1, dtype=np.int32)
+        self._active = np.zeros(R, dtype=np.int32)
+        self.active_count = 0
+        self.frame = 0
+        # ---- host state
+        self.in_table = np.zeros(G, dtype=bool)
+        self.host_rid = np.full(G, -1, dtype=np.int32)
+        r = 0
+        for g in range(G):  # persistent groups: resident ids 0..P-1 in global group order
+            if self.group_persistent[g]:
+                self.address[g] = r
+                self.resident_group[r] = g
+                self.resident_level[r] = self.group_level[g]
+                self.in_table[g] = True
+                self.host_rid[g] = r
+                r += 1
+        self._free = list(range(P, R))  # a heap (ascending list is a valid heap)
+        self.storage_units = 0
+        self.clusters_used = Pc
+        self.groups_used = P
+        self.task_queue: list[Task] = []
+        self.pending_frees: list[tuple[int, int]] = []  # (complete frame, units)
+        self._last_apply = None  # apply frame of the last task queued
+        self._requests: dict[int, Request] = {}
+        self.load_factor_ema = f32(0.0)
+        self.pixel_error = None  # the current pixel error, set by the first step
+        # ---- this frame's outputs
+        self.render_instance = np.zeros(0, dtype=np.int32)
+        self.render_cluster = np.zeros(0, dtype=np.int32)
+        self.load_list = np.zeros(0, dtype=np.int32)
+        self.unload_list = np.zeros(0, dtype=np.int32)
+        self.load_count = 0
+        self.unload_count = 0
+        self.request_error_bits = 0
+        self.last_task: Task | None = None
+        self.applied_task: Task | None = None
+
+    # ------------------------------------------------------------------ views of the state
+    @property
+    def active(self) -> np.ndarray:
+        return self._active[: self.active_count].copy()
+
+    @property
+    def free_ids(self) -> np.ndarray:
+        return np.array(sorted(self._free), dtype=np.int32)
+
+    def _budget_groups(self) -> int:
+        return min(self.resident_groups, self.R)
+
+    def _budget_clusters(self) -> int:
+        return min(self.resident_clusters, self.CS)
+
+    # ------------------------------------------------------------------ one frame
+    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01) -> dict:
+        f = self.frame
+        stats = {k: 0 for k in STATS_KEYS}
+
+        # 1. Host begin.
+        self.applied_task = self._host_begin(f, f32(pixel_error), stats)
+
+        # 2. update_scene.
+        if self.applied_task is not None:
+            self._update_scene(self.applied_task)
+        stats["resident_groups"] = int(np.count_nonzero(self.resident_group >= 0))
+        stats["resident_clusters"] = int(
+            sum(int(self.group_clusters[g]) for g in self.resident_group if g >= 0)
+        )
+
+        # 3. Traversal with residency.
+        pixel = f32(pixel_scale)
+        threshold = f32(pixel * self.pixel_error)
+        bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats)
+
+        # 4. agefilter_groups.
+        unloads, unload_count = [], 0
+        for k in range(self.active_count):
+            r = int(self._active[k])
+            age = min(int(self.resident_age[r]) + 1, AGE_MAX)
+            self.resident_age[r] = age
+            if age > self.age_threshold:
+                if unload_count < self.max_unloads:
+                    unloads.append(int(self.resident_group[r]))
+                unload_count += 1
+
+        # 5. End: the request of frame f.
+        if self.load_count > self.max_loads:
+            bits |= STREAMING_ERROR_BITS["load_overflow"]
+        if unload_count > self.max_unloads:
+            bits |= STREAMING_ERROR_BITS["unload_overflow"]
+        self.unload_list = np.array(unloads, dtype=np.int32)
+        self.unload_count = unload_count
+        self.request_error_bits = bits
+        self._requests[f] = Request(
+            f, [int(g) for g in self.load_list], unloads, self.load_count, unload_count, bits
+        )
+        stats["loads_requested"] = self.load_count
+        stats["unloads_requested"] = unload_count
+        self.frame = f + 1
+        return stats
+
+    # ------------------------------------------------------------------ host
+    def _host_begin(self, f: int, configured: np.float32, stats: dict) -> Task | None:
+        L = self.latency_frames
+        # a. Completed updates free their unloaded storage.
+        still = []
+        for complete, units in self.pending_frees:
+            if complete <= f:
+                self.storage_units -= units
+            else:
+                still.append((complete, units))
+        self.pending_frees = still
+
+        # b. The request of frame f - L.
+        self.last_task = None
+        if f >= L:
+            request = self._requests.pop(f - L)
+            stats["error_bits"] = request.error_bits
+            if len(self.task_queue) >= self.max_tasks:
+                stats["requests_dropped"] = 1
+            else:
+                task, counts = self.plan(request, f)
+                stats.update(counts)
+                stats["transfer_bytes"] = task.transfer_units * UNIT_BYTES
+                if task.unloads or task.loads:
+                    if self.async_transfer:
+                        bw = _units_floor(self.transfer_bandwidth)
+                        delay = max(1, -(-task.transfer_units // bw))
+                        task.apply = f + delay
+                    else:
+                        task.apply = f
+                    if self._last_apply is not None:
+                        task.apply = max(task.apply, self._last_apply + 1)
+                    self._last_apply = task.apply
+                    self.task_queue.append(task)
+                    if task.free_units:
+                        self.pending_frees.append((task.apply + L, task.free_units))
+                    self.last_task = task
+        stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
+
+        # c. Apply the head of the queue when due.
+        applied = None
+        if self.task_queue and self.task_queue[0].apply <= f:
+            applied = self.task_queue.pop(0)
+        stats["pending_loads"] = sum(len(t.loads) for t in self.task_queue)
+
+        # d. Adaptive error.
+        if self.pixel_error is None:
+            self.pixel_error = configured
+        if self.adaptive_error:
+            load = f32(f32(self.storage_units) / f32(max(_units_floor(self.geometry_bytes), 1)))
+            self.load_factor_ema = f32(f32(f32(0.95) * self.load_factor_ema) + f32(f32(0.05) * load))
+            current = self.pixel_error
+            if self.load_factor_ema > f32(0.85):
+                current = f32(current * f32(1.02))
+            elif self.load_factor_ema < f32(0.70):
+                current = f32(current * f32(0.995))
+            self.pixel_error = max(configured, current)
+        else:
+            self.pixel_error = configured
+        stats["pixel_error"] = float(self.pixel_error)
+        return applied
+
+    def plan(self, request: Request, f: int) -> tuple[Task, dict]:
+        """Step b for one request (the task queue aside): serve its unloads and loads, update the
+        host state, return the task (apply frame not set yet) and this request's counters."""
+        counts = dict(
+            unloads_served=0,
+            loads_served=0,
+            load_fail_transfer=0,
+            load_fail_storage=0,
+            load_fail_groups=0,
+            load_fail_clusters=0,
+        )
+        task = Task(made=f, apply=f)
+
+        # Unloads first.
+        for g in request.unloads[: min(request.unload_count, self.max_unloads)]:
+            if len(task.unloads) >= self.unloads_per_frame:
+                break
+            if not self.in_table[g]:
+                continue
+            self.in_table[g] = False
+            task.unloads.append((int(g), int(self.host_rid[g])))
+            self.host_rid[g] = -1
+            task.free_units += int(self.group_units[g])
+
+        # Loads in list order.
+        transfer_budget = _units_floor(self.transfer_bytes_per_frame)
+        storage_budget = _units_floor(self.geometry_bytes)
+        for g in request.loads[: min(request.load_count, self.max_loads)]:
+            if len(task.loads) >= self.loads_per_frame:
+                break
+            if self.in_table[g]:
+                continue
+            units, n = int(self.group_units[g]), int(self.group_clusters[g])
+            if task.transfer_units + units > transfer_budget:
+                cause = "load_fail_transfer"
+            elif self.storage_units + units > storage_budget:
+                cause = "load_fail_storage"
+            elif not self._free or self.groups_used >= self._budget_groups():
+                cause = "load_fail_groups"
+            elif self.clusters_used + n > self._budget_clusters():
+                cause = "load_fail_clusters"
+            else:
+                cause = None
+            if cause is not None:
+                counts[cause] += 1
+                if n < STOP_BELOW_CLUSTERS:
+                    break
+                continue
+            r = heapq.heappop(self._free)
+            self.in_table[g] = True
+            self.host_rid[g] = r
+            task.loads.append((int(g), int(r)))
+            task.transfer_units += units
+            self.storage_units += units
+            self.groups_used += 1
+            self.clusters_used += n
+
+        # The unloads' ids and clusters are released after the loads were placed.
+        for g, r in task.unloads:
+            heapq.heappush(self._free, r)
+            self.clusters_used -= int(self.group_clusters[g])
+            self.groups_used -= 1
+        counts["unloads_served"] = len(task.unloads)
+        counts["loads_served"] = len(task.loads)
+        return task, counts
+
+    # ------------------------------------------------------------------ device passes
+    def _update_scene(self, task: Task) -> None:
+        for g, r in task.unloads:
+            self.address[g] = -1
+            self.resident_group[r] = -1
+            p = int(self.resident_active_pos[r])
+            last = int(self._active[self.active_count - 1])
+            self._active[p] = last
+            self.resident_active_pos[last] = p
+            self.resident_active_pos[r] = -1
+            self.active_count -= 1
+        for g, r in task.loads:
+            self.address[g] = r
+            self.resident_group[r] = g
+            self.resident_age[r] = 0
+            self.resident_level[r] = self.group_level[g]
+            self._active[self.active_count] = r
+            self.resident_active_pos[r] = self.active_count
+            self.active_count += 1
+
+    def _traverse(self, f, eye, threshold, pixel, near, stats) -> int:
+        a = self.arrays
+        cap, rcap = self.max_traversal_items, self.max_render_clusters
+        nm, nl = a.node_metric, a.node_link
+        requested = -(f + 2)
+
+        # Node items: a FIFO seeded with every instance's root, in instance order.
+        node_items, n_write = [], 0
+        for i in range(self.num_instances):
+            if n_write < cap:
+                node_items.append((i, int(a.geometry_root[a.instance_geometry[i]])))
+            n_write += 1
+        group_items, g_count = [], 0
+        loads, load_count = [], 0
+        read = 0
+        while read < min(n_write, cap):
+            i, n = node_items[read]
+            read += 1
+            first, count = int(nl[n, 0]), int(nl[n, 1])
+            w, s = a.instance_transform[i], a.instance_scale[i]
+            m = nm[first : first + count]
+            passes = coarse_enough(m[:, :4], m[:, 4], eye, w, s, threshold, near)
+            for j in range(count):
+                if not passes[j]:
+                    continue
+                child = first + j
+                g = int(nl[child, 2])
+                if g < 0:  # inner node
+                    if n_write < cap:
+                        node_items.append((i, child))
+                    n_write += 1
+                elif self.address[g] >= 0:  # resident group leaf: traversed
+                    self.resident_age[self.address[g]] = 0
+                    if g_count < cap:
+                        group_items.append((i, g))
+                    g_count += 1
+                elif self.address[g] != requested:  # not resident: requested once per frame
+                    self.address[g] = requested
+                    if load_count < self.max_loads:
+                        loads.append(g)
+                    load_count += 1
+
+        # Traversed groups: their clusters, in group-list order then cluster order.
+        gm, gl, cl = a.group_metric, a.group_link, a.cluster_link
+        r_inst, r_cl = [], []
+        r_count = tris = forced = 0
+        err_max, err_sum = f32(0.0), f32(0.0)
+        for i, g in group_items:
+            first, count = int(gl[g, 0]), int(gl[g, 1])
+            gen = cl[first : first + count, 0]
+            has = gen >= 0
+            w, s = a.instance_transform[i], a.instance_scale[i]
+            metric = gm[np.where(has, gen, 0)]
+            gen_pass = coarse_enough(metric[:, :4], metric[:, 4], eye, w, s, threshold, near)
+            with np.errstate(over="ignore"):
+                err_world = np.minimum(metric[:, 4] * s, FLT_MAX)
+            distance = _metric_distance(metric[:, :4], eye, w, s, near)
+            for j in range(count):
+                c = first + j
+                k = int(gen[j])
+                if k < 0:
+                    render = True
+                elif not gen_pass[j]:
+                    render = True
+                elif self.address[k] < 0:
+                    render = True
+                    forced += 1
+                else:
+                    render = False
+                if not render:
+                    continue
+                if r_count < rcap:
+                    r_inst.append(i)
+                    r_cl.append(c)
+                r_count += 1
+                tris += int(cl[c, 1])
+                px = f32(f32(err_world[j] / distance[j]) / pixel) if k >= 0 else f32(f32(0.0) / pixel)
+                err_max = max(err_max, px)
+                err_sum = f32(err_sum + px)
+
+        self.render_instance = np.array(r_inst, dtype=np.int32)
+        self.render_cluster = np.array(r_cl, dtype=np.int32)
+        self.load_list = np.array(loads, dtype=np.int32)
+        self.load_count = load_count
+        stats["rendered_clusters"] = r_count
+        stats["rendered_triangles"] = tris
+        stats["forced_clusters"] = forced
+        stats["delivered_error_max_px"] = float(err_max)
+        stats["delivered_error_mean_px"] = float(f32(err_sum / f32(r_count))) if r_count else 0.0
+        self.node_items, self.group_items = n_write, g_count
+        bits = 0
+        if n_write > cap:
+            bits |= STREAMING_ERROR_BITS["traversal_overflow"]
+        if g_count > cap:
+            bits |= STREAMING_ERROR_BITS["group_overflow"]
+        if r_count > rcap:
+            bits |= STREAMING_ERROR_BITS["render_overflow"]
+        return bits
+
+    # ------------------------------------------------------------------ invariants
+    def check(self) -> None:
+        """Raise AssertionError naming the first broken invariant."""
+        G, R, P = self.num_groups, self.R, self.num_persistent
+
+        def need(ok, message):
+            if not ok:
+                raise AssertionError(f"ReferenceStreamer invariant broken (frame {self.frame}): {message}")
+
+        # Address <-> resident table.
+        for g in range(G):
+            r = int(self.address[g])
+            need(r >= -(self.frame + 1), f"address[{g}] = {r} names a frame not yet run")
+            if r >= 0:
+                need(r < R and self.resident_group[r] == g, f"address[{g}] = {r} but resident_group[{r}] != {g}")
+        for r in range(R):
+            g = int(self.resident_group[r])
+            if g >= 0:
+                need(self.address[g] == r, f"resident_group[{r}] = {g} but address[{g}] = {self.address[g]}")
+        # Active list <-> resident_active_pos.
+        need(0 <= self.active_count <= R - P, f"active_count {self.active_count} outside [0, R - P]")
+        for k in range(self.active_count):
+            r = int(self._active[k])
+            need(0 <= r < R and self.resident_active_pos[r] == k, f"active[{k}] = {r} but its position disagrees")
+        for r in range(R):
+            p = int(self.resident_active_pos[r])
+            g = int(self.resident_group[r])
+            is_active = g >= 0 and not self.group_persistent[g]
+            if is_active:
+                need(0 <= p < self.active_count and self._active[p] == r, f"active resident id {r} not in the list")
+            else:
+                need(p == -1, f"resident id {r} (persistent or free) has active position {p}")
+        need(
+            int(np.count_nonzero(self.resident_group >= 0)) == P + self.active_count,
+            "resident groups != persistent + active",
+        )
+        need(bool(np.all((self.resident_age >= 0) & (self.resident_age <= AGE_MAX))), "age outside 0..65535")
+        # Storage.
+        active_units = int(self.group_units[self.in_table & ~self.group_persistent].sum())
+        pending = sum(u for _, u in self.pending_frees)
+        need(
+            self.storage_units == active_units + pending,
+            f"storage_units {self.storage_units} != in-table units {active_units} + pending frees {pending}",
+        )
+        # Persistent groups always resident (device and host), ids 0..P-1.
+        for g in np.flatnonzero(self.group_persistent):
+            r = int(self.address[g])
+            need(0 <= r < P and self.in_table[g] and self.host_rid[g] == r, f"persistent group {g} not resident")
+        # Counts within capacities.
+        in_table_count = int(self.in_table.sum())
+        need(self.groups_used == in_table_count, f"groups_used {self.groups_used} != in-table groups {in_table_count}")
+        need(self.groups_used <= R, f"groups_used {self.groups_used} > R {R}")
+        used_clusters = int(self.group_clusters[self.in_table].sum())
+        need(self.clusters_used == used_clusters, f"clusters_used {self.clusters_used} != {used_clusters}")
+        need(self.clusters_used <= self.CS, f"clusters_used {self.clusters_used} > CS {self.CS}")
+        need(len(self.task_queue) <= self.max_tasks, "task queue longer than max_tasks")
+        need(self.load_list.size <= self.max_loads and self.unload_list.size <= self.max_unloads, "request list too long")
+        need(self.render_cluster.size <= self.max_render_clusters, "render list too long")
+        # Free ids.
+        free = self.free_ids
+        need(np.unique(free).size == free.size, "free_ids has duplicates")
+        need(bool(np.all((free >= 0) & (free < R))), "free id outside 0..R-1")
+        used = self.host_rid[self.in_table]
+        need(np.unique(used).size == used.size, "two in-table groups share a resident id")
+        need(np.intersect1d(free, used).size == 0, "free_ids overlaps used ids")
+        need(free.size + used.size == R, f"free ids {free.size} + used ids {used.size} != R {R}")

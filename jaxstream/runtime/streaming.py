@@ -1,0 +1,385 @@
+"""Streaming on the device (SPEC 6.1-6.3; docs/streaming_model.md fixes every detail).
+
+The state is an immutable pytree; each pass is a pure function named after the sample's
+shader: `stream_update_scene` -> `update_scene`, `traversal_run` (with residency),
+`stream_agefilter_groups` -> `agefilter_groups`. `device_frame` only says in which order
+they run. The CLAS part of ray tracing would be one more optional sub-tree of
+`StreamingState` (None for raster-only scenes, so raster frames carry and run nothing of it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .traversal import Residency, SceneShape, Workspace, _append, traversal_run
+from .types import RuntimeConfig, SceneArrays, View, pytree_dataclass
+
+__all__ = [
+    "StreamingConfig",
+    "StreamingBudgets",
+    "StreamingStatic",
+    "StreamingState",
+    "Request",
+    "UpdateTask",
+    "SceneTables",
+    "scene_tables",
+    "init_state",
+    "update_scene",
+    "agefilter_groups",
+    "device_frame",
+    "AGE_MAX",
+    "UNIT_BYTES",
+    "REQUEST_BITS",
+]
+
+AGE_MAX = 65535  # 16-bit saturating age
+UNIT_BYTES = 16  # byte quantities are int32 counts of 16-byte units (2 GiB = 2^27 units)
+REQUEST_BITS = {"load_overflow": 1 << 3, "unload_overflow": 1 << 4}
+
+
+@dataclass(frozen=True)
+class StreamingConfig:
+    """Streaming settings with the sample's defaults.
+
+    Capacities and switches are static (changing one recompiles); the budgets are only the
+    defaults of `StreamingBudgets`, which are traced (a sweep changes them freely, up to the
+    capacities).
+    """
+
+    max_groups: int = 65536  # resident table capacity (grows to hold the persistent groups)
+    max_clusters: int = 1 << 20  # cluster-slot capacity (grows likewise)
+    max_loads: int = 128  # load list capacity, and most loads served per request
+    max_unloads: int = 1024  # unload list capacity, and most unloads served per request
+    transfer_bytes_per_frame: int = 32 << 20  # budget: bytes uploaded per frame
+    geometry_bytes: int = 2 << 30  # budget: storage of active (non-persistent) groups
+    age_threshold: int = 16  # budget: frames unused before a group is put on the unload list
+    latency_frames: int = 2  # a request is read by the host this many frames after it was made
+    async_transfer: bool = False  # upload on a transfer queue: updates wait for their bytes
+    transfer_bandwidth: int = 64 << 20  # bytes per frame of the asynchronous transfer queue
+    adaptive_error: bool = False  # raise the pixel error under memory pressure (SPEC 6.4)
+    max_tasks: int = 8  # update tasks waiting to be applied (asynchronous transfer)
+    runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
+
+    def __post_init__(self) -> None:
+        for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"StreamingConfig: {name} must be a positive int, got {v!r}")
+        for name in ("transfer_bytes_per_frame", "geometry_bytes", "transfer_bandwidth"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 0 or v // UNIT_BYTES >= 1 << 31:
+                raise ValueError(f"StreamingConfig: {name} must be 0..32 GiB in bytes, got {v!r}")
+        if not 0 <= self.age_threshold < AGE_MAX:
+            raise ValueError(f"StreamingConfig: age_threshold must lie in [0, {AGE_MAX}), got {self.age_threshold}")
+        if self.transfer_bandwidth == 0 and self.async_transfer:
+            raise ValueError("StreamingConfig: async_transfer needs transfer_bandwidth > 0")
+
+    def static(self, tables: "SceneTables | None" = None) -> "StreamingStatic":
+        """The static settings; with a scene's tables, the table capacities are grown to hold
+        its persistent groups (SPEC 6.2)."""
+        groups, clusters = self.max_groups, self.max_clusters
+        if tables is not None:
+            persistent = np.asarray(tables.group_persistent)
+            groups = max(groups, int(persistent.sum()))
+            clusters = max(clusters, int(np.asarray(tables.group_clusters)[persistent].sum()))
+        return StreamingStatic(
+            max_groups=groups,
+            max_clusters=clusters,
+            max_loads=self.max_loads,
+            max_unloads=self.max_unloads,
+            latency_frames=self.latency_frames,
+            async_transfer=self.async_transfer,
+            adaptive_error=self.adaptive_error,
+            max_tasks=self.max_tasks,
+            runtime=self.runtime.resolved(),
+        )
+
+    def budgets(self, **changes) -> "StreamingBudgets":
+        values = dict(
+            loads_per_frame=self.max_loads,
+            unloads_per_frame=self.max_unloads,
+            transfer_bytes_per_frame=self.transfer_bytes_per_frame,
+            geometry_bytes=self.geometry_bytes,
+            age_threshold=self.age_threshold,
+            transfer_bandwidth=self.transfer_bandwidth,
+            resident_groups=None,
+            resident_clusters=None,
+        )
+        values.update(changes)
+        return StreamingBudgets.make(**values)
+
+
+@dataclass(frozen=True)
+class StreamingStatic:
+    """The static half of `StreamingConfig` (hashable; a jit static argument)."""
+
+    max_groups: int
+    max_clusters: int
+    max_loads: int
+    max_unloads: int
+    latency_frames: int
+    async_transfer: bool
+    adaptive_error: bool
+    max_tasks: int
+    runtime: RuntimeConfig
+
+
+@pytree_dataclass
+class StreamingBudgets:
+    """Per-frame budgets, traced (int32 scalars; byte budgets in 16-byte units).
+
+    `resident_groups` / `resident_clusters` of -1 mean "the table capacity"."""
+
+    loads_per_frame: jax.Array
+    unloads_per_frame: jax.Array
+    transfer_units: jax.Array
+    geometry_units: jax.Array
+    age_threshold: jax.Array
+    bandwidth_units: jax.Array
+    resident_groups: jax.Array
+    resident_clusters: jax.Array
+
+    @staticmethod
+    def make(
+        loads_per_frame=128,
+        unloads_per_frame=1024,
+        transfer_bytes_per_frame=32 << 20,
+        geometry_bytes=2 << 30,
+        age_threshold=16,
+        transfer_bandwidth=64 << 20,
+        resident_groups=None,
+        resident_clusters=None,
+    ) -> "StreamingBudgets":
+        def i(x):
+            return jnp.asarray(np.int32(x))
+
+        return StreamingBudgets(
+            loads_per_frame=i(loads_per_frame),
+            unloads_per_frame=i(unloads_per_frame),
+            transfer_units=i(int(transfer_bytes_per_frame) // UNIT_BYTES),
+            geometry_units=i(int(geometry_bytes) // UNIT_BYTES),
+            age_threshold=i(age_threshold),
+            bandwidth_units=i(max(1, int(transfer_bandwidth) // UNIT_BYTES)),
+            resident_groups=i(-1 if resident_groups is None else resident_groups),
+            resident_clusters=i(-1 if resident_clusters is None else resident_clusters),
+        )
+
+
+@pytree_dataclass
+class SceneTables:
+    """Per-group facts streaming needs beyond the traversal's (device arrays).
+
+      group_units      (G,) int32  device size in 16-byte units
+      group_clusters   (G,) int32  cluster count
+      group_level      (G,) int32  LoD level
+      group_persistent (G,) bool   top of its DAG: always resident
+    """
+
+    group_units: jax.Array
+    group_clusters: jax.Array
+    group_level: jax.Array
+    group_persistent: jax.Array
+
+
+def scene_tables(scene, to_device: bool = True) -> SceneTables:
+    units = np.concatenate([-(-a.group_bytes.astype(np.int64) // UNIT_BYTES) for a in scene.assets]).astype(np.int32)
+    arrays = dict(
+        group_units=units,
+        group_clusters=np.concatenate([a.group_cluster_count for a in scene.assets]).astype(np.int32),
+        group_level=np.concatenate([a.group_lod_level for a in scene.assets]).astype(np.int32),
+        group_persistent=np.concatenate([a.group_terminal for a in scene.assets]).astype(bool),
+    )
+    if to_device:
+        arrays = {k: jnp.asarray(v) for k, v in arrays.items()}
+    return SceneTables(**arrays)
+
+
+@pytree_dataclass
+class StreamingState:
+    """The device's streaming state (SPEC 6.1). R = resident table capacity.
+
+      address              (G,) int32  >= 0 resident id; -1 never requested; -(f+2) requested in f
+      request_scratch      (G,) int32  scratch of the traversal's request deduplication
+      resident_group       (R,) int32  group of each resident id, -1 when free
+      resident_age         (R,) int32  0..65535, saturating
+      resident_level       (R,) int32
+      resident_active_pos  (R,) int32  position in `active`, -1 for persistent or free ids
+      active               (R,) int32  compact list of active resident ids
+      active_count         ()   int32
+      frame                ()   int32
+      clas                 None (ray tracing's sub-tree goes here)
+    Cluster slots are implicit: resident id r owns [r * S, r * S + clusters) with S the most
+    clusters of any group, so each group's slots are contiguous and never move.
+    """
+
+    address: jax.Array
+    request_scratch: jax.Array
+    resident_group: jax.Array
+    resident_age: jax.Array
+    resident_level: jax.Array
+    resident_active_pos: jax.Array
+    active: jax.Array
+    active_count: jax.Array
+    frame: jax.Array
+    clas: object = None
+
+
+@pytree_dataclass
+class Request:
+    """What a frame asks of the host (SPEC 6.1): lists clamped, counters unclamped."""
+
+    load_list: jax.Array  # (max_loads,) group ids
+    load_count: jax.Array
+    unload_list: jax.Array  # (max_unloads,) group ids
+    unload_count: jax.Array
+    error_bits: jax.Array
+    frame: jax.Array  # the frame that made it (-1: no request)
+
+
+@pytree_dataclass
+class UpdateTask:
+    """Patches for `update_scene`: unloads then loads, each (group, resident id)."""
+
+    unload_group: jax.Array  # (max_unloads,)
+    unload_rid: jax.Array
+    unload_count: jax.Array
+    load_group: jax.Array  # (max_loads,)
+    load_rid: jax.Array
+    load_count: jax.Array
+
+
+def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
+    """Persistent groups resident (ids 0..P-1 by global group id), everything else not."""
+    persistent = np.asarray(tables.group_persistent)
+    G = persistent.size
+    R = static.max_groups
+    if int(persistent.sum()) > R:
+        raise ValueError(f"init_state: {int(persistent.sum())} persistent groups do not fit {R} resident ids")
+    pg = np.flatnonzero(persistent)
+    address = np.full(G, -1, np.int32)
+    address[pg] = np.arange(pg.size, dtype=np.int32)
+    rg = np.full(R, -1, np.int32)
+    rg[: pg.size] = pg
+    level = np.zeros(R, np.int32)
+    level[: pg.size] = np.asarray(tables.group_level)[pg]
+    j = jnp.asarray
+    return StreamingState(
+        address=j(address),
+        request_scratch=j(np.zeros(G, np.int32)),
+        resident_group=j(rg),
+        resident_age=j(np.zeros(R, np.int32)),
+        resident_level=j(level),
+        resident_active_pos=j(np.full(R, -1, np.int32)),
+        active=j(np.zeros(R, np.int32)),
+        active_count=j(np.int32(0)),
+        frame=j(np.int32(0)),
+    )
+
+
+def update_scene(state: StreamingState, task: UpdateTask, tables: SceneTables) -> StreamingState:
+    """`stream_update_scene`: apply a task's patches, unloads before loads, in task order.
+
+    Sequential on purpose (the active list fills each unload's hole with its last element,
+    so the order matters); a `while_loop` over the patches actually present."""
+
+    def unload(k, s):
+        g, r = task.unload_group[k], task.unload_rid[k]
+        p = s.resident_active_pos[r]
+        last = s.active[s.active_count - 1]
+        active = s.active.at[p].set(last)
+        pos = s.resident_active_pos.at[last].set(p).at[r].set(-1)
+        return dataclasses.replace(
+            s,
+            address=s.address.at[g].set(-1),
+            resident_group=s.resident_group.at[r].set(-1),
+            active=active,
+            resident_active_pos=pos,
+            active_count=s.active_count - 1,
+        )
+
+    def load(k, s):
+        g, r = task.load_group[k], task.load_rid[k]
+        n = s.active_count
+        return dataclasses.replace(
+            s,
+            address=s.address.at[g].set(r),
+            resident_group=s.resident_group.at[r].set(g),
+            resident_age=s.resident_age.at[r].set(0),
+            resident_level=s.resident_level.at[r].set(tables.group_level[g]),
+            active=s.active.at[n].set(r),
+            resident_active_pos=s.resident_active_pos.at[r].set(n),
+            active_count=n + 1,
+        )
+
+    state = jax.lax.fori_loop(0, task.unload_count, unload, state)
+    return jax.lax.fori_loop(0, task.load_count, load, state)
+
+
+def agefilter_groups(
+    state: StreamingState, budgets: StreamingBudgets, max_unloads: int
+) -> tuple[StreamingState, jax.Array, jax.Array]:
+    """`stream_agefilter_groups`: every active group ages by one (saturating at 65535); one
+    older than the threshold goes on the unload list, in active-list order.
+
+    Returns (state, unload list (max_unloads,), unclamped unload count)."""
+    R = state.active.shape[0]
+    k = jnp.arange(R, dtype=jnp.int32)
+    live = k < state.active_count
+    rid = jnp.where(live, state.active, 0)
+    age = jnp.minimum(state.resident_age[rid] + 1, AGE_MAX)
+    new_age = state.resident_age.at[jnp.where(live, rid, R)].set(age, mode="drop")
+    old = live & (age > budgets.age_threshold)
+    (unloads,), n = _append(
+        (jnp.zeros(max_unloads, jnp.int32),), (state.resident_group[rid],), old, jnp.int32(0), max_unloads
+    )
+    return dataclasses.replace(state, resident_age=new_age), unloads, n
+
+
+def device_frame(
+    scene: SceneArrays,
+    tables: SceneTables,
+    state: StreamingState,
+    work: Workspace,
+    task: UpdateTask,
+    view: View,
+    budgets: StreamingBudgets,
+    static: StreamingStatic,
+    shape: SceneShape,
+):
+    """One frame on the device (SPEC 6.3 steps 2-7): update, traversal, age filter, request.
+
+    Returns (state, workspace, request, traversal result)."""
+    state = update_scene(state, task, tables)
+    residency = Residency(
+        address=state.address,
+        age=state.resident_age,
+        scratch=state.request_scratch,
+        load_list=jnp.zeros(static.max_loads, jnp.int32),
+        load_count=jnp.int32(0),
+        frame=state.frame,
+    )
+    result, work, residency = traversal_run(scene, view, work, static.runtime, shape, residency)
+    state = dataclasses.replace(
+        state, address=residency.address, resident_age=residency.age, request_scratch=residency.scratch
+    )
+    state, unloads, n_unloads = agefilter_groups(state, budgets, static.max_unloads)
+    bits = (
+        result.error_bits
+        | jnp.where(residency.load_count > static.max_loads, REQUEST_BITS["load_overflow"], 0)
+        | jnp.where(n_unloads > static.max_unloads, REQUEST_BITS["unload_overflow"], 0)
+    ).astype(jnp.int32)
+    request = Request(
+        load_list=residency.load_list,
+        load_count=residency.load_count,
+        unload_list=unloads,
+        unload_count=n_unloads,
+        error_bits=bits,
+        frame=state.frame,
+    )
+    state = dataclasses.replace(state, frame=state.frame + 1)
+    return state, work, request, result
