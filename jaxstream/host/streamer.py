@@ -100,6 +100,8 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         loads_requested=request.load_count,
         unloads_requested=request.unload_count,
         error_bits=request.error_bits,
+        load_list_overflow=(request.load_count > static.max_loads).astype(jnp.int32),
+        unload_list_overflow=(request.unload_count > static.max_unloads).astype(jnp.int32),
         resident_groups=jnp.sum(rg >= 0, dtype=jnp.int32),
         active_groups=state.active_count,
         resident_clusters=resident_clusters,
@@ -117,6 +119,10 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
 def _frame(scene, tables, carry, inp, budgets, static, shape):
     carry, task, hstats = host_step(carry, tables, budgets, inp, static)
     return device_step(scene, tables, carry, task, inp, budgets, hstats, static, shape)
+
+
+_host_jit = jax.jit(host_step, static_argnames=("static",), donate_argnums=(0,))
+_device_jit = jax.jit(device_step, static_argnames=("static", "shape"), donate_argnames=("carry",))
 
 
 def finish_stats(raw: dict) -> dict:
@@ -155,8 +161,9 @@ class Streamer:
         self.shape = scene_shape(scene)
         self.carry = initial_carry(self.arrays, self.tables, self.static)
         self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
-        self._host = jax.jit(host_step, static_argnames=("static",), donate_argnums=(0,))
-        self._device = jax.jit(device_step, static_argnames=("static", "shape"), donate_argnames=("carry",))
+        # Module-level jitted halves: Streamers of the same static settings share compiled code.
+        self._host = _host_jit
+        self._device = _device_jit
         self._rows: list[dict] = []
 
     @property
@@ -204,9 +211,7 @@ class Streamer:
 
 
 def describe_bits(bits: int) -> str:
-    from ..runtime.streaming import REQUEST_BITS
-
-    names = [k for k, v in {**ERROR_BITS, **REQUEST_BITS}.items() if bits & v]
+    names = [k for k, v in ERROR_BITS.items() if bits & v]
     return ", ".join(names) + " (raise the matching capacity in StreamingConfig / RuntimeConfig)"
 
 

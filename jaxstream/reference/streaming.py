@@ -28,10 +28,13 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   without one), float32; the max starts at 0, the sum is accumulated one cluster at a time in
   render order (clusters past the render list's capacity included, as their counter is), and
   the mean is `sum / float32(rendered_clusters)` in float32 (0 when nothing is rendered).
-  A chunked reduction (the JAX pass) may differ from this sum in the last bits; the max is exact.
+  A chunked reduction (the JAX pass) may differ from this sum in the last bits. NOTE: XLA turns
+  `x / pixel_scale` (a broadcast scalar) into `x * (1 / pixel_scale)`, 1 ulp off for about 29%
+  of values (measured); this oracle keeps the true division, as the model states it.
 - `error_bits` in the stats of frame f are those of the request the host read in frame f (the
-  request of frame f - L; 0 while f < L), as step b says. This frame's own device bits are the
-  attribute `request_error_bits`.
+  request of frame f - L; 0 while f < L), as step b says: the traversal's bits (1 node list,
+  2 group list, 4 render list) and the request lists' (8 load list, 16 unload list: counter
+  past capacity). This frame's own bits are the attribute `request_error_bits`.
 - `requests_dropped` is 1 in a frame whose request was dropped because the task queue was full
   at the start of step b (before step c applies a task), else 0. All stats are per frame.
 - `unloads_per_frame` / `loads_per_frame` limit *served* entries; skipped entries do not count,
@@ -41,6 +44,7 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   and one task is applied per frame.) The pending free is recorded when the task is queued.
 - "The previous queued task" is the last task ever queued (applied or not); before the first,
   there is no lower bound.
+- `host_rid[g]` is -1 once `g` is unloaded (it is meaningful only where `in_table`).
 - Budgets above their capacity are clamped: `resident_groups` to R, `resident_clusters` to CS.
   The budgets are plain attributes (in bytes where the name says bytes) and may be changed
   between frames.
@@ -307,9 +311,8 @@ class ReferenceStreamer:
         if self.applied_task is not None:
             self._update_scene(self.applied_task)
         stats["resident_groups"] = int(np.count_nonzero(self.resident_group >= 0))
-        stats["resident_clusters"] = int(
-            sum(int(self.group_clusters[g]) for g in self.resident_group if g >= 0)
-        )
+        occupied = self.resident_group[self.resident_group >= 0]
+        stats["resident_clusters"] = int(self.group_clusters[occupied].sum())
 
         # 3. Traversal with residency.
         pixel = f32(pixel_scale)
@@ -593,37 +596,38 @@ class ReferenceStreamer:
     # ------------------------------------------------------------------ invariants
     def check(self) -> None:
         """Raise AssertionError naming the first broken invariant."""
-        G, R, P = self.num_groups, self.R, self.num_persistent
+        R, P = self.R, self.num_persistent
 
         def need(ok, message):
             if not ok:
                 raise AssertionError(f"ReferenceStreamer invariant broken (frame {self.frame}): {message}")
 
         # Address <-> resident table.
-        for g in range(G):
-            r = int(self.address[g])
-            need(r >= -(self.frame + 1), f"address[{g}] = {r} names a frame not yet run")
-            if r >= 0:
-                need(r < R and self.resident_group[r] == g, f"address[{g}] = {r} but resident_group[{r}] != {g}")
-        for r in range(R):
-            g = int(self.resident_group[r])
-            if g >= 0:
-                need(self.address[g] == r, f"resident_group[{r}] = {g} but address[{g}] = {self.address[g]}")
+        addr = self.address.astype(np.int64)
+        need(bool(np.all(addr >= -(self.frame + 1))), "an address names a frame not yet run")
+        res = np.flatnonzero(addr >= 0)
+        ok = (addr[res] < R) & (self.resident_group[np.minimum(addr[res], R - 1)] == res)
+        need(bool(np.all(ok)), f"address[g] >= 0 but resident_group[address[g]] != g for g = {res[~ok][:5]}")
+        rid = np.flatnonzero(self.resident_group >= 0)
+        ok = self.address[self.resident_group[rid]] == rid
+        need(bool(np.all(ok)), f"resident_group[r] = g but address[g] != r for r = {rid[~ok][:5]}")
         # Active list <-> resident_active_pos.
-        need(0 <= self.active_count <= R - P, f"active_count {self.active_count} outside [0, R - P]")
-        for k in range(self.active_count):
-            r = int(self._active[k])
-            need(0 <= r < R and self.resident_active_pos[r] == k, f"active[{k}] = {r} but its position disagrees")
-        for r in range(R):
-            p = int(self.resident_active_pos[r])
-            g = int(self.resident_group[r])
-            is_active = g >= 0 and not self.group_persistent[g]
-            if is_active:
-                need(0 <= p < self.active_count and self._active[p] == r, f"active resident id {r} not in the list")
-            else:
-                need(p == -1, f"resident id {r} (persistent or free) has active position {p}")
+        n = self.active_count
+        need(0 <= n <= R - P, f"active_count {n} outside [0, R - P]")
+        act = self._active[:n]
+        need(bool(np.all((act >= 0) & (act < R))), "active list holds an id outside 0..R-1")
         need(
-            int(np.count_nonzero(self.resident_group >= 0)) == P + self.active_count,
+            bool(np.all(self.resident_active_pos[act] == np.arange(n))), "active[k] = r but resident_active_pos[r] != k"
+        )
+        g_of = self.resident_group
+        is_active = (g_of >= 0) & ~self.group_persistent[np.maximum(g_of, 0)]
+        pos = self.resident_active_pos
+        need(bool(np.all(pos[~is_active] == -1)), "a persistent or free resident id has an active position")
+        ok = (pos[is_active] >= 0) & (pos[is_active] < n)
+        need(bool(np.all(ok)), "an active resident id has no position in the active list")
+        need(bool(np.all(act[pos[is_active]] == np.flatnonzero(is_active))), "active list and positions disagree")
+        need(
+            int(np.count_nonzero(g_of >= 0)) == P + n,
             "resident groups != persistent + active",
         )
         need(bool(np.all((self.resident_age >= 0) & (self.resident_age <= AGE_MAX))), "age outside 0..65535")
@@ -646,7 +650,8 @@ class ReferenceStreamer:
         need(self.clusters_used == used_clusters, f"clusters_used {self.clusters_used} != {used_clusters}")
         need(self.clusters_used <= self.CS, f"clusters_used {self.clusters_used} > CS {self.CS}")
         need(len(self.task_queue) <= self.max_tasks, "task queue longer than max_tasks")
-        need(self.load_list.size <= self.max_loads and self.unload_list.size <= self.max_unloads, "request list too long")
+        need(self.load_list.size <= self.max_loads, "load list longer than max_loads")
+        need(self.unload_list.size <= self.max_unloads, "unload list longer than max_unloads")
         need(self.render_cluster.size <= self.max_render_clusters, "render list too long")
         # Free ids.
         free = self.free_ids

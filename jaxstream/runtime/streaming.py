@@ -39,6 +39,9 @@ __all__ = [
 
 AGE_MAX = 65535  # 16-bit saturating age
 UNIT_BYTES = 16  # byte quantities are int32 counts of 16-byte units (2 GiB = 2^27 units)
+# Request lists past their capacity are not errors (the unclamped counters tell the host the
+# true demand); these bits only say it happened. `Request.error_bits` holds the traversal's
+# overflow bits (ERROR_BITS), which are errors: detail was dropped.
 REQUEST_BITS = {"load_overflow": 1 << 3, "unload_overflow": 1 << 4}
 
 
@@ -368,17 +371,12 @@ def device_frame(
         state, address=residency.address, resident_age=residency.age, request_scratch=residency.scratch
     )
     state, unloads, n_unloads = agefilter_groups(state, budgets, static.max_unloads)
-    bits = (
-        result.error_bits
-        | jnp.where(residency.load_count > static.max_loads, REQUEST_BITS["load_overflow"], 0)
-        | jnp.where(n_unloads > static.max_unloads, REQUEST_BITS["unload_overflow"], 0)
-    ).astype(jnp.int32)
     request = Request(
         load_list=residency.load_list,
         load_count=residency.load_count,
         unload_list=unloads,
         unload_count=n_unloads,
-        error_bits=bits,
+        error_bits=result.error_bits,
         frame=state.frame,
     )
     state = dataclasses.replace(state, frame=state.frame + 1)

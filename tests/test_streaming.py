@@ -1,0 +1,243 @@
+"""Streaming: invariants every frame, convergence, tight budgets, replay == stepping, effects."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+import jaxstream as js
+from jaxstream.host.streamer import _replay, device_step, host_step
+from jaxstream.lod import build_lod, select_clusters
+from jaxstream.lod import procedural as P
+from jaxstream.runtime import RuntimeConfig
+from jaxstream.runtime.streaming import StreamingConfig, scene_tables
+
+RT = RuntimeConfig(max_traversal_items=1 << 13, max_render_clusters=1 << 14)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    a = build_lod(*P.demo_mesh(6_000))
+    b = build_lod(*P.terrain(28, detail=0.3))
+    s = js.Scene.grid(a, 4, unique=True)
+    return js.Scene(
+        s.assets + [b],
+        np.concatenate([s.instance_geometry, [4]]),
+        np.concatenate([s.instance_transforms, np.eye(3, 4, dtype=np.float32)[None] + [[[0, 0, 0, 0], [0, 0, 0, -2], [0, 0, 0, 0]]]]),
+    )
+
+
+def path_cameras(scene, n, radius=6.0, height=2.0):
+    lo, hi = scene.bounds()
+    c = (lo + hi) / 2
+    near = js.CameraPath.orbit(center=tuple(c), radius=radius, height=height, turns=1)
+    far = js.CameraPath.orbit(center=tuple(c), radius=radius * 12, height=height * 6, turns=0.5)
+    # Near, then far (groups age out and unload), then near again.
+    return near.cameras(n // 3) + far.cameras(n // 3) + near.cameras(n - 2 * (n // 3))
+
+
+def cfg(**kw) -> StreamingConfig:
+    return StreamingConfig(runtime=RT, **kw)
+
+
+def test_stepping_equals_replay_and_invariants_hold(scene):
+    cams = path_cameras(scene, 60)
+    config = cfg(age_threshold=4, latency_frames=2)
+    st = js.Streamer(scene, config)
+    for cam in cams:
+        st.step(cam)
+        st.check()
+    h = st.history
+    assert h["unloads_served"].sum() > 0 and h["loads_served"].sum() > 0  # both directions happen
+    r = js.replay(scene, config, cams)
+    assert set(h) == set(r)
+    for k in h:
+        assert np.array_equal(h[k], r[k]), k
+    assert h["forced_clusters"].max() > 0  # detail was missing while loads were in flight
+
+
+def test_convergence_to_the_preloaded_cut(scene):
+    """Unlimited budgets, still camera: the cut equals the preloaded one after a few frames.
+
+    Each frame can reveal only the next level of missing groups, and each request takes
+    `latency_frames` to be served, so the bound is (latency + 1) * levels frames."""
+    lo, hi = scene.bounds()
+    cam = js.Camera(eye=tuple((lo + hi) / 2 + [0.3, 1.0, 2.5]), target=tuple((lo + hi) / 2))
+    config = cfg(latency_frames=1)
+    st = js.Streamer(scene, config)
+    levels = max(a.num_levels for a in scene.assets)
+    bound = (config.latency_frames + 1) * levels
+    pre = js.render_preloaded(scene, cam, config=RT)
+    settled = None
+    for f in range(bound + 2):
+        st.step(cam)
+        st.check()
+        got = st.rendered()
+        if all(np.array_equal(got.for_instance(i), pre.for_instance(i)) for i in range(scene.num_instances)):
+            settled = f
+            break
+    assert settled is not None and settled <= bound, (settled, bound)
+    assert st.history["forced_clusters"][-1] == 0
+
+
+def test_tight_budgets_hold_every_limit(scene):
+    tables = scene_tables(scene, to_device=False)
+    active_units = int(tables.group_units[~tables.group_persistent].sum())
+    persistent = int(tables.group_persistent.sum())
+    cams = path_cameras(scene, 45)
+    for budgets in (
+        dict(loads_per_frame=1),
+        dict(geometry_bytes=active_units * 16 // 10),
+        dict(resident_groups=persistent + 3),
+        dict(transfer_bytes_per_frame=int(tables.group_units.max()) * 16 + 16),
+        dict(resident_clusters=int(tables.group_clusters[tables.group_persistent].sum()) + 40),
+    ):
+        config = cfg(age_threshold=3)
+        st = js.Streamer(scene, config, config.budgets(**budgets))
+        for cam in cams:
+            s = st.step(cam)
+            st.check()
+        h = st.history
+        if "loads_per_frame" in budgets:
+            assert h["loads_served"].max() <= 1
+        if "geometry_bytes" in budgets:
+            assert h["geometry_bytes"].max() <= active_units * 16 // 10
+            assert h["load_fail_storage"].sum() > 0
+        if "resident_groups" in budgets:
+            assert h["resident_groups"].max() <= persistent + 3
+            assert h["load_fail_groups"].sum() > 0
+        if "transfer_bytes_per_frame" in budgets:
+            assert h["transfer_bytes"].max() <= budgets["transfer_bytes_per_frame"]
+            assert h["load_fail_transfer"].sum() > 0
+        if "resident_clusters" in budgets:
+            assert h["resident_clusters"].max() <= budgets["resident_clusters"]
+            assert h["load_fail_clusters"].sum() > 0
+        assert s["rendered_clusters"] > 0
+
+
+def test_determinism(scene):
+    cams = path_cameras(scene, 30)
+    a = js.replay(scene, cfg(age_threshold=3), cams)
+    b = js.replay(scene, cfg(age_threshold=3), cams)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_no_retrace_across_frames_cameras_and_budgets(scene):
+    cams = path_cameras(scene, 12)
+    config = cfg()
+    before = _replay._cache_size()
+    js.replay(scene, config, cams)
+    js.replay(scene, config, cams[::-1], budgets=config.budgets(loads_per_frame=3, geometry_bytes=1 << 20))
+    js.replay(scene, config, cams, pixel_error=4.0, budgets=config.budgets(age_threshold=2))
+    assert _replay._cache_size() - before == 1
+    # Stepping: each of the two jitted halves is traced once across frames and pixel errors.
+    st = js.Streamer(scene, config)
+    st._host = jax.jit(chex.assert_max_traces(host_step, n=1), static_argnames=("static",), donate_argnums=(0,))
+    st._device = jax.jit(
+        chex.assert_max_traces(device_step, n=1), static_argnames=("static", "shape"), donate_argnames=("carry",)
+    )
+    rng = np.random.default_rng(0)
+    for cam in cams:
+        st.step(cam, pixel_error=float(rng.uniform(0.5, 2)))
+
+
+def test_sweep_matches_replays(scene):
+    cams = path_cameras(scene, 24)
+    config = cfg(age_threshold=3)
+    settings = [dict(loads_per_frame=1), dict(loads_per_frame=8, geometry_bytes=1 << 16), dict()]
+    out = js.sweep(scene, settings, cams, config=config)
+    for setting, got in zip(settings, out):
+        want = js.replay(scene, config, cams, budgets=config.budgets(**setting))
+        for k in want:
+            assert np.array_equal(want[k], got[k]), (setting, k)
+
+
+def test_request_list_overflow_counts_true_demand(scene):
+    lo, hi = scene.bounds()
+    cam = js.Camera(eye=tuple((lo + hi) / 2 + [0.0, 0.5, 1.5]), target=tuple((lo + hi) / 2))
+    st = js.Streamer(scene, cfg(max_loads=2, max_unloads=1, latency_frames=1, age_threshold=0))
+    for _ in range(8):
+        s = st.step(cam)
+        st.check()
+    h = st.history
+    assert h["load_list_overflow"].any() and h["loads_requested"].max() > 2
+    assert h["loads_served"].max() <= 2
+
+
+def test_traversal_overflow_fails_loudly(scene):
+    lo, hi = scene.bounds()
+    cam = js.Camera(eye=tuple((lo + hi) / 2 + [0.0, 0.5, 1.5]), target=tuple((lo + hi) / 2))
+    tiny = RuntimeConfig(max_traversal_items=1 << 13, max_render_clusters=4)
+    st = js.Streamer(scene, StreamingConfig(runtime=tiny, latency_frames=1))
+    with pytest.raises(js.StreamingError, match="render_overflow"):
+        for _ in range(6):
+            st.step(cam)
+
+
+def test_latency_and_async_transfer(scene):
+    lo, hi = scene.bounds()
+    cam = js.Camera(eye=tuple((lo + hi) / 2 + [0.0, 0.5, 2.0]), target=tuple((lo + hi) / 2))
+    for latency in (1, 3):
+        st = js.Streamer(scene, cfg(latency_frames=latency))
+        for _ in range(latency + 2):
+            st.step(cam)
+        h = st.history
+        assert h["loads_requested"][0] > 0
+        assert np.all(h["loads_served"][:latency] == 0) and h["loads_served"][latency] > 0
+        assert h["active_groups"][latency] == h["loads_served"][latency]
+    # Asynchronous transfer: the update waits ceil(bytes / bandwidth) frames (at least one).
+    tables = scene_tables(scene, to_device=False)
+    bw = int(tables.group_units.max()) * 16 * 4
+    config = cfg(latency_frames=1, async_transfer=True, transfer_bandwidth=bw)
+    st = js.Streamer(scene, config)
+    for _ in range(24):
+        st.step(cam)
+        st.check()
+    h = st.history
+    first = int(np.flatnonzero(h["loads_served"])[0])
+    delay = max(1, -(-int(h["transfer_bytes"][first]) // bw))
+    assert h["active_groups"][first + delay - 1] == 0 and h["active_groups"][first + delay] > 0
+    assert h["pending_loads"][first] == h["loads_served"][first]
+
+
+def test_adaptive_error_under_pressure(scene):
+    tables = scene_tables(scene, to_device=False)
+    active_units = int(tables.group_units[~tables.group_persistent].sum())
+    lo, hi = scene.bounds()
+    c = (lo + hi) / 2
+    cams = js.CameraPath.orbit(center=tuple(c), radius=3.0, height=1.0, turns=2).cameras(120)
+    config = cfg(adaptive_error=True, latency_frames=1)
+    r = js.replay(scene, config, cams, pixel_error=1.0, budgets=config.budgets(geometry_bytes=active_units * 16 // 20))
+    assert r["pixel_error"].min() >= 1.0
+    assert r["pixel_error"].max() > 1.0
+    off = js.replay(scene, cfg(latency_frames=1), cams, pixel_error=1.0)
+    assert np.all(off["pixel_error"] == 1.0)
+
+
+def test_only_the_effects_the_scene_calls_for(scene):
+    st = js.Streamer(scene, cfg())
+    assert st.state.clas is None  # raster only: no CLAS sub-tree
+    cam = js.Camera(eye=(0.0, 1.0, 5.0), target=(0.0, 0.0, 0.0))
+    from jaxstream.host.streamer import frame_inputs
+
+    inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([cam]))
+
+    def host_hlo(config):
+        tables = scene_tables(scene)
+        s = js.Streamer(scene, config)
+        return (
+            jax.jit(host_step, static_argnames=("static",))
+            .lower(s.carry, tables, s.budgets, inp, static=s.static)
+            .compile()
+            .as_text()
+        )
+
+    off = host_hlo(cfg())
+    adaptive = host_hlo(cfg(adaptive_error=True))
+    asynchronous = host_hlo(cfg(async_transfer=True))
+    assert "1.02" in adaptive and "1.02" not in off
+    assert "0.995" in adaptive and "0.995" not in off
+    assert asynchronous.count("divide(") > off.count("divide(")
