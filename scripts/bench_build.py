@@ -408,11 +408,16 @@ def summary(data: dict) -> list[str]:
     lines = []
     ratios = [f"{n} {by_name[n]['ratio']:.1f}x" for n in RATIO_MESHES if n in by_name and "ratio" in by_name[n]]
     all_ratios = [r["ratio"] for r in results if "ratio" in r and r["file_triangles"] >= 10_000]
+    parts = []
     if ratios:
-        s = f"Build time against one whole-mesh 50% decimation: {', '.join(ratios)} (target 12x)"
-        if all_ratios:
-            s += f"; over the meshes of 10k triangles or more the ratio ranges {min(all_ratios):.1f}x to {max(all_ratios):.1f}x"
-        lines.append(s + ".")
+        parts.append(f"Build time against one whole-mesh 50% decimation: {', '.join(ratios)} (target 12x)")
+    if len(all_ratios) > 1:
+        parts.append(f"over the meshes of 10k triangles or more the ratio ranges {min(all_ratios):.1f}x to {max(all_ratios):.1f}x")
+    elif all_ratios:
+        parts.append(f"the build/decimation ratio of the one mesh of 10k triangles or more is {all_ratios[0]:.1f}x")
+    if parts:
+        s = "; ".join(parts)
+        lines.append(s[0].upper() + s[1:] + ".")
     shaky = [
         by_name[n] for n in RATIO_MESHES
         if n in by_name and "ratio_range" in by_name[n] and by_name[n]["ratio_range"][0] <= RATIO_LIMIT < by_name[n]["ratio_range"][1]
@@ -450,12 +455,13 @@ def summary(data: dict) -> list[str]:
         dec = {r["name"]: r["welded_triangles"] / r["timing"]["decimate"]["median"] for r in big}
         bld = {r["name"]: r["triangles_per_second"] for r in big}
         slow, fast = min(dec, key=dec.get), max(dec, key=dec.get)
-        lines.append(
-            f"The yardstick itself varies: on meshes of 10k triangles or more the decimation runs at "
-            f"{dec[slow] / 1000:.0f}k ({slow}) to {dec[fast] / 1000:.0f}k ({fast}) triangles/s, while the build runs at "
-            f"{min(bld.values()) / 1000:.0f}k to {max(bld.values()) / 1000:.0f}k input triangles/s, so a low ratio can "
-            "mean a slow decimation as much as a fast build."
-        )
+        if len(big) > 1:
+            lines.append(
+                f"The yardstick itself varies: on meshes of 10k triangles or more the decimation runs at "
+                f"{dec[slow] / 1000:.0f}k ({slow}) to {dec[fast] / 1000:.0f}k ({fast}) triangles/s, while the build runs at "
+                f"{min(bld.values()) / 1000:.0f}k to {max(bld.values()) / 1000:.0f}k input triangles/s, so a low ratio can "
+                "mean a slow decimation as much as a fast build."
+            )
     stuck = [r for r in results if r.get("quality", {}).get("carry", {}).get("stuck_triangles")]
     if stuck:
         lines.append(
@@ -709,11 +715,8 @@ def page(data: dict) -> str:
             out += ["Build failed: " + (r.get("error") or json.dumps(r.get("errors"))), ""]
             continue
         out += ["```", r["table"], "```"]
-        notes = r["quality"]["carry"]["notes"]
-        reasons = r["quality"]["carry"]["stuck_reasons"]
-        if reasons:
-            out.append("- stuck reasons: " + ", ".join(f"{k}={v}" for k, v in reasons.items()))
-        out += [f"- note: {n}" for n in notes]
+        # The report's notes already hold the builder's stuck reasons.
+        out += [f"- note: {n}" for n in r["quality"]["carry"]["notes"]]
         out.append("")
     return "\n".join(out).rstrip() + "\n"
 

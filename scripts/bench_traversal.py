@@ -259,18 +259,24 @@ def run(args) -> dict:
     flat = {}
     if not args.quick:
         scene_45k = grid_scene([big] * 16, 45_000, spacing)
-        cam45 = camera_for(scene_45k)
-        hier = bench_scene("45k hierarchical", scene_45k, cam45, args.repeat, numpy=False)
-        flat_ms, flat_count = flat_rule_ms(scene_45k, cam45, max(2, args.repeat // 3))
-        flat = {
-            "instances": 45_000,
-            "hierarchical_ms": hier["jax_ms"],
-            "flat_ms": flat_ms,
-            "speedup": flat_ms / hier["jax_ms"],
-            "same_count": flat_count == hier["rendered_clusters"] or hier["overflow"],
-            "rendered_clusters": hier["rendered_clusters"],
-        }
-        print(flat)
+        flat = {"instances": 45_000, "views": []}
+        # A view from inside the grid (heavy: millions of clusters) and one from outside it.
+        for label, scale in (("inside the grid", 0.6), ("outside the grid", 2.0)):
+            cam45 = camera_for(scene_45k, scale)
+            hier = bench_scene("45k hierarchical", scene_45k, cam45, args.repeat, numpy=False)
+            flat_ms, flat_count = flat_rule_ms(scene_45k, cam45, max(2, args.repeat // 3))
+            flat["views"].append(
+                {
+                    "view": label,
+                    "hierarchical_ms": hier["jax_ms"],
+                    "flat_ms": flat_ms,
+                    "speedup": flat_ms / hier["jax_ms"],
+                    "same_count": flat_count == hier["rendered_clusters"] or hier["overflow"],
+                    "rendered_clusters": hier["rendered_clusters"],
+                    "overflow": hier["overflow"],
+                }
+            )
+            print(flat["views"][-1])
     return {"info": info, "scenes": rows, "scaling": scaling, "far_instance": per_far, "flat_rule": flat, "radius": r}
 
 
@@ -335,10 +341,13 @@ def render(docs: Path) -> str:
             out.append("")
         if run_["flat_rule"]:
             f = run_["flat_rule"]
-            out.append(
-                f"Flat rule at {f['instances']} instances: {f['flat_ms']:.1f} ms versus {f['hierarchical_ms']:.1f} ms "
-                f"hierarchical ({f['speedup']:.1f}x), same cut: {f['same_count']}."
-            )
+            for v in f.get("views", [f]):
+                out.append(
+                    f"- Flat rule at {f['instances']} instances, view {v.get('view', '')}: {v['flat_ms']:.1f} ms versus "
+                    f"{v['hierarchical_ms']:.1f} ms hierarchical ({v['speedup']:.1f}x faster), "
+                    f"{v['rendered_clusters']} clusters{' (overflow)' if v.get('overflow') else ''}, "
+                    f"same cut: {v['same_count']}."
+                )
             out.append("")
         if cpu is not None and run_ is not cpu:
             out.append(f"Against JAX on the CPU run ({cpu['info']['cpu']}):")
