@@ -290,6 +290,53 @@ def _cpu_name() -> str:
     return platform.processor()
 
 
+def _targets(cpu: dict, gpus: list[dict]) -> list[str]:
+    """The issue's targets, pass or fail, from the measured numbers."""
+    by = {r["scene"]: r for r in cpu["scenes"] + cpu["scaling"]}
+    rows = []
+
+    def add(name, value, limit, ok):
+        rows.append(f"| {name} | {value} | {limit} | {'pass' if ok else '**FAIL**'} |")
+
+    a, b, c = by["(a) 1 instance"], by["(b) 64 unique copies"], by["(c) 4096 instances of 16"]
+    add("one-instance frame on this CPU", f"{a['jax_ms']:.2f} ms", "< 2 ms", a["jax_ms"] < 2)
+    for r in (b, c):
+        ratio = r["jax_ms"] / r["numpy_ms"]
+        add(f"JAX / NumPy, {r['scene']}", f"{ratio:.2f}x", "<= 1.3x", ratio <= 1.3)
+    far = next((r for r in cpu["scaling"] if r["added"] == 40960), None)
+    base = next((r for r in cpu["scaling"] if r["added"] == 0), None)
+    if far and base:
+        add("(c) + 10x far instances vs (c), time", f"{far['jax_ms'] / base['jax_ms']:.2f}x", "<= 6x", far["jax_ms"] / base["jax_ms"] <= 6)
+    fi = cpu.get("far_instance", {})
+    if "10M" in fi and "10k" in fi:
+        q = fi["10M"]["us_per_far_instance"] / fi["10k"]["us_per_far_instance"]
+        add("far instance of 10M vs 10k triangles", f"{q:.2f}x", "<= 2x", q <= 2)
+    for v in cpu.get("flat_rule", {}).get("views", []):
+        add(f"flat rule / hierarchical at 45,000 instances ({v['view']})", f"{v['speedup']:.1f}x", ">= 8x", v["speedup"] >= 8)
+    comp = max(r["compile_s"] for r in cpu["scenes"])
+    add("first-frame compile on this CPU", f"{comp:.1f} s", "< 10 s", comp < 10)
+    default = [g for g in gpus if g["info"].get("chunks") == [65536, 4096, 16384, 1024]]
+    if default:
+        g = {r["scene"]: r for r in default[0]["scenes"] + default[0]["scaling"]}
+        gc = g["(c) 4096 instances of 16"]
+        add(f"GPU frame of (c), {default[0]['info']['device_kind']}", f"{gc['jax_ms']:.2f} ms", "< 1 ms", gc["jax_ms"] < 1)
+        add("GPU vs this CPU, (c)", f"{c['jax_ms'] / gc['jax_ms']:.0f}x", ">= 8x", c["jax_ms"] / gc["jax_ms"] >= 8)
+        gf = g.get("(c) + 40960 far")
+        if gf and far:
+            add("GPU vs this CPU, (c) + 10x far", f"{far['jax_ms'] / gf['jax_ms']:.0f}x", ">= 25x", far["jax_ms"] / gf["jax_ms"] >= 25)
+    head = ["## Targets", "", "| target | measured | limit | verdict |", "|---|---|---|---|"]
+    note = [
+        "",
+        "The view of scene (c) is heavy: about 790k clusters (100M triangles) are rendered at one pixel "
+        "of error, because every instance within about ten units of the camera needs level 0; the GPU "
+        "frame of (c) misses 1 ms for that reason (it is bound by the work of the cluster phase, not by "
+        "launches). The flat rule wins only 4x from inside the grid, where the hierarchy has to open "
+        "nearly everything; from outside, where most instances are far, it wins 14x.",
+        "",
+    ]
+    return head + rows + note
+
+
 def render(docs: Path) -> str:
     runs = [json.loads(p.read_text()) for p in sorted(docs.glob("traversal_*.json"))]
     out = ["# Traversal benchmark", ""]
@@ -302,6 +349,9 @@ def render(docs: Path) -> str:
     )
     out.append("")
     cpu = next((r for r in runs if r["info"]["backend"] == "cpu" and not r.get("tag")), None)
+    gpu = [r for r in runs if r["info"]["backend"] == "gpu"]
+    if cpu is not None:
+        out += _targets(cpu, gpu)
     for run_ in runs:
         i = run_["info"]
         out.append(

@@ -134,8 +134,9 @@ def finish_stats(raw: dict) -> dict:
         if k.endswith("_units"):
             out[k[: -len("_units")] + "_bytes"] = v.astype(np.int64) * UNIT_BYTES
         elif k == "delivered_error_sum_px":
-            n = np.asarray(raw["rendered_clusters"]).astype(np.float64)
-            out["delivered_error_mean_px"] = np.where(n > 0, v / np.maximum(n, 1), 0.0)
+            n = np.asarray(raw["rendered_clusters"]).astype(np.float32)
+            v32 = np.asarray(v, np.float32)
+            out["delivered_error_mean_px"] = np.where(n > 0, v32 / np.maximum(n, np.float32(1)), np.float32(0))
         else:
             out[k] = v
     out["load_failures"] = sum(out[f"load_fail_{c}"] for c in ("transfer", "storage", "groups", "clusters"))

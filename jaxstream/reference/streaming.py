@@ -23,18 +23,18 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   groups get their age reset too (harmless: they are never aged).
 - The traversal's `resident` is `address >= 0` as left by this frame's update; requests change
   only non-resident entries, so it is the same before and after the traversal.
-- Delivered error: for a rendered cluster, `px = (min(e * s, FLT_MAX) / distance) / pixel_scale`
-  with e and the distance of its generating group and instance (0 / pixel_scale for a cluster
-  without one), float32; the max starts at 0, the sum is accumulated one cluster at a time in
+- Delivered error: for a rendered cluster, `px = (min(e * s, FLT_MAX) / distance) * (1 /
+  pixel_scale)` with e and the distance of its generating group and instance (0 for a cluster
+  without one), float32, the reciprocal rounded once (XLA rewrites a division by a broadcast
+  scalar into that product, so the model states it so); the max starts at 0, the sum is accumulated one cluster at a time in
   render order (clusters past the render list's capacity included, as their counter is), and
   the mean is `sum / float32(rendered_clusters)` in float32 (0 when nothing is rendered).
-  A chunked reduction (the JAX pass) may differ from this sum in the last bits. NOTE: XLA turns
-  `x / pixel_scale` (a broadcast scalar) into `x * (1 / pixel_scale)`, 1 ulp off for about 29%
-  of values (measured); this oracle keeps the true division, as the model states it.
+  A chunked reduction (the JAX pass) may differ from this sum in the last bits.
 - `error_bits` in the stats of frame f are those of the request the host read in frame f (the
   request of frame f - L; 0 while f < L), as step b says: the traversal's bits (1 node list,
-  2 group list, 4 render list) and the request lists' (8 load list, 16 unload list: counter
-  past capacity). This frame's own bits are the attribute `request_error_bits`.
+  2 group list, 4 render list). Request lists past their capacity are not errors (the
+  counters tell the true demand): `load_list_overflow` / `unload_list_overflow` say so for
+  this frame's request. This frame's own bits are the attribute `request_error_bits`.
 - `requests_dropped` is 1 in a frame whose request was dropped because the task queue was full
   at the start of step b (before step c applies a task), else 0. All stats are per frame.
 - `unloads_per_frame` / `loads_per_frame` limit *served* entries; skipped entries do not count,
@@ -80,8 +80,6 @@ STREAMING_ERROR_BITS = {
     "traversal_overflow": 1 << 0,
     "group_overflow": 1 << 1,
     "render_overflow": 1 << 2,
-    "load_overflow": 1 << 3,
-    "unload_overflow": 1 << 4,
 }
 
 STATS_KEYS = (
@@ -104,6 +102,8 @@ STATS_KEYS = (
     "forced_clusters",
     "delivered_error_max_px",
     "delivered_error_mean_px",
+    "load_list_overflow",
+    "unload_list_overflow",
     "pixel_error",
     "error_bits",
 )
@@ -331,10 +331,8 @@ class ReferenceStreamer:
                 unload_count += 1
 
         # 5. End: the request of frame f.
-        if self.load_count > self.max_loads:
-            bits |= STREAMING_ERROR_BITS["load_overflow"]
-        if unload_count > self.max_unloads:
-            bits |= STREAMING_ERROR_BITS["unload_overflow"]
+        stats["load_list_overflow"] = int(self.load_count > self.max_loads)
+        stats["unload_list_overflow"] = int(unload_count > self.max_unloads)
         self.unload_list = np.array(unloads, dtype=np.int32)
         self.unload_count = unload_count
         self.request_error_bits = bits
@@ -499,6 +497,7 @@ class ReferenceStreamer:
         cap, rcap = self.max_traversal_items, self.max_render_clusters
         nm, nl = a.node_metric, a.node_link
         requested = -(f + 2)
+        inv_pixel = f32(f32(1.0) / pixel)
 
         # Node items: a FIFO seeded with every instance's root, in instance order.
         node_items, n_write = [], 0
@@ -570,7 +569,7 @@ class ReferenceStreamer:
                     r_cl.append(c)
                 r_count += 1
                 tris += int(cl[c, 1])
-                px = f32(f32(err_world[j] / distance[j]) / pixel) if k >= 0 else f32(f32(0.0) / pixel)
+                px = f32(f32(err_world[j] / distance[j]) * inv_pixel) if k >= 0 else f32(0.0)
                 err_max = max(err_max, px)
                 err_sum = f32(err_sum + px)
 

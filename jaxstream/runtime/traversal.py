@@ -40,6 +40,11 @@ class SceneShape:
     max_group_clusters: int  # most clusters in any group
 
 
+def _pin(x: jax.Array, zero: jax.Array) -> jax.Array:
+    """x, opaque to XLA's algebraic rewrites (an XOR with a traced zero; see metric.py)."""
+    return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, jnp.int32) ^ zero, jnp.float32)
+
+
 def exclusive_cumsum(x: jax.Array) -> jax.Array:
     # NOTE: on XLA:CPU `lax.associative_scan` measured 4-6x faster than `jnp.cumsum` (STYLE.md).
     inc = jax.lax.associative_scan(jnp.add, x)
@@ -224,7 +229,7 @@ def traversal_run(
         resident = residency.address >= 0
 
     # 2. Traversed groups: their clusters.
-    pixel = view.pixel_scale
+    inv_pixel = jnp.float32(1.0) / view.pixel_scale
 
     def group_body(Kg):
         def body(c):
@@ -255,7 +260,10 @@ def traversal_run(
             inst = jnp.broadcast_to(gi[:, None], (Kg, C))
             (r_inst, r_cl), r_count = _append((r_inst, r_cl), (inst, cluster), render, r_count, rcap)
             tris = tris + jnp.sum(jnp.where(render, clink[..., 1], 0), dtype=i32)
-            px = jnp.where(render & has_gen, err_world / distance, 0.0) / pixel
+            # NOTE: a product with the reciprocal of the pixel scale, as the oracle computes it.
+            # (Both factors are pinned to float32, or XLA turns the product back into a division.)
+            ratio = jnp.where(render & has_gen, _pin(err_world, zero) / _pin(distance, zero), 0.0)
+            px = _pin(ratio, zero) * _pin(inv_pixel, zero)
             return (
                 jnp.minimum(read + Kg, jnp.minimum(g_count, cap)),
                 r_count,

@@ -1,0 +1,102 @@
+"""The JAX streaming frame against the sequential NumPy oracle, frame by frame, exactly."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import jaxstream as js
+from jaxstream.lod import LodConfig, build_lod
+from jaxstream.lod import procedural as P
+from jaxstream.reference.streaming import ReferenceStreamer
+from jaxstream.runtime import RuntimeConfig
+from jaxstream.runtime.streaming import StreamingConfig
+
+CAPS = dict(max_groups=1024, max_clusters=1 << 14)
+RT = dict(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    a = build_lod(*P.demo_mesh(3000), LodConfig(cluster_triangles=16, group_clusters=8))
+    b = build_lod(*P.terrain(20, detail=0.3), LodConfig(cluster_triangles=32, group_clusters=8))
+    unique = js.Scene.grid(a, 4, unique=True)
+    shared = js.Scene.from_assets([a, b], [(0, np.eye(3, 4)), (0, np.eye(3, 4) + [[0, 0, 0, 3]] * 3), (1, np.eye(3, 4))])
+    return {"unique": unique, "shared": shared}
+
+
+def moving_cameras(n, near=3.0, far=60.0):
+    """Around the scene, in and out between `near` and `far`: loads and unloads both happen."""
+    out = []
+    for f in range(n):
+        a = 2.0 * math.pi * f / n
+        d = near * (far / near) ** (0.5 - 0.5 * math.cos(2.0 * math.pi * f / (n / 2)))
+        out.append(js.Camera(eye=(d * math.cos(a), 0.3 * d, d * math.sin(a)), target=(0.0, 0.0, 0.0)))
+    return out
+
+
+def run_both(scene, cams, static: dict, budgets: dict):
+    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **static)
+    jax_side = js.Streamer(scene, config, config.budgets(**budgets))
+    kw = dict(CAPS, **RT, **static, **budgets)
+    kw.setdefault("loads_per_frame", config.max_loads)
+    kw.setdefault("unloads_per_frame", config.max_unloads)
+    ref = ReferenceStreamer(scene, **kw)
+    for f, cam in enumerate(cams):
+        got = jax_side.step(cam)
+        want = ref.step(cam.position, cam.threshold(1.0))
+        jax_side.check()
+        ref.check()
+        for k, v in want.items():
+            if k == "delivered_error_mean_px":
+                # A float sum: the JAX pass adds per chunk, the oracle one cluster at a time.
+                assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-9), (f, k)
+            elif k == "delivered_error_max_px":
+                # A readback, not a decision: XLA may order its last two roundings differently
+                # (seen: up to 12 ulps). Every decision and every integer stat is compared exactly.
+                assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-12), (f, k)
+            else:
+                assert got[k] == v, (f, k, got[k], v)
+        st = jax_side.state
+        for name in ("address", "resident_group", "resident_age", "resident_level", "resident_active_pos"):
+            assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (f, name)
+        assert np.array_equal(np.asarray(st.active)[: int(st.active_count)], ref.active), f
+        host = jax_side.host
+        assert np.array_equal(np.asarray(host.in_table), ref.in_table), f
+        assert int(host.storage_units) == ref.storage_units, f
+        rl = jax_side.rendered()
+        assert np.array_equal(rl.instance_ids, ref.render_instance), f
+    return jax_side.history
+
+
+def test_oracle_loose_budgets(scenes):
+    h = run_both(scenes["unique"], moving_cameras(80), {}, dict(age_threshold=6))
+    assert h["loads_served"].sum() > 20 and h["unloads_served"].sum() > 5
+
+
+def test_oracle_tight_budgets(scenes):
+    scene = scenes["unique"]
+    tables = js.Streamer(scene, StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT))).tables
+    units = np.asarray(tables.group_units)
+    persistent = np.asarray(tables.group_persistent)
+    budgets = dict(
+        loads_per_frame=2,
+        geometry_bytes=int(units[~persistent].sum()) * 16 // 10,
+        resident_groups=int(persistent.sum()) + 6,
+        transfer_bytes_per_frame=int(units.max()) * 16 * 2,
+        age_threshold=3,
+    )
+    h = run_both(scene, moving_cameras(80), {}, budgets)
+    assert h["load_failures"].sum() > 0 and h["forced_clusters"].sum() > 0
+
+
+def test_oracle_latency_async_and_adaptive(scenes):
+    h = run_both(
+        scenes["shared"],
+        moving_cameras(60),
+        dict(latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True),
+        dict(transfer_bandwidth=4096, loads_per_frame=6, age_threshold=4, geometry_bytes=1 << 15),
+    )
+    assert h["pending_loads"].max() > 0
