@@ -93,6 +93,75 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    import csv
+
+    import numpy as np
+
+    from .host.streamer import replay_chunked
+    from .runtime import RuntimeConfig
+    from .runtime.streaming import StreamingConfig
+
+    scene = _load_scene(args.scene)
+    path = _load_path(scene, args.path)
+    config = StreamingConfig(
+        geometry_bytes=int(args.geometry_mb * (1 << 20)),
+        transfer_bytes_per_frame=int(args.transfer_mb * (1 << 20)),
+        max_loads=args.max_loads,
+        age_threshold=args.age_threshold,
+        latency_frames=args.latency,
+        async_transfer=args.async_transfer,
+        adaptive_error=args.adaptive_error,
+        runtime=RuntimeConfig(),
+    )
+    cams = path.cameras(args.frames, height=args.height, width=args.width)
+    print(
+        f"jaxstream replay: {scene.num_instances} instances of {scene.num_geometries} geometries "
+        f"({scene.total_triangles:,} triangles), {args.frames} frames, pixel error {args.pixel_error}, "
+        f"geometry budget {args.geometry_mb:g} MiB"
+    )
+    t0 = time.perf_counter()
+    hist = replay_chunked(scene, config, cams, pixel_error=args.pixel_error, progress=not args.quiet)
+    seconds = time.perf_counter() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = list(hist)
+    with open(out / "frames.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(keys)
+        for row in zip(*(hist[k].tolist() for k in keys)):
+            w.writerow(row)
+    summary = replay_summary(hist, scene)
+    (out / "frames.json").write_text(json.dumps({k: hist[k].tolist() for k in keys}))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    width = max(len(k) for k in summary)
+    for k, v in summary.items():
+        print(f"  {k:<{width}}  {v}")
+    print(f"{args.frames} frames in {seconds:.1f} s (compiling included); per-frame statistics in {out}/frames.csv, .json")
+    return 0
+
+
+def replay_summary(hist: dict, scene) -> dict:
+    """The few numbers a person wants first from a replay."""
+    import numpy as np
+
+    forced = np.asarray(hist["forced_clusters"])
+    nz = np.flatnonzero(forced > 0)
+    settled = 0 if nz.size == 0 else int(nz[-1]) + 1
+    return {
+        "peak geometry MiB (active groups)": round(float(np.max(hist["geometry_bytes"])) / (1 << 20), 3),
+        "peak resident groups": int(np.max(hist["resident_groups"])),
+        "loads served / requested": f"{int(np.sum(hist['loads_served']))} / {int(np.sum(hist['loads_requested']))}",
+        "unloads served / requested": f"{int(np.sum(hist['unloads_served']))} / {int(np.sum(hist['unloads_requested']))}",
+        "load failures (transfer, storage, groups, clusters)": ", ".join(
+            str(int(np.sum(hist[f"load_fail_{c}"]))) for c in ("transfer", "storage", "groups", "clusters")
+        ),
+        "frames until the detail settled": settled if settled < forced.size else "never (still missing detail at the end)",
+        "worst delivered error px": round(float(np.max(hist["delivered_error_max_px"])), 3),
+        "mean rendered triangles": int(np.mean(hist["rendered_triangles"])),
+    }
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxstream",
@@ -124,6 +193,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-traversal-items", type=int, default=1 << 20)
     p.add_argument("--max-render-clusters", type=int, default=1 << 20)
     p.set_defaults(run=_cmd_preview)
+
+    r = sub.add_parser("replay", help="stream a camera path through a scene under budgets (the main job)")
+    r.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
+    r.add_argument("--path", help="camera path in the sample's format (default: the scene's own path)")
+    r.add_argument("--frames", type=int, default=240)
+    r.add_argument("--out", default="jaxstream_out", help="folder for frames.csv, frames.json, summary.json")
+    r.add_argument("--pixel-error", type=float, default=1.0)
+    r.add_argument("--geometry-mb", type=float, default=2048.0, help="geometry storage budget (default 2 GiB)")
+    r.add_argument("--transfer-mb", type=float, default=32.0, help="upload budget per frame (default 32 MiB)")
+    r.add_argument("--max-loads", type=int, default=128)
+    r.add_argument("--age-threshold", type=int, default=16)
+    r.add_argument("--latency", type=int, default=2, help="frames between a request and the host reading it")
+    r.add_argument("--async-transfer", action="store_true")
+    r.add_argument("--adaptive-error", action="store_true")
+    r.add_argument("--height", type=int, default=1080)
+    r.add_argument("--width", type=int, default=1920)
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(run=_cmd_replay)
     return parser
 
 

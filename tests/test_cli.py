@@ -85,3 +85,28 @@ def test_missing_mesh_file_is_one_line_error(tmp_path, capsys):
     assert "no-such-mesh.obj" in error_lines[0]
     assert "Traceback" not in captured.err + captured.out
     assert not (tmp_path / "never.lod.npz").exists()
+
+
+def test_preview_and_replay_on_a_saved_asset(tmp_path, capsys):
+    from jaxstream.lod import build_lod
+    from jaxstream.lod.assetio import save_asset
+    from jaxstream.lod.procedural import demo_mesh
+
+    asset = tmp_path / "small.lod.npz"
+    save_asset(build_lod(*demo_mesh(2_000)), asset)
+    assert main(["preview", str(asset), "--frames", "3"]) == 0
+    text = capsys.readouterr().out
+    assert "clusters" in text and text.count("\n") >= 5
+    out = tmp_path / "run"
+    assert main(["replay", str(asset), "--frames", "12", "--out", str(out), "--quiet", "--geometry-mb", "0.05"]) == 0
+    text = capsys.readouterr().out
+    assert "loads served / requested" in text and "frames until the detail settled" in text
+    import csv
+    import json
+
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == 12 and "geometry_bytes" in rows[0]
+    assert max(int(r["geometry_bytes"]) for r in rows) <= 0.05 * (1 << 20)
+    frames = json.loads((out / "frames.json").read_text())
+    assert len(frames["loads_served"]) == 12
+    assert json.loads((out / "summary.json").read_text())["peak resident groups"] >= 1

@@ -31,7 +31,7 @@ from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
 from .plan import HostState, host_begin, init_host
 
-__all__ = ["Streamer", "replay", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
+__all__ = ["Streamer", "replay", "replay_chunked", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
 
 
 class StreamingError(RuntimeError):
@@ -256,6 +256,36 @@ def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error
     carry = initial_carry(arrays, tables, static)
     _, raw = _replay(arrays, tables, carry, frame_inputs(list(cameras), pixel_error), budgets, static, scene_shape(scene))
     return finish_stats(jax.device_get(raw))
+
+
+def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None, chunk=64, progress=False) -> dict:
+    """`replay` in compiled chunks of `chunk` frames carried over, with a progress bar; the same
+    results as `replay` (at most two compiled lengths: the chunk and the remainder)."""
+    config = config or StreamingConfig()
+    cameras = list(cameras)
+    tables_np = scene_tables(scene, to_device=False)
+    static = config.static(tables_np)
+    budgets = budgets if budgets is not None else config.budgets()
+    _check_budgets(budgets, static)
+    arrays, tables, shape = scene_arrays(scene), scene_tables(scene), scene_shape(scene)
+    carry = initial_carry(arrays, tables, static)
+    inputs = frame_inputs(cameras, pixel_error)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cameras), unit="frame", desc="replay")
+    parts = []
+    for start in range(0, len(cameras), chunk):
+        part = jax.tree_util.tree_map(lambda x: x[start : start + chunk], inputs)
+        carry, raw = _replay(arrays, tables, carry, part, budgets, static, shape)
+        parts.append(jax.device_get(raw))
+        if bar is not None:
+            bar.update(int(part.eye.shape[0]))
+    if bar is not None:
+        bar.close()
+    raw = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return finish_stats(raw)
 
 
 @partial(jax.jit, static_argnames=("static", "shape"))
