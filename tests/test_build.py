@@ -270,11 +270,22 @@ def test_stuck_policies_both_build_valid_assets():
             assert not check.problems(select_clusters(a, eye, thr)), policy
 
 
-def test_determinism():
+def test_determinism_and_worker_processes():
+    """fast-simplification keeps global state, so parallel builds use processes; the result
+    does not depend on how many."""
     v, f = P.demo_mesh(3_000)
     a, b = build_lod(v, f), build_lod(v, f)
+    c = build_lod(v, f, LodConfig(processes=2))
     for name, arr in a.arrays().items():
         assert np.array_equal(arr, getattr(b, name)), name
+        assert np.array_equal(arr, getattr(c, name)), name
+
+
+def test_public_io_names():
+    import jaxstream.lod as lod
+
+    assert callable(lod.load_mesh) and callable(lod.save_asset) and callable(lod.load_asset)
+    assert callable(lod.build_lod_file)
 
 
 # ----------------------------------------------------------------------------- bad input

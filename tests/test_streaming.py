@@ -165,6 +165,8 @@ def test_request_list_overflow_counts_true_demand(scene):
     h = st.history
     assert h["load_list_overflow"].any() and h["loads_requested"].max() > 2
     assert h["loads_served"].max() <= 2
+    assert h["unload_list_overflow"].any() and h["unloads_requested"].max() > 1
+    assert h["unloads_served"].max() <= 1
 
 
 def test_traversal_overflow_fails_loudly(scene):
