@@ -127,6 +127,8 @@ def summary(stats: dict) -> dict:
     n = forced.size
     requested = int(np.sum(stats["loads_requested"], dtype=np.int64))
     served = int(np.sum(stats["loads_served"], dtype=np.int64))
+    err = np.asarray(stats["delivered_error_max_px"])
+    complete = (forced == 0) & (np.asarray(stats["error_bits"]) == 0)
     return {
         "frames": n,
         "peak_resident_groups": int(np.max(stats["resident_groups"])),
@@ -140,6 +142,8 @@ def summary(stats: dict) -> dict:
         "settled_frame": (0 if nz.size == 0 else (int(nz[-1]) + 1 if nz[-1] < n - 1 else None)),
         "frames_with_forced": int(nz.size),
         "worst_error_px": float(np.max(stats["delivered_error_max_px"])),
+        # ... over the frames with nothing forced and no overflow (the cut the budgets allow).
+        "worst_error_px_complete": float(np.max(err[complete], initial=0.0)),
         "peak_rendered_clusters": int(np.max(stats["rendered_clusters"])),
         # This frame's own traversal bits (render list full: detail dropped that frame).
         "overflow_frames": int(np.count_nonzero(stats["error_bits"])),
@@ -231,6 +235,7 @@ def oracle(scene, cams, history: dict, seconds: float, max_frames: int) -> dict:
     ref = ReferenceStreamer(scene)  # its defaults are StreamingConfig's and RuntimeConfig's
     t0 = time.perf_counter()
     mismatches: set[str] = set()
+    mean_rel = 0.0  # largest relative difference of the mean delivered error (a float sum)
     n = 0
     for f, cam in enumerate(cams[:max_frames]):
         want = ref.step(cam.position, cam.threshold(1.0), 1.0, cam.near)
@@ -240,8 +245,13 @@ def oracle(scene, cams, history: dict, seconds: float, max_frames: int) -> dict:
                 mismatches.add(f"{k} (missing in the Streamer's stats)")
                 continue
             got = history[ORACLE_KEYS.get(k, k)][f]
-            if k in ("delivered_error_mean_px", "delivered_error_max_px"):
-                ok = np.isclose(got, v, rtol=1e-5, atol=1e-9)  # float readbacks, not decisions
+            if k == "delivered_error_mean_px":
+                # A float32 sum: the JAX pass adds per chunk, the oracle one cluster at a time,
+                # so over 10^4-10^6 clusters they part in more than the last bits.
+                mean_rel = max(mean_rel, abs(float(got) - float(v)) / max(abs(float(v)), 1e-30))
+                ok = np.isclose(got, v, rtol=1e-3, atol=1e-9)
+            elif k == "delivered_error_max_px":
+                ok = np.isclose(got, v, rtol=1e-5, atol=1e-9)  # a readback, not a decision
             else:
                 ok = got == v
             if not ok:
@@ -255,6 +265,7 @@ def oracle(scene, cams, history: dict, seconds: float, max_frames: int) -> dict:
         "fps": n / run_s,
         "stopped_by_time": n < min(max_frames, len(cams)),
         "mismatched_keys": sorted(mismatches),
+        "mean_error_max_rel_diff": mean_rel,
     }
 
 
@@ -323,7 +334,7 @@ def machine() -> dict:
 
 def run(args) -> dict:
     info = machine()
-    info.update(frames=args.frames, step_frames=args.step_frames, numpy=not args.no_numpy)
+    info.update(frames=args.frames, step_frames=args.step_frames, oracle=not args.no_numpy)
     print(info, flush=True)
     big = bt.asset("demo100k", 100_000)
     rows = []
@@ -440,8 +451,8 @@ def _run_section(run_: dict, cpu: dict | None) -> list[str]:
     out += [
         "| scene | frames | peak resident groups | peak geometry MiB | loads served / requested | unloads served "
         "| load failures | settled at frame | frames with forced clusters | worst delivered error px "
-        "| peak rendered clusters | frames over the render list |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| ... on complete frames | peak rendered clusters | frames over the render list |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in run_["scenes"]:
         s = r["summary"]
@@ -451,8 +462,15 @@ def _run_section(run_: dict, cpu: dict | None) -> list[str]:
             f"| {r['scene']} | {s['frames']} | {s['peak_resident_groups']} | {s['peak_geometry_bytes'] / 2**20:.1f} "
             f"| {s['loads_served']} / {s['loads_requested']} ({100 * ratio:.0f}%) | {s['unloads_served']} "
             f"| {s['load_failures']} | {settled} | {s['frames_with_forced']} | {s['worst_error_px']:.2f} "
-            f"| {s['peak_rendered_clusters']} | {s['overflow_frames']} |"
+            f"| {s.get('worst_error_px_complete', float('nan')):.2f} | {s['peak_rendered_clusters']} | {s['overflow_frames']} |"
         )
+    out += [
+        "",
+        "Loads requested count a group again in every frame it is missing, so while a load is in flight "
+        "(latency 2 frames) or waits for the per-frame budget it is requested several times. A frame is "
+        "*complete* when nothing is forced (no cluster stands in for missing finer detail) and its render "
+        "list did not overflow; the worst error on the other frames is the transient of detail not yet loaded.",
+    ]
     checks = []
     for r in run_["scenes"]:
         if "stepping" not in r:
@@ -466,20 +484,39 @@ def _run_section(run_: dict, cpu: dict | None) -> list[str]:
             + (
                 f"; oracle stats equal over its {r['oracle']['frames']} frames: "
                 + ("yes" if not r["oracle"]["mismatched_keys"] else "no, " + ", ".join(r["oracle"]["mismatched_keys"]))
+                + f" (the mean delivered error, a float32 sum, within {r['oracle'].get('mean_error_max_rel_diff', float('nan')):.1e} relative)"
                 if "oracle" in r
                 else ""
             )
         )
     out += ["", "Checks made in the same run:", ""] + checks + [""]
+    over = [r for r in run_["scenes"] if r["summary"]["overflow_frames"]]
+    if over:
+        out += [
+            "Frames over the render list: on "
+            + ", ".join(f"{r['scene']} ({r['summary']['overflow_frames']} of {r['summary']['frames']})" for r in over)
+            + " the flythrough's low pass needs more than the default 2^20 render clusters "
+            f"(peak {max(r['summary']['peak_rendered_clusters'] for r in over)}); those frames drop detail and set "
+            "`render_overflow`. `replay` records it; `Streamer.step` raises `StreamingError` when the host reads it back "
+            "(L frames later), after recording the frame, and the benchmark goes on stepping.",
+            "",
+        ]
     if cpu is not None and run_ is not cpu:
         by_cpu = {r["scene"]: r for r in cpu["scenes"]}
-        out += [f"Against the CPU run ({cpu['info']['cpu']}, replay fps):", ""]
+        out += [f"Against the CPU run ({cpu['info']['cpu']}): speed-ups, and whether the streaming decisions agree:", ""]
         for r in run_["scenes"]:
             c = by_cpu.get(r["scene"])
             if c:
+                # Every integer of the summary (loads, peaks, settled frame, overflows) must be equal:
+                # the frame is deterministic, so backends may differ only in float readbacks.
+                differ = [k for k, v in r["summary"].items() if isinstance(v, int) and c["summary"].get(k) != v]
+                same = "same decisions" if r["summary"]["frames"] == c["summary"]["frames"] and not differ else (
+                    "different frames" if r["summary"]["frames"] != c["summary"]["frames"] else "differ in " + ", ".join(differ)
+                )
                 out.append(
                     f"- {r['scene']}: replay {r['replay']['fps'] / c['replay']['fps']:.1f}x"
                     + (f", stepping {r['stepping']['fps'] / c['stepping']['fps']:.1f}x" if "stepping" in r and "stepping" in c else "")
+                    + f"; summary: {same}"
                 )
         out.append("")
     mem = next((r for r in run_["scenes"] if r["scene"] == C_NAME and "memory" in r), None)
@@ -513,6 +550,10 @@ def render(docs: Path) -> str:
         "(input building, readback, stats, Python) over its total. Oracle: `ReferenceStreamer`, the sequential "
         "NumPy model, on the start of the stepping path, with a time limit. State memory: the leaves of the "
         "device `StreamingState` and the `HostState` (the traversal's Workspace is scratch and counted apart).",
+        "",
+        "Blocking after each jitted half (for the host share) takes away the overlap that asynchronous dispatch "
+        "gives plain stepping (the next call is queued while the device still works), so the instrumented frame can "
+        "be slower than the plain one and its host share is an upper bound.",
         "",
     ]
     cpu = next((r for r in runs if r["info"]["backend"] == "cpu"), None)
