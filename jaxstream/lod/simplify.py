@@ -216,7 +216,9 @@ def deviation_bound(
 
     def fans(faces: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         corner_v = faces.reshape(-1)
-        order = np.argsort(corner_v, kind="stable")
+        # NOTE: a stable sort of uint16 keys is a radix sort, about 10x faster than of int64.
+        keys = corner_v.astype(np.uint16) if size <= 1 << 16 else corner_v
+        order = np.argsort(keys, kind="stable")
         tri = order // 3
         cnt = np.bincount(corner_v, minlength=size)
         start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
