@@ -94,12 +94,11 @@ def scenes(big) -> list[tuple[str, js.Scene, js.CameraPath, bool]]:
 # ----------------------------------------------------------------------------- replay
 
 
-def timed_replay(scene, cams, repeat_below_s: float = 2.0) -> dict:
-    """Compile `_replay` for len(cams) frames apart, then time the compiled call (several
-    runs, median, when one is short). Returns timings and the per-frame stats."""
+def compile_replay(scene, cams):
+    """`_replay` for len(cams) frames, lowered and compiled apart. Returns (run, compile
+    seconds); run() times one compiled call and returns (seconds, per-frame stats)."""
     cfg = config()
-    tables_np = scene_tables(scene, to_device=False)
-    static = cfg.static(tables_np)
+    static = cfg.static(scene_tables(scene, to_device=False))
     budgets = cfg.budgets()
     arrays, tables, shape = scene_arrays(scene), scene_tables(scene), scene_shape(scene)
     carry = initial_carry(arrays, tables, static)
@@ -107,15 +106,25 @@ def timed_replay(scene, cams, repeat_below_s: float = 2.0) -> dict:
     t = time.perf_counter()
     compiled = _replay.lower(arrays, tables, carry, inputs, budgets, static, shape).compile()
     compile_s = time.perf_counter() - t
-    runs = []
-    while True:
+
+    def run():
         t = time.perf_counter()
         out = jax.block_until_ready(compiled(arrays, tables, carry, inputs, budgets))
-        runs.append(time.perf_counter() - t)
+        return time.perf_counter() - t, finish_stats(jax.device_get(out[1]))
+
+    return run, compile_s
+
+
+def timed_replay(scene, cams, repeat_below_s: float = 2.0) -> dict:
+    """Compile apart, then time the compiled call (median of up to 3 runs when one is
+    short). Returns timings and the per-frame stats."""
+    run, compile_s = compile_replay(scene, cams)
+    runs = []
+    while True:
+        t, stats = run()
+        runs.append(t)
         if runs[0] >= repeat_below_s or len(runs) == 3:
             break
-    stats = finish_stats(jax.device_get(out[1]))
-    del out
     run_s = float(np.median(runs))
     return {"frames": len(cams), "compile_s": compile_s, "run_s": run_s, "fps": len(cams) / run_s, "stats": stats}
 
@@ -186,37 +195,70 @@ def step_all(streamer, cams) -> tuple[list[float], int]:
     return times, raised
 
 
-def stepping(scene, cams) -> dict:
+def side_by_side(scene, cams, rounds: int) -> dict:
+    """The compiled replay and stepping over the same cameras, alternated `rounds` times
+    (this machine is noisy: the targets use the median of the per-round ratios). Each round:
+    one compiled replay, a plain stepped run, and a stepped run with the jitted halves timed."""
+    n = len(cams)
+    replay_run, compile_s = compile_replay(scene, cams)
     cfg = config()
-    warm = js.Streamer(scene, cfg)
     t = time.perf_counter()
-    step_all(warm, cams[:1])  # compiles both jitted halves (shared by every Streamer)
+    step_all(js.Streamer(scene, cfg), cams[:1])  # compiles both jitted halves (shared by every Streamer)
     first_s = time.perf_counter() - t
-    plain = js.Streamer(scene, cfg)
-    times, raised = step_all(plain, cams)
+    per = []
+    for k in range(rounds):
+        r_s, r_stats = replay_run()
+        plain = js.Streamer(scene, cfg)
+        times, raised = step_all(plain, cams)
+        timed = TimedStreamer(scene, cfg)
+        total = float(np.sum(step_all(timed, cams)[0]))
+        per.append(
+            {
+                "replay_fps": n / r_s,
+                "stepping_fps": n / float(np.sum(times)),
+                "instrumented_fps": n / total,
+                "host_share": (total - timed.jit_s) / total,
+                "host_ms_per_frame": (total - timed.jit_s) / n * 1e3,
+            }
+        )
+        if k == 0:
+            first = dict(stats=r_stats, plain=plain, times=times, raised=raised)
     try:
-        plain.check()
+        first["plain"].check()
         invariants = True
     except StreamingError as e:
         invariants = str(e)
-    timed = TimedStreamer(scene, cfg)
-    t_times, _ = step_all(timed, cams)
-    total = float(np.sum(t_times))
-    return {
-        "frames": len(cams),
-        "first_step_s": first_s,
-        "run_s": float(np.sum(times)),
-        "fps": len(cams) / float(np.sum(times)),
-        "frame_ms_median": float(np.median(times)) * 1e3,
-        "frame_s": [float(x) for x in times],
-        "instrumented_fps": len(cams) / total,
-        "host_share": (total - timed.jit_s) / total,
-        "host_ms_per_frame": (total - timed.jit_s) / len(cams) * 1e3,
-        "raised_frames": raised,
-        "invariants": invariants,
-        "history": plain.history,
-        "memory": state_memory(plain),
+
+    def med(key):
+        return float(np.median([p[key] for p in per]))
+
+    ratios = [p["replay_fps"] / p["stepping_fps"] for p in per]
+    differ = same_stats(first["stats"], first["plain"].history)
+    replay = {
+        "frames": n,
+        "compile_s": compile_s,
+        "fps": med("replay_fps"),
+        "fps_rounds": [p["replay_fps"] for p in per],
+        "same_as_stepping": True if not differ else differ,
     }
+    stepping = {
+        "frames": n,
+        "rounds": rounds,
+        "first_step_s": first_s,
+        "fps": med("stepping_fps"),
+        "fps_rounds": [p["stepping_fps"] for p in per],
+        "replay_over_stepping": float(np.median(ratios)),
+        "replay_over_stepping_rounds": ratios,
+        "instrumented_fps": med("instrumented_fps"),
+        "host_share": med("host_share"),
+        "host_share_rounds": [p["host_share"] for p in per],
+        "host_ms_per_frame": med("host_ms_per_frame"),
+        "frame_ms_median": float(np.median(first["times"])) * 1e3,
+        "frame_s": [float(x) for x in first["times"]],
+        "raised_frames": first["raised"],
+        "invariants": invariants,
+    }
+    return {"replay": replay, "stepping": stepping, "history": first["plain"].history, "memory": state_memory(first["plain"])}
 
 
 def same_stats(a: dict, b: dict) -> list[str]:
@@ -334,7 +376,7 @@ def machine() -> dict:
 
 def run(args) -> dict:
     info = machine()
-    info.update(frames=args.frames, step_frames=args.step_frames, oracle=not args.no_numpy)
+    info.update(frames=args.frames, step_frames=args.step_frames, rounds=args.rounds, oracle=not args.no_numpy)
     print(info, flush=True)
     big = bt.asset("demo100k", 100_000)
     rows = []
@@ -348,15 +390,11 @@ def run(args) -> dict:
         print(name, "replay", row["replay"], row["summary"], flush=True)
         if full:
             cams = path.cameras(args.step_frames)
-            short = timed_replay(scene, cams)
-            st = stepping(scene, cams)
-            hist = st.pop("history")
-            row["replay_short"] = {k: v for k, v in short.items() if k != "stats"}
-            differ = same_stats(short["stats"], hist)
-            row["replay_short"]["same_as_stepping"] = True if not differ else differ
-            row["stepping"] = {k: v for k, v in st.items() if k not in ("memory",)}
-            row["memory"] = st["memory"]
-            print(name, "stepping", {k: v for k, v in row["stepping"].items() if k != "frame_s"}, flush=True)
+            both = side_by_side(scene, cams, args.rounds)
+            hist = both["history"]
+            row["replay_short"], row["stepping"], row["memory"] = both["replay"], both["stepping"], both["memory"]
+            st = row["stepping"]
+            print(name, "side by side", row["replay_short"], {k: v for k, v in st.items() if k != "frame_s"}, flush=True)
             print(name, "memory", {k: v for k, v in row["memory"].items() if k != "leaves"}, flush=True)
             if not args.no_numpy:
                 row["oracle"] = oracle(scene, cams, hist, args.oracle_seconds, args.oracle_frames)
@@ -375,22 +413,38 @@ def _verdict(ok) -> str:
     return "pass" if ok else "**FAIL**"
 
 
+def _ratio(r: dict) -> float:
+    """Replay over stepping: the median of the per-round ratios (older runs: of the medians)."""
+    st = r["stepping"]
+    return st.get("replay_over_stepping", r["replay_short"]["fps"] / st["fps"])
+
+
+def _spread(values, fmt: str) -> str:
+    """' (lo-hi over N rounds)' when there were several rounds."""
+    if not values or len(values) < 2:
+        return ""
+    return f" ({fmt.format(min(values))}-{fmt.format(max(values))} over {len(values)} rounds)"
+
+
 def _targets(cpu: dict, gpus: list[dict]) -> list[str]:
     out = ["## Targets", "", "| target | scene | measured | limit | verdict |", "|---|---|---|---|---|"]
     for r in cpu["scenes"]:
         if "stepping" not in r:
             continue
-        q = r["replay_short"]["fps"] / r["stepping"]["fps"]
+        st, q = r["stepping"], _ratio(r)
         out.append(
-            f"| compiled replay faster than stepping (same {r['stepping']['frames']} frames, this CPU) | {r['scene']} "
-            f"| {q:.2f}x ({r['replay_short']['fps']:.1f} vs {r['stepping']['fps']:.1f} fps) | > 1x | {_verdict(q > 1)} |"
+            f"| compiled replay faster than stepping (same {st['frames']} frames, this CPU) | {r['scene']} "
+            f"| {q:.2f}x{_spread(st.get('replay_over_stepping_rounds'), '{:.2f}x')} ({r['replay_short']['fps']:.1f} vs "
+            f"{st['fps']:.1f} fps) | > 1x | {_verdict(q > 1)} |"
         )
     for r in cpu["scenes"]:
         if "stepping" in r:
-            s = r["stepping"]["host_share"]
+            st = r["stepping"]
+            s = st["host_share"]
+            pct = [100 * x for x in st["host_share_rounds"]] if "host_share_rounds" in st else None
             out.append(
-                f"| host share of a stepped frame | {r['scene']} | {100 * s:.1f}% "
-                f"({r['stepping']['host_ms_per_frame']:.2f} ms a frame) | < 30% | {_verdict(s < HOST_SHARE_TARGET)} |"
+                f"| host share of a stepped frame | {r['scene']} | {100 * s:.1f}%{_spread(pct, '{:.1f}%')} "
+                f"({st['host_ms_per_frame']:.2f} ms a frame) | < 30% | {_verdict(s < HOST_SHARE_TARGET)} |"
             )
     for r in cpu["scenes"]:
         if "memory" in r:
@@ -425,7 +479,9 @@ def _run_section(run_: dict, cpu: dict | None) -> list[str]:
         f"## {i['backend'].upper()}: {i['device_kind']}, {i['cpu']} ({i['cores']} cores), jax {i['jax']}, {i['date']}",
         "",
         f"Replays of {i['frames']} frames along each scene's path; stepping, the short replay beside it and the "
-        f"oracle on the same path sampled at {i['step_frames']} frames. Chunks {i.get('chunks')}.",
+        f"oracle on the same path sampled at {i['step_frames']} frames; the short replay and stepping alternated "
+        f"{i.get('rounds', 1)} times (medians; replay / stepping is the median of the per-round ratios). "
+        f"Chunks {i.get('chunks')}.",
         "",
         "| scene | instances | groups | replay compile s | replay fps | replay fps, short path | stepping fps "
         "| replay / stepping | first step s | host share | NumPy oracle fps (frames) | oracle / stepping |",
@@ -436,7 +492,7 @@ def _run_section(run_: dict, cpu: dict | None) -> list[str]:
         cells = [r["scene"], str(r["instances"]), str(r["groups"]), f"{rp['compile_s']:.1f}", f"{rp['fps']:.1f}"]
         if "stepping" in r:
             st, sh = r["stepping"], r["replay_short"]
-            cells += [f"{sh['fps']:.1f}", f"{st['fps']:.1f}", f"{sh['fps'] / st['fps']:.2f}x", f"{st['first_step_s']:.1f}",
+            cells += [f"{sh['fps']:.1f}", f"{st['fps']:.1f}", f"{_ratio(r):.2f}x", f"{st['first_step_s']:.1f}",
                       f"{100 * st['host_share']:.1f}%"]  # fmt: skip
         else:
             cells += ["", "", "", "", ""]
@@ -575,6 +631,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--frames", type=int, default=None, help="replay frames per path (default 1000; --quick 100)")
     p.add_argument("--step-frames", type=int, default=None, help="stepped frames (default 60; --quick 20)")
+    p.add_argument("--rounds", type=int, default=None, help="replay/stepping alternations (default 3; --quick 1)")
     p.add_argument("--oracle-frames", type=int, default=None, help="most oracle frames (default 30; --quick 5)")
     p.add_argument("--oracle-seconds", type=float, default=None, help="oracle time limit per scene (default 60 s)")
     p.add_argument("--docs", default=str(ROOT / "docs"))
@@ -586,6 +643,7 @@ def main() -> None:
     args.frames = args.frames or (100 if q else 1000)
     args.step_frames = args.step_frames or (20 if q else 60)
     args.oracle_frames = args.oracle_frames or (5 if q else 30)
+    args.rounds = args.rounds or (1 if q else 3)
     args.oracle_seconds = args.oracle_seconds or (20.0 if q else 60.0)
     docs = Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
