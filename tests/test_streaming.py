@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxstream as js
-from jaxstream.host.streamer import _replay, device_step, host_step
+from jaxstream.host.streamer import _replay, device_step_packed, host_step
 from jaxstream.lod import build_lod, select_clusters
 from jaxstream.lod import procedural as P
 from jaxstream.runtime import RuntimeConfig
@@ -137,7 +137,7 @@ def test_no_retrace_across_frames_cameras_and_budgets(scene):
     st = js.Streamer(scene, config)
     st._host = jax.jit(chex.assert_max_traces(host_step, n=1), static_argnames=("static",), donate_argnums=(0,))
     st._device = jax.jit(
-        chex.assert_max_traces(device_step, n=1), static_argnames=("static", "shape"), donate_argnames=("carry",)
+        chex.assert_max_traces(device_step_packed, n=1), static_argnames=("static", "shape"), donate_argnames=("carry",)
     )
     rng = np.random.default_rng(0)
     for cam in cams:
@@ -243,3 +243,23 @@ def test_only_the_effects_the_scene_calls_for(scene):
     assert "1.02" in adaptive and "1.02" not in off
     assert "0.995" in adaptive and "0.995" not in off
     assert asynchronous.count("divide(") > off.count("divide(")
+
+
+def test_the_fma_guard_survives_compilation(scene):
+    """`exact_product` XORs with a zero that must arrive at run time: with a constant zero
+    the compiler folds the XOR away and may fuse multiply-adds the oracle does not make."""
+    from jaxstream.host.streamer import _replay, frame_inputs, initial_carry
+    from jaxstream.runtime import scene_arrays, scene_shape
+
+    config = cfg(adaptive_error=True)
+    cams = path_cameras(scene, 3)
+    tables = scene_tables(scene)
+    static = config.static(scene_tables(scene, to_device=False))
+    arrays = scene_arrays(scene)
+    carry = initial_carry(arrays, tables, static)
+    text = (
+        _replay.lower(arrays, tables, carry, frame_inputs(cams), config.budgets(), static, scene_shape(scene))
+        .compile()
+        .as_text()
+    )
+    assert "xor(" in text

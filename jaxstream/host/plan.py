@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..runtime.clas import ClasRequest
 from ..runtime.metric import exact_product
 from ..runtime.streaming import (
     Request,
@@ -24,9 +25,9 @@ from ..runtime.streaming import (
 )
 from ..runtime.types import pytree_dataclass
 
-__all__ = ["HostState", "init_host", "host_begin", "empty_request", "FAIL_CAUSES"]
+__all__ = ["HostState", "HostClas", "init_host", "host_begin", "empty_request", "FAIL_CAUSES"]
 
-FAIL_CAUSES = ("transfer", "storage", "groups", "clusters")
+FAIL_CAUSES = ("transfer", "storage", "groups", "clusters", "clas")  # "clas": ray tracing only
 STOP_BELOW_CLUSTERS = 8  # a load that does not fit stops the request when smaller than this
 
 
@@ -65,10 +66,33 @@ class HostState:
     requests: Request
     ema: jax.Array
     pixel_error: jax.Array
+    clas: object = None  # HostClas (ray tracing)
+
+
+@pytree_dataclass
+class HostClas:
+    """The host's CLAS bookkeeping (SPEC 7's guarantee), in 128-byte blocks.
+
+      reserved_blocks ()  the CLAS buffer size as the host has decided it (growth included)
+      q_worst, q_reserved (Q,)  per queued task: worst-case blocks of its loads, buffer size
+      applied_frame, applied_loads, applied_worst (L + 1,)  tasks applied in the last frames
+      seen_alloc ()  the latest completed request's allocated blocks (the load factor's CLAS use)
+    """
+
+    reserved_blocks: jax.Array
+    q_worst: jax.Array
+    q_reserved: jax.Array
+    applied_frame: jax.Array
+    applied_loads: jax.Array
+    applied_worst: jax.Array
+    seen_alloc: jax.Array
 
 
 def empty_request(static: StreamingStatic) -> Request:
     z = jnp.int32(0)
+    clas = None
+    if static.clas is not None:
+        clas = ClasRequest(alloc_blocks=z, used_blocks=z, reserved_blocks=z, max_sized_left=z, failed=z)
     return Request(
         load_list=jnp.zeros(static.max_loads, jnp.int32),
         load_count=z,
@@ -76,6 +100,7 @@ def empty_request(static: StreamingStatic) -> Request:
         unload_count=z,
         error_bits=z,
         frame=jnp.int32(-1),
+        clas=clas,
     )
 
 
@@ -115,7 +140,45 @@ def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float =
         requests=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (L,) + x.shape), req),
         ema=jnp.float32(0.0),
         pixel_error=jnp.float32(pixel_error),
+        clas=None if static.clas is None else init_host_clas(static),
     )
+
+
+def init_host_clas(static: StreamingStatic) -> HostClas:
+    Q, L = static.max_tasks, static.latency_frames
+    return HostClas(
+        reserved_blocks=jnp.int32(static.clas.initial_blocks),
+        q_worst=jnp.zeros(Q, jnp.int32),
+        q_reserved=jnp.zeros(Q, jnp.int32),
+        applied_frame=jnp.full(L + 1, -1, jnp.int32),
+        applied_loads=jnp.zeros(L + 1, jnp.int32),
+        applied_worst=jnp.zeros(L + 1, jnp.int32),
+        seen_alloc=jnp.int32(0),
+    )
+
+
+def _clas_room(host: HostState, req: Request, static: StreamingStatic):
+    """What the CLAS buffer can still take, as the latest completed request left it, minus
+    what tasks it does not see yet will take (queued ones, and those applied after it).
+
+    Allocator: maximum-size pieces (each new group takes at most one), growth since that
+    request included (a new sector is empty: `pieces_per_sector` pieces).
+    Compaction: blocks, against which worst-case sizes are charged."""
+    c, cs = host.clas, static.clas
+    Q = static.max_tasks
+    idx = (host.q_head + jnp.arange(Q)) % Q
+    queued = jnp.arange(Q) < host.q_size
+    late = (c.applied_frame > req.frame) & (c.applied_frame >= 0)
+    pending_loads = jnp.sum(jnp.where(queued, host.q_load_count[idx], 0), dtype=jnp.int32) + jnp.sum(
+        jnp.where(late, c.applied_loads, 0), dtype=jnp.int32
+    )
+    pending_worst = jnp.sum(jnp.where(queued, c.q_worst[idx], 0), dtype=jnp.int32) + jnp.sum(
+        jnp.where(late, c.applied_worst, 0), dtype=jnp.int32
+    )
+    if cs.scheme == "allocator":
+        grown = (c.reserved_blocks - req.clas.reserved_blocks) // cs.sector_blocks
+        return req.clas.max_sized_left + grown * cs.pieces_per_sector - pending_loads
+    return c.reserved_blocks - req.clas.alloc_blocks - pending_worst
 
 
 def host_begin(
@@ -125,9 +188,11 @@ def host_begin(
     frame: jax.Array,
     configured_pixel_error: jax.Array,
     static: StreamingStatic,
+    zero: jax.Array | None = None,
 ):
     """The host at the start of `frame`: frees, the completed request, the task to apply.
 
+    `zero` is an int32 0 given at run time (see `exact_product`).
     Returns (host, task to apply this frame (counts 0 when none), stats dict of scalars)."""
     i32 = jnp.int32
     L, Q = static.latency_frames, static.max_tasks
@@ -166,8 +231,29 @@ def host_begin(
     cluster_budget = jnp.where(budgets.resident_clusters < 0, jnp.iinfo(jnp.int32).max, budgets.resident_clusters)
     cluster_budget = jnp.minimum(cluster_budget, static.max_clusters)
 
+    cs = static.clas
+    room0 = _clas_room(host, req, static) if cs is not None else i32(0)
+    reserved0 = host.clas.reserved_blocks if cs is not None else i32(0)
+
+    def clas_check(g, n, worst, room, reserved, other_ok, active):
+        """The CLAS guarantee for one more load; grows the buffer by one step when that is
+        what it takes (and the load fits everything else). Returns (ok, room, reserved, grew)."""
+        if cs is None:
+            return jnp.bool_(True), room, reserved, i32(0)
+        if cs.scheme == "allocator":
+            ok = n < room
+            gain = (cs.grow_blocks // cs.sector_blocks) * cs.pieces_per_sector
+        else:
+            ok = worst + tables.clas.worst_blocks[g] <= room
+            gain = cs.grow_blocks
+        grow = active & other_ok & ~ok & (reserved + cs.grow_blocks <= cs.max_blocks)
+        room = room + jnp.where(grow, gain, 0)
+        reserved = reserved + jnp.where(grow, cs.grow_blocks, 0)
+        ok = ok | (grow & (n < room if cs.scheme == "allocator" else worst + tables.clas.worst_blocks[g] <= room))
+        return ok, room, reserved, grow.astype(i32)
+
     def load_one(k, c):
-        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr) = c
+        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr, worst, room, reserved, grew) = c
         g = req.load_list[k]
         units = tables.group_units[g]
         ncl = tables.group_clusters[g]
@@ -176,11 +262,15 @@ def host_begin(
         ok_s = stor + units <= budgets.geometry_units
         ok_g = (free_ids[n] < R) & (groups < group_budget)
         ok_c = clusters + ncl <= cluster_budget
-        fits = ok_t & ok_s & ok_g & ok_c
+        ok_x, room, reserved, g_step = clas_check(g, n, worst, room, reserved, ok_t & ok_s & ok_g & ok_c, active)
+        grew = grew + g_step
+        fits = ok_t & ok_s & ok_g & ok_c & ok_x
         serve = active & fits
         fail = active & ~fits
-        cause = jnp.where(~ok_t, 0, jnp.where(~ok_s, 1, jnp.where(~ok_g, 2, 3)))
+        cause = jnp.where(~ok_t, 0, jnp.where(~ok_s, 1, jnp.where(~ok_g, 2, jnp.where(~ok_c, 3, 4))))
         fails = fails.at[cause].add(fail.astype(i32))
+        if cs is not None:
+            worst = worst + jnp.where(serve, tables.clas.worst_blocks[g], 0)
         stop = stop | (fail & (ncl < STOP_BELOW_CLUSTERS)) | (n + serve >= budgets.loads_per_frame)
         r = free_ids[n]
         lg = lg.at[n].set(jnp.where(serve, g, lg[n]))
@@ -200,14 +290,17 @@ def host_begin(
             fails,
             lg,
             lr,
+            worst,
+            room,
+            reserved,
+            grew,
         )
 
     zeros_l = jnp.zeros(static.max_loads, i32)
     c = (in_table, host.host_rid, i32(0), storage, host.groups_used, host.clusters_used, i32(0),
-         budgets.loads_per_frame <= 0, jnp.zeros(4, i32), zeros_l, zeros_l)  # fmt: skip
-    in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, l_group, l_rid = jax.lax.fori_loop(
-        0, nl, load_one, c
-    )
+         budgets.loads_per_frame <= 0, jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0, reserved0, i32(0))  # fmt: skip
+    (in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, l_group, l_rid, l_worst, _, reserved,
+     grew) = jax.lax.fori_loop(0, nl, load_one, c)  # fmt: skip
     # The unloads' ids and clusters are released only now, after this task's loads.
     id_free = host.id_free.at[jnp.where(served_u, host.host_rid[ug], R)].set(True, mode="drop")
     id_free = id_free.at[jnp.where(jnp.arange(static.max_loads) < n_load, l_rid, R)].set(False, mode="drop")
@@ -226,8 +319,17 @@ def host_begin(
     def put(qarr, value):
         return qarr.at[tail].set(jnp.where(make, value, qarr[tail]))
 
+    hclas = host.clas
+    if cs is not None:
+        hclas = dataclasses.replace(
+            hclas,
+            reserved_blocks=reserved,
+            q_worst=put(hclas.q_worst, l_worst),
+            q_reserved=put(hclas.q_reserved, reserved),
+        )
     host = dataclasses.replace(
         host,
+        clas=hclas,
         q_unload_group=put(host.q_unload_group, u_group),
         q_unload_rid=put(host.q_unload_rid, u_rid),
         q_unload_count=put(host.q_unload_count, n_unload),
@@ -250,7 +352,21 @@ def host_begin(
         load_group=host.q_load_group[h],
         load_rid=host.q_load_rid[h],
         load_count=jnp.where(apply, host.q_load_count[h], 0),
+        clas_reserved_blocks=None if cs is None else jnp.where(apply, host.clas.q_reserved[h], 0),
     )
+    if cs is not None:
+        aslot = f % (L + 1)
+        c_ = host.clas
+        host = dataclasses.replace(
+            host,
+            clas=dataclasses.replace(
+                c_,
+                applied_frame=c_.applied_frame.at[aslot].set(jnp.where(apply, f, -1)),
+                applied_loads=c_.applied_loads.at[aslot].set(jnp.where(apply, host.q_load_count[h], 0)),
+                applied_worst=c_.applied_worst.at[aslot].set(jnp.where(apply, c_.q_worst[h], 0)),
+                seen_alloc=jnp.where(valid, req.clas.alloc_blocks, c_.seen_alloc),
+            ),
+        )
     fslot = f % (L + 1)
     free_frame = free_frame.at[fslot].set(jnp.where(apply, f + L, free_frame[fslot]))
     free_units = free_units.at[fslot].set(jnp.where(apply, host.q_unload_units[h], free_units[fslot]))
@@ -263,7 +379,9 @@ def host_begin(
     ema, pixel_error = host.ema, host.pixel_error
     if static.adaptive_error:
         load = storage.astype(jnp.float32) / jnp.maximum(budgets.geometry_units, 1).astype(jnp.float32)
-        zero = jnp.int32(0)
+        if cs is not None:  # SPEC 6.4: CLAS use counts too (allocated over the largest buffer)
+            load = jnp.maximum(load, host.clas.seen_alloc.astype(jnp.float32) / jnp.float32(cs.max_blocks))
+        zero = jnp.int32(0) if zero is None else zero  # a run-time 0 keeps the products unfused
         ema = exact_product(jnp.float32(0.95), ema, zero) + exact_product(jnp.float32(0.05), load, zero)
         up = exact_product(pixel_error, jnp.float32(1.02), zero)
         down = exact_product(pixel_error, jnp.float32(0.995), zero)
@@ -301,6 +419,9 @@ def host_begin(
         "pending_loads": pending,
         "pixel_error": pixel_error,
     }
+    if cs is not None:
+        stats["load_fail_clas"] = fails[4]
+        stats["clas_grow_events"] = grew
     return host, task, stats
 
 

@@ -29,7 +29,7 @@ from ..runtime.streaming import (
 )
 from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
-from .plan import HostState, host_begin, init_host
+from .plan import FAIL_CAUSES, HostState, host_begin, init_host
 
 __all__ = ["Streamer", "replay", "replay_chunked", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
 
@@ -41,12 +41,15 @@ class StreamingError(RuntimeError):
 @pytree_dataclass
 class FrameInputs:
     """Per-frame inputs (batched over frames for a replay): eye (3,), pixel_scale
-    (tan(fov/2) / height), near, and the configured pixel error."""
+    (tan(fov/2) / height), near, the configured pixel error, and `zero`, an int32 0 that
+    arrives at run time so that the compiler cannot fold the XOR of `exact_product` away
+    (a constant 0 would let it fuse multiply-adds the oracle does not make)."""
 
     eye: jax.Array
     pixel_scale: jax.Array
     near: jax.Array
     pixel_error: jax.Array
+    zero: jax.Array
 
 
 def frame_inputs(cameras, pixel_error=1.0) -> FrameInputs:
@@ -59,6 +62,7 @@ def frame_inputs(cameras, pixel_error=1.0) -> FrameInputs:
         pixel_scale=jnp.asarray(np.array([c.threshold(1.0) for c in cams], np.float32)),
         near=jnp.asarray(np.array([c.near for c in cams], np.float32)),
         pixel_error=jnp.asarray(pe.copy()),
+        zero=jnp.zeros(n, jnp.int32),
     )
 
 
@@ -70,12 +74,12 @@ class Carry:
 
 
 def host_step(carry: Carry, tables, budgets: StreamingBudgets, inp: FrameInputs, static):
-    host, task, hstats = host_begin(carry.host, tables, budgets, carry.state.frame, inp.pixel_error, static)
+    host, task, hstats = host_begin(carry.host, tables, budgets, carry.state.frame, inp.pixel_error, static, inp.zero)
     return dataclasses.replace(carry, host=host), task, hstats
 
 
 def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hstats, static, shape: SceneShape):
-    zero = jnp.int32(0)
+    zero = inp.zero
     view = View(
         eye=inp.eye,
         threshold=exact_product(inp.pixel_scale, carry.host.pixel_error, zero),
@@ -84,7 +88,7 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         error_scale=jnp.float32(1.0),
         zero=zero,
     )
-    state, work, request, result = device_frame(
+    state, work, request, result, clas_stats = device_frame(
         scene, tables, carry.state, carry.work, task, view, budgets, static, shape
     )
     L = static.latency_frames
@@ -112,8 +116,30 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         delivered_error_max_px=result.error_max_px,
         delivered_error_sum_px=result.error_sum_px,
     )
+    if clas_stats is not None:
+        stats.update(_clas_stats(state.clas, clas_stats, static.clas))
     del R
     return Carry(state=state, work=work, host=host), stats
+
+
+def _clas_stats(c, frame_stats, cs) -> dict:
+    """CLAS stats of a frame, in 16-byte units (finish_stats turns `_units` into bytes)."""
+    b = jnp.int32(128 // UNIT_BYTES)
+    if cs.scheme == "allocator":
+        left = c.max_sized_left
+    else:  # worst-case groups that still fit the buffer
+        left = (c.reserved_blocks - c.alloc_blocks) // (cs.max_allocation * cs.unit_blocks)
+    return {
+        "clas_used_units": c.used_blocks * b,
+        "clas_allocated_units": c.alloc_blocks * b,
+        "clas_wasted_units": (c.alloc_blocks - c.used_blocks) * b,
+        "clas_free_units": (c.reserved_blocks - c.alloc_blocks) * b,
+        "clas_reserved_units": c.reserved_blocks * b,
+        "clas_moved_units": frame_stats["moved"] * b,
+        "clas_built_units": frame_stats["built"] * b,
+        "clas_max_sized_left": left,
+        "clas_alloc_failures": frame_stats["failed"],
+    }
 
 
 def _frame(scene, tables, carry, inp, budgets, static, shape):
@@ -121,8 +147,25 @@ def _frame(scene, tables, carry, inp, budgets, static, shape):
     return device_step(scene, tables, carry, task, inp, budgets, hstats, static, shape)
 
 
+# The stats' key order for each (static, shape), recorded when `device_step_packed` is traced.
+_STATS_LAYOUT: dict = {}
+
+
+def device_step_packed(scene, tables, carry, task, inp, budgets, hstats, static, shape: SceneShape):
+    """`device_step` with its stats packed into one int32 and one float32 vector, so that
+    stepping reads a frame back in two transfers instead of one per stat."""
+    carry, stats = device_step(scene, tables, carry, task, inp, budgets, hstats, static, shape)
+    keys = sorted(stats)
+    ikeys = tuple(k for k in keys if jnp.issubdtype(stats[k].dtype, jnp.integer))
+    fkeys = tuple(k for k in keys if k not in ikeys)
+    _STATS_LAYOUT[(static, shape)] = (ikeys, fkeys)
+    ints = jnp.stack([stats[k].astype(jnp.int32) for k in ikeys])
+    floats = jnp.stack([stats[k].astype(jnp.float32) for k in fkeys])
+    return carry, ints, floats
+
+
 _host_jit = jax.jit(host_step, static_argnames=("static",), donate_argnums=(0,))
-_device_jit = jax.jit(device_step, static_argnames=("static", "shape"), donate_argnames=("carry",))
+_device_jit = jax.jit(device_step_packed, static_argnames=("static", "shape"), donate_argnames=("carry",))
 
 
 def finish_stats(raw: dict) -> dict:
@@ -139,7 +182,7 @@ def finish_stats(raw: dict) -> dict:
             out["delivered_error_mean_px"] = np.where(n > 0, v32 / np.maximum(n, np.float32(1)), np.float32(0))
         else:
             out[k] = v
-    out["load_failures"] = sum(out[f"load_fail_{c}"] for c in ("transfer", "storage", "groups", "clusters"))
+    out["load_failures"] = sum(out[f"load_fail_{c}"] for c in FAIL_CAUSES if f"load_fail_{c}" in out)
     return out
 
 
@@ -153,12 +196,12 @@ class Streamer:
     def __init__(self, scene, config: StreamingConfig | None = None, budgets: StreamingBudgets | None = None):
         self.scene = scene
         self.config = config or StreamingConfig()
-        tables_np = scene_tables(scene, to_device=False)
+        tables_np = scene_tables(scene, to_device=False, config=self.config)
         self.static = self.config.static(tables_np)
         self.budgets = budgets if budgets is not None else self.config.budgets()
         _check_budgets(self.budgets, self.static)
         self.arrays = scene_arrays(scene)
-        self.tables = scene_tables(scene)
+        self.tables = scene_tables(scene, config=self.config)
         self.shape = scene_shape(scene)
         self.carry = initial_carry(self.arrays, self.tables, self.static)
         self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
@@ -176,12 +219,22 @@ class Streamer:
         return self.carry.host
 
     def step(self, camera, pixel_error: float = 1.0) -> dict:
-        inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([camera], pixel_error))
+        inp = FrameInputs(  # NumPy leaves: the jitted calls take them without extra dispatches
+            eye=np.asarray(camera.position, np.float32),
+            pixel_scale=np.float32(camera.threshold(1.0)),
+            near=np.float32(camera.near),
+            pixel_error=np.float32(pixel_error),
+            zero=np.int32(0),
+        )
         carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
-        self.carry, raw = self._device(
+        self.carry, ints, floats = self._device(
             self.arrays, self.tables, carry, task, inp, self.budgets, hstats, static=self.static, shape=self.shape
         )
-        stats = {k: v.item() for k, v in finish_stats(jax.device_get(raw)).items()}
+        ikeys, fkeys = _STATS_LAYOUT[(self.static, self.shape)]
+        ints, floats = jax.device_get((ints, floats))
+        raw = dict(zip(ikeys, ints))
+        raw.update(zip(fkeys, floats))
+        stats = {k: v.item() for k, v in finish_stats(raw).items()}
         self._rows.append(stats)
         if stats["request_error_bits"]:
             raise StreamingError(f"frame {stats['frame']}: the device reported {describe_bits(stats['request_error_bits'])}")
@@ -248,11 +301,11 @@ def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error
     """N frames of streaming in one compiled call (`lax.scan`); the per-frame stats as a
     dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras."""
     config = config or StreamingConfig()
-    tables_np = scene_tables(scene, to_device=False)
+    tables_np = scene_tables(scene, to_device=False, config=config)
     static = config.static(tables_np)
     budgets = budgets if budgets is not None else config.budgets()
     _check_budgets(budgets, static)
-    arrays, tables = scene_arrays(scene), scene_tables(scene)
+    arrays, tables = scene_arrays(scene), scene_tables(scene, config=config)
     carry = initial_carry(arrays, tables, static)
     _, raw = _replay(arrays, tables, carry, frame_inputs(list(cameras), pixel_error), budgets, static, scene_shape(scene))
     return finish_stats(jax.device_get(raw))
@@ -263,11 +316,11 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
     results as `replay` (at most two compiled lengths: the chunk and the remainder)."""
     config = config or StreamingConfig()
     cameras = list(cameras)
-    tables_np = scene_tables(scene, to_device=False)
+    tables_np = scene_tables(scene, to_device=False, config=config)
     static = config.static(tables_np)
     budgets = budgets if budgets is not None else config.budgets()
     _check_budgets(budgets, static)
-    arrays, tables, shape = scene_arrays(scene), scene_tables(scene), scene_shape(scene)
+    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=config), scene_shape(scene)
     carry = initial_carry(arrays, tables, static)
     inputs = frame_inputs(cameras, pixel_error)
     bar = None
@@ -369,3 +422,48 @@ def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | 
             fail("storage used exceeds the geometry budget")
         if int(h.groups_used) > static.max_groups:
             fail("the resident table is over capacity")
+    if static.clas is not None:
+        check_clas(s, t, static.clas, last, fail)
+
+
+def check_clas(s, t, cs, last, fail) -> None:
+    """The CLAS invariants (SPEC 7), on host copies of the state and tables."""
+    c = s.clas
+    held = np.flatnonzero(s.resident_group >= 0)
+    has = np.flatnonzero(c.offset >= 0)
+    if not np.array_equal(np.sort(has), held):
+        fail("CLAS: the resident ids with a CLAS are not exactly the resident groups")
+    off = c.offset[held].astype(np.int64)
+    size = c.alloc[held].astype(np.int64)
+    actual = t.clas.blocks[s.resident_group[held]].astype(np.int64)
+    if np.any(size < actual):
+        fail("CLAS: an allocation is smaller than its group's CLAS")
+    if int(c.used_blocks) != int(actual.sum()) or int(c.alloc_blocks) < int(size.sum()):
+        fail("CLAS: used / allocated counters disagree with the resident groups")
+    order = np.argsort(off, kind="stable")
+    o, e = off[order], (off + size)[order]
+    if np.any(o[1:] < e[:-1]):
+        fail("CLAS: two allocations overlap")
+    if held.size and (o[0] < 0 or e[-1] > int(c.reserved_blocks)):
+        fail("CLAS: a CLAS lies outside the reserved buffer")
+    if int(c.reserved_blocks) > cs.max_blocks:
+        fail("CLAS: the buffer grew past clas_max_bytes")
+    if cs.scheme == "compaction":
+        if int(c.alloc_blocks) != int(size.sum()) or np.any(size != actual):
+            fail("CLAS: compaction's append pointer is not the packed size")
+    else:
+        ub = cs.unit_blocks
+        if np.any(off % ub) or np.any(size % ub) or np.any(size // ub < 32) or np.any(size // ub > cs.max_allocation):
+            fail("CLAS: an allocation is not whole units between 32 and max_allocation")
+        if np.any((off // ub) // cs.sector_units != ((off + size) // ub - 1) // cs.sector_units):
+            fail("CLAS: an allocation crosses a sector")
+        bits = np.unpackbits(c.bitmap.astype("<u4").view(np.uint8), bitorder="little").astype(bool)
+        if int(bits.sum()) != int(size.sum()) // ub or int(c.alloc_blocks) != int(size.sum()):
+            fail("CLAS: the number of set bits is not the sum of the allocation sizes")
+        want = np.zeros_like(bits)
+        for a_, b_ in zip(off // ub, (off + size) // ub):
+            want[a_:b_] = True
+        if not np.array_equal(bits, want):
+            fail("CLAS: the bitmap's set bits are not exactly the allocations")
+    if last is not None and last.get("clas_alloc_failures", 0):
+        fail("CLAS: a newly loaded group found no place (the host's guarantee broke)")

@@ -3,8 +3,9 @@
 The state is an immutable pytree; each pass is a pure function named after the sample's
 shader: `stream_update_scene` -> `update_scene`, `traversal_run` (with residency),
 `stream_agefilter_groups` -> `agefilter_groups`. `device_frame` only says in which order
-they run. The CLAS part of ray tracing would be one more optional sub-tree of
-`StreamingState` (None for raster-only scenes, so raster frames carry and run nothing of it).
+they run. Ray tracing's CLAS memory (`clas.py`) is one more optional sub-tree of
+`StreamingState`, `Request` and `SceneTables` (None for raster-only scenes, so raster frames
+carry and run nothing of it).
 """
 
 from __future__ import annotations
@@ -16,8 +17,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .clas import (
+    ClasRequest,
+    ClasSizeModel,
+    ClasStatic,
+    Effects,
+    clas_after_traversal,
+    clas_before_traversal,
+    clas_static,
+    clas_tables,
+    device_clas_tables,
+    init_clas,
+)
 from .traversal import Residency, SceneShape, Workspace, _append, traversal_run
-from .types import RuntimeConfig, SceneArrays, View, pytree_dataclass
+from .types import ERROR_BITS, RuntimeConfig, SceneArrays, View, pytree_dataclass
 
 __all__ = [
     "StreamingConfig",
@@ -43,6 +56,8 @@ UNIT_BYTES = 16  # byte quantities are int32 counts of 16-byte units (2 GiB = 2^
 # true demand); these bits only say it happened. `Request.error_bits` holds the traversal's
 # overflow bits (ERROR_BITS), which are errors: detail was dropped.
 REQUEST_BITS = {"load_overflow": 1 << 3, "unload_overflow": 1 << 4}
+# A newly loaded group's CLAS found no place: the host's guarantee failed (must never happen).
+CLAS_ERROR_BIT = ERROR_BITS["clas_alloc_failed"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +82,14 @@ class StreamingConfig:
     adaptive_error: bool = False  # raise the pixel error under memory pressure (SPEC 6.4)
     max_tasks: int = 8  # update tasks waiting to be applied (asynchronous transfer)
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
+    ray_tracing: bool = False  # simulate CLAS memory (SPEC 7); off: no CLAS state or pass exists
+    clas_scheme: str = "allocator"  # "allocator" (persistent bitmap allocator) or "compaction"
+    clas_unit_shift: int = 0  # allocator unit = 128 bytes << shift
+    clas_sector_shift: int = 10  # allocator sector = 32 << shift units (allocations never cross one)
+    clas_initial_bytes: int = 128 << 20  # CLAS buffer at the start (grown to hold the persistent CLAS)
+    clas_max_bytes: int = 1 << 30  # the CLAS buffer never grows past this
+    clas_grow_bytes: int = 128 << 20  # growth step when the host needs more room
+    clas_model: ClasSizeModel = ClasSizeModel()  # CLAS bytes from cluster triangle/vertex counts
 
     def __post_init__(self) -> None:
         for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks"):
@@ -81,11 +104,27 @@ class StreamingConfig:
             raise ValueError(f"StreamingConfig: age_threshold must lie in [0, {AGE_MAX}), got {self.age_threshold}")
         if self.transfer_bandwidth == 0 and self.async_transfer:
             raise ValueError("StreamingConfig: async_transfer needs transfer_bandwidth > 0")
+        Effects(self.ray_tracing, self.clas_scheme)  # validates the scheme
+        for name, top in (("clas_unit_shift", 8), ("clas_sector_shift", 16)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 0 <= v <= top:
+                raise ValueError(f"StreamingConfig: {name} must be an int in [0, {top}], got {v!r}")
+
+    @property
+    def effects(self) -> Effects:
+        """The effects this configuration simulates (ray tracing and its CLAS scheme)."""
+        return Effects(self.ray_tracing, self.clas_scheme)
 
     def static(self, tables: "SceneTables | None" = None) -> "StreamingStatic":
         """The static settings; with a scene's tables, the table capacities are grown to hold
         its persistent groups (SPEC 6.2)."""
         groups, clusters = self.max_groups, self.max_clusters
+        clas = None
+        if self.ray_tracing:
+            if tables is None or tables.clas is None:
+                raise ValueError("StreamingConfig.static: ray tracing needs the scene's tables with CLAS sizes "
+                                 "(scene_tables(scene, to_device=False, config=config))")  # fmt: skip
+            clas = clas_static(self, tables)
         if tables is not None:
             persistent = np.asarray(tables.group_persistent)
             groups = max(groups, int(persistent.sum()))
@@ -100,6 +139,7 @@ class StreamingConfig:
             adaptive_error=self.adaptive_error,
             max_tasks=self.max_tasks,
             runtime=self.runtime.resolved(),
+            clas=clas,
         )
 
     def budgets(self, **changes) -> "StreamingBudgets":
@@ -130,6 +170,7 @@ class StreamingStatic:
     adaptive_error: bool
     max_tasks: int
     runtime: RuntimeConfig
+    clas: ClasStatic | None = None  # ray tracing only
 
 
 @pytree_dataclass
@@ -181,15 +222,19 @@ class SceneTables:
       group_clusters   (G,) int32  cluster count
       group_level      (G,) int32  LoD level
       group_persistent (G,) bool   top of its DAG: always resident
+      clas             ClasTables (ray tracing) or None
     """
 
     group_units: jax.Array
     group_clusters: jax.Array
     group_level: jax.Array
     group_persistent: jax.Array
+    clas: object = None
 
 
-def scene_tables(scene, to_device: bool = True) -> SceneTables:
+def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None" = None) -> SceneTables:
+    """The scene's streaming tables; with a ray-tracing `config`, its CLAS sizes too (as
+    `ClasTablesNP` when not `to_device`: the static settings read two scalars of it)."""
     units = np.concatenate([-(-a.group_bytes.astype(np.int64) // UNIT_BYTES) for a in scene.assets]).astype(np.int32)
     arrays = dict(
         group_units=units,
@@ -199,6 +244,9 @@ def scene_tables(scene, to_device: bool = True) -> SceneTables:
     )
     if to_device:
         arrays = {k: jnp.asarray(v) for k, v in arrays.items()}
+    if config is not None and config.ray_tracing:
+        ct = clas_tables(scene, config.clas_model, config.clas_unit_shift)
+        arrays["clas"] = device_clas_tables(ct) if to_device else ct
     return SceneTables(**arrays)
 
 
@@ -215,7 +263,7 @@ class StreamingState:
       active               (R,) int32  compact list of active resident ids
       active_count         ()   int32
       frame                ()   int32
-      clas                 None (ray tracing's sub-tree goes here)
+      clas                 ClasState (ray tracing) or None
     Cluster slots are implicit: resident id r owns [r * S, r * S + clusters) with S the most
     clusters of any group, so each group's slots are contiguous and never move.
     """
@@ -242,6 +290,7 @@ class Request:
     unload_count: jax.Array
     error_bits: jax.Array
     frame: jax.Array  # the frame that made it (-1: no request)
+    clas: object = None  # ClasRequest (ray tracing)
 
 
 @pytree_dataclass
@@ -254,10 +303,12 @@ class UpdateTask:
     load_group: jax.Array  # (max_loads,)
     load_rid: jax.Array
     load_count: jax.Array
+    clas_reserved_blocks: object = None  # ray tracing: the CLAS buffer size from this task on
 
 
 def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
-    """Persistent groups resident (ids 0..P-1 by global group id), everything else not."""
+    """Persistent groups resident (ids 0..P-1 by global group id), everything else not; for
+    ray tracing their CLAS placed (`init_clas`)."""
     persistent = np.asarray(tables.group_persistent)
     G = persistent.size
     R = static.max_groups
@@ -281,6 +332,7 @@ def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
         active=j(np.zeros(R, np.int32)),
         active_count=j(np.int32(0)),
         frame=j(np.int32(0)),
+        clas=None if static.clas is None else init_clas(tables, static.clas, R),
     )
 
 
@@ -354,10 +406,16 @@ def device_frame(
     static: StreamingStatic,
     shape: SceneShape,
 ):
-    """One frame on the device (SPEC 6.3 steps 2-7): update, traversal, age filter, request.
+    """One frame on the device (SPEC 6.3 steps 2-7): update, CLAS work, traversal, age
+    filter, CLAS work, request.
 
-    Returns (state, workspace, request, traversal result)."""
+    Returns (state, workspace, request, traversal result, CLAS stats (None without ray tracing))."""
+    resident_group_before = state.resident_group
     state = update_scene(state, task, tables)
+    clas_carry = clas_stats = None
+    if static.clas is not None:
+        clas, clas_carry, clas_stats = clas_before_traversal(state.clas, task, tables, resident_group_before, static.clas)
+        state = dataclasses.replace(state, clas=clas)
     residency = Residency(
         address=state.address,
         age=state.resident_age,
@@ -371,13 +429,28 @@ def device_frame(
         state, address=residency.address, resident_age=residency.age, request_scratch=residency.scratch
     )
     state, unloads, n_unloads = agefilter_groups(state, budgets, static.max_unloads)
+    clas_request = None
+    error_bits = result.error_bits
+    if static.clas is not None:
+        clas, after = clas_after_traversal(state.clas, clas_carry, task, tables, static.clas)
+        state = dataclasses.replace(state, clas=clas)
+        clas_stats = dict(clas_stats, **after)
+        clas_request = ClasRequest(
+            alloc_blocks=clas.alloc_blocks,
+            used_blocks=clas.used_blocks,
+            reserved_blocks=clas.reserved_blocks,
+            max_sized_left=clas.max_sized_left if clas.max_sized_left is not None else jnp.int32(0),
+            failed=after["failed"],
+        )
+        error_bits = error_bits | jnp.where(after["failed"] > 0, CLAS_ERROR_BIT, 0)
     request = Request(
         load_list=residency.load_list,
         load_count=residency.load_count,
         unload_list=unloads,
         unload_count=n_unloads,
-        error_bits=result.error_bits,
+        error_bits=error_bits,
         frame=state.frame,
+        clas=clas_request,
     )
     state = dataclasses.replace(state, frame=state.frame + 1)
-    return state, work, request, result
+    return state, work, request, result, clas_stats

@@ -30,6 +30,7 @@ ERROR_BITS = {
     "traversal_overflow": 1 << 0,  # more node items than max_traversal_items
     "group_overflow": 1 << 1,  # more traversed groups than max_traversal_items
     "render_overflow": 1 << 2,  # more rendered clusters than max_render_clusters
+    "clas_alloc_failed": 1 << 5,  # ray tracing: a new CLAS found no place (the host's guarantee broke)
 }
 
 

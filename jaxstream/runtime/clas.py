@@ -1,0 +1,807 @@
+"""CLAS memory for ray tracing (SPEC 7): the size model, compaction, the persistent allocator.
+
+Only a ray-traced scene has any of this: `StreamingState.clas`, `Request.clas`,
+`UpdateTask.clas_reserved_blocks` and `SceneTables.clas` are None otherwise, and the frame
+runs no CLAS pass. Of the two schemes only the configured one exists and runs.
+
+Units. Every CLAS quantity is an int32 count of 128-byte *blocks* (the CLAS alignment); the
+allocator works in *units* of `unit_blocks = 1 << clas_unit_shift` blocks (128 bytes by
+default), one bit per unit. Offsets stored per resident id are in blocks for both schemes.
+
+The passes, named after the sample's shaders (docs/clas.md gives the exact rules):
+
+  compaction  `compaction_unload_groups` + `compaction_pack`    before the traversal
+              `compaction_append`                                after it
+  allocator   `allocator_unload_groups`, `allocator_build_freegaps`,
+              `allocator_setup_insertion` + `allocator_freegaps_insert`    before
+              `allocator_load_groups` (and the status the host reads)      after
+
+Orders where the GPU's are arbitrary (fixed here, and in the NumPy oracle): free pieces are
+binned by size and, within a size, by address; a group takes the lowest-addressed piece of
+a bin; groups are served in the update task's load order; failed groups form batches in
+that order over the whole task (the sample batches within each 32-thread subgroup).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .types import pytree_dataclass
+
+__all__ = [
+    "CLAS_BLOCK_BYTES",
+    "MIN_ALLOCATION",
+    "CLAS_SCHEMES",
+    "ClasSizeModel",
+    "Effects",
+    "ClasStatic",
+    "ClasTables",
+    "ClasState",
+    "ClasRequest",
+    "clas_tables",
+    "clas_static",
+    "init_clas",
+    "allocator_unload_groups",
+    "allocator_build_freegaps",
+    "allocator_setup_insertion",
+    "allocator_freegaps_insert",
+    "allocator_load_groups",
+    "compaction_unload_groups",
+    "compaction_pack",
+    "compaction_append",
+    "clas_before_traversal",
+    "clas_after_traversal",
+    "range_masks",
+    "select_bit",
+]
+
+CLAS_BLOCK_BYTES = 128  # CLAS alignment, and the allocator's finest unit
+MIN_ALLOCATION = 32  # allocations, and free pieces worth keeping, are at least 32 units
+CLAS_SCHEMES = ("allocator", "compaction")
+STAGE1_TRIES, STAGE1_GROWTH = 16, 1  # a group alone: its size, then up to 15 more, +1 each
+BATCH_TRIES, BATCH_GROWTH = 8, 32  # a batch of groups: its size, then 7 more, +32 each
+
+
+@dataclass(frozen=True)
+class ClasSizeModel:
+    """Bytes of one cluster's CLAS from its triangle and vertex counts.
+
+    actual(t, v) = align128(header + vertex * v + triangle * t)
+    worst(T, V)  = align128(worst_header + worst_vertex * V + worst_triangle * T)
+
+    The driver's real numbers are not public, so these are a model calibrated on the two
+    published facts SPEC 7 quotes: NVIDIA's vk_animated_clusters reports 271 MB for 8.43 M
+    clustered triangles with the BLAS, about 32 B a triangle, so a built CLAS of a typical
+    cluster (128 triangles, about 80 vertices) should take somewhat less, here
+    128 + 12 * 80 + 14 * 128 = 2,880 B (22.5 B a triangle: 12 B per vertex is float32
+    positions, 14 B per triangle packed indices plus the share of the internal nodes); and
+    vk_lod_clusters reports the host's worst-case estimate (queried from the driver for the
+    largest cluster) 3-5x too high, here worst(128, 128) = 256 + 12 * 128 + 64 * 128 =
+    9,984 B, 3.5x that typical cluster. Change the constants to model another driver.
+    """
+
+    header_bytes: int = 128  # per CLAS
+    vertex_bytes: int = 12  # per vertex (float32 xyz)
+    triangle_bytes: int = 14  # per triangle (indices and node share)
+    worst_header_bytes: int = 256  # the host's estimate: per CLAS
+    worst_vertex_bytes: int = 12  # the host's estimate: per vertex
+    worst_triangle_bytes: int = 64  # the host's estimate: per triangle (uncompressed)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"ClasSizeModel: {f.name} must be a non-negative int, got {v!r}")
+        if self.worst_header_bytes < self.header_bytes or self.worst_vertex_bytes < self.vertex_bytes or (
+            self.worst_triangle_bytes < self.triangle_bytes
+        ):
+            raise ValueError("ClasSizeModel: the worst-case constants must not be below the actual ones")
+
+    def actual_bytes(self, triangles, vertices) -> np.ndarray:
+        raw = self.header_bytes + self.vertex_bytes * np.asarray(vertices, np.int64) + self.triangle_bytes * np.asarray(
+            triangles, np.int64
+        )
+        return _align(raw)
+
+    def worst_bytes(self, max_triangles: int, max_vertices: int) -> int:
+        raw = self.worst_header_bytes + self.worst_vertex_bytes * max_vertices + self.worst_triangle_bytes * max_triangles
+        return int(_align(np.int64(raw)))
+
+
+def _align(x):
+    return -(-np.asarray(x, np.int64) // CLAS_BLOCK_BYTES) * CLAS_BLOCK_BYTES
+
+
+@dataclass(frozen=True)
+class Effects:
+    """What a scene's frame simulates beyond raster streaming (static: changing it recompiles).
+
+    `ray_tracing` adds the CLAS state and passes; `clas_scheme` picks which of the two schemes
+    of SPEC 7 places the CLAS ("allocator": the persistent bitmap allocator; "compaction")."""
+
+    ray_tracing: bool = False
+    clas_scheme: str = "allocator"
+
+    def __post_init__(self) -> None:
+        if self.clas_scheme not in CLAS_SCHEMES:
+            raise ValueError(f"Effects: clas_scheme must be one of {CLAS_SCHEMES}, got {self.clas_scheme!r}")
+
+
+@dataclass(frozen=True)
+class ClasStatic:
+    """Static CLAS settings (hashable). Sizes in blocks of 128 B or allocator units.
+
+      scheme          "allocator" or "compaction"
+      unit_blocks     blocks per allocator unit (1 << clas_unit_shift)
+      sector_units    units per sector (allocations never cross one)
+      max_allocation  units of the largest group allocation (worst cluster x clusters per group)
+      max_blocks      the CLAS buffer's largest size (its capacity), in blocks
+      grow_blocks     a growth step, in blocks
+      initial_blocks  the reserved size at the start (grown to hold the persistent groups)
+      worst_blocks    the worst-case size of one cluster's CLAS, in blocks
+    """
+
+    scheme: str
+    unit_blocks: int
+    sector_units: int
+    max_allocation: int
+    max_blocks: int
+    grow_blocks: int
+    initial_blocks: int
+    worst_blocks: int
+
+    @property
+    def max_units(self) -> int:
+        return self.max_blocks // self.unit_blocks
+
+    @property
+    def sectors(self) -> int:
+        return self.max_units // self.sector_units
+
+    @property
+    def words(self) -> int:
+        return self.max_units // 32
+
+    @property
+    def sector_blocks(self) -> int:
+        return self.sector_units * self.unit_blocks
+
+    @property
+    def pieces_per_sector(self) -> int:
+        """Maximum-size pieces an empty sector yields."""
+        return self.sector_units // self.max_allocation
+
+
+@pytree_dataclass
+class ClasTables:
+    """Per-group CLAS facts (device arrays; G groups).
+
+      blocks        (G,) int32  actual CLAS size of the group's clusters, in 128-B blocks
+      units         (G,) int32  the allocator's request: max(32, ceil(blocks / unit_blocks))
+      worst_blocks  (G,) int32  the host's worst-case estimate (clusters x worst cluster)
+    """
+
+    blocks: jax.Array
+    units: jax.Array
+    worst_blocks: jax.Array
+
+
+@pytree_dataclass
+class ClasState:
+    """CLAS part of `StreamingState` (R resident ids, W bitmap words).
+
+      offset          (R,) int32  first block of the group's CLAS, -1 without
+      alloc           (R,) int32  blocks allocated to it (>= its actual size)
+      reserved_blocks ()   int32  the CLAS buffer's current size (grows, never shrinks)
+      used_blocks     ()   int32  actual CLAS blocks of every resident group
+      alloc_blocks    ()   int32  blocks allocated (compaction: the append pointer)
+      bitmap          (W,) uint32 allocator only (None for compaction): bit u of word w is unit 32w+u
+      max_sized_left  ()   int32  allocator only: maximum-size pieces left after the last scan
+    """
+
+    offset: jax.Array
+    alloc: jax.Array
+    reserved_blocks: jax.Array
+    used_blocks: jax.Array
+    alloc_blocks: jax.Array
+    bitmap: object = None
+    max_sized_left: object = None
+
+
+@pytree_dataclass
+class ClasRequest:
+    """What the device tells the host about CLAS memory at the end of a frame."""
+
+    alloc_blocks: jax.Array  # allocated (compaction: packed end) after this frame
+    used_blocks: jax.Array
+    reserved_blocks: jax.Array  # the buffer size this frame ran with
+    max_sized_left: jax.Array  # allocator status (0 for compaction)
+    failed: jax.Array  # groups that found no place (must stay 0)
+
+
+def clas_static(config, tables_np) -> ClasStatic | None:
+    """From a StreamingConfig and the scene's NumPy tables (their `clas` part filled)."""
+    if not config.ray_tracing:
+        return None
+    unit_blocks = 1 << config.clas_unit_shift
+    unit_bytes = CLAS_BLOCK_BYTES * unit_blocks
+    sector_units = 32 << config.clas_sector_shift
+    sector_bytes = sector_units * unit_bytes
+    for name in ("clas_initial_bytes", "clas_max_bytes", "clas_grow_bytes"):
+        v = getattr(config, name)
+        if v <= 0 or v % sector_bytes:
+            raise ValueError(
+                f"StreamingConfig: {name} ({v}) must be a positive multiple of the allocator sector "
+                f"({sector_bytes} bytes: {sector_units} units of {unit_bytes} bytes)"
+            )
+    if config.clas_initial_bytes > config.clas_max_bytes:
+        raise ValueError("StreamingConfig: clas_initial_bytes exceeds clas_max_bytes")
+    if config.clas_max_bytes // 16 >= 1 << 31:
+        raise ValueError("StreamingConfig: clas_max_bytes must be below 32 GiB (stats count 16-byte units in int32)")
+    worst_blocks = int(tables_np.clas.worst_cluster_blocks)
+    per_group = int(tables_np.clas.clusters_per_group)
+    max_allocation = max(MIN_ALLOCATION, -(-worst_blocks // unit_blocks) * per_group)
+    if max_allocation > sector_units:
+        raise ValueError(
+            f"StreamingConfig: the largest group allocation ({max_allocation} units) exceeds an allocator "
+            f"sector ({sector_units} units): raise clas_sector_shift"
+        )
+    max_blocks = config.clas_max_bytes // CLAS_BLOCK_BYTES
+    initial = config.clas_initial_bytes // CLAS_BLOCK_BYTES
+    persistent_need = _persistent_extent(tables_np, config.clas_scheme, unit_blocks, sector_units)
+    step = config.clas_grow_bytes // CLAS_BLOCK_BYTES
+    while initial < persistent_need and initial < max_blocks:
+        initial = min(max_blocks, initial + step)
+    if persistent_need > max_blocks:
+        raise ValueError(
+            f"StreamingConfig: the persistent groups' CLAS need {persistent_need * CLAS_BLOCK_BYTES} bytes, "
+            f"more than clas_max_bytes ({config.clas_max_bytes})"
+        )
+    return ClasStatic(
+        scheme=config.clas_scheme,
+        unit_blocks=unit_blocks,
+        sector_units=sector_units,
+        max_allocation=max_allocation,
+        max_blocks=max_blocks,
+        grow_blocks=step,
+        initial_blocks=initial,
+        worst_blocks=worst_blocks,
+    )
+
+
+class ClasTablesNP:
+    """The NumPy side of `ClasTables` plus the two scalars the static settings need."""
+
+    def __init__(self, blocks, units, worst_blocks, cluster_blocks, cluster_offsets, worst_cluster_blocks, per_group):
+        self.blocks, self.units, self.worst_blocks = blocks, units, worst_blocks
+        self.cluster_blocks = cluster_blocks  # (C,) per cluster, global cluster ids
+        self.cluster_offsets = cluster_offsets  # (G,) first global cluster of each group
+        self.worst_cluster_blocks = worst_cluster_blocks
+        self.clusters_per_group = per_group
+
+
+def clas_tables(scene, model: ClasSizeModel, unit_shift: int = 0) -> ClasTablesNP:
+    """Per-cluster actual sizes by the model, summed per group; worst cases from the largest
+    cluster any asset's build allows (its LodConfig) times the most clusters per group."""
+    unit_blocks = 1 << unit_shift
+    cb, gb, gw, goff = [], [], [], []
+    max_t = max(a.config.cluster_triangles for a in scene.assets)
+    max_v = max(a.config.cluster_vertices for a in scene.assets)
+    per_group = max(max(a.config.group_clusters, int(a.group_cluster_count.max(initial=1))) for a in scene.assets)
+    worst = model.worst_bytes(max_t, max_v) // CLAS_BLOCK_BYTES
+    base = 0
+    for a in scene.assets:
+        blocks = (model.actual_bytes(a.cluster_triangle_count, a.cluster_vertex_count) // CLAS_BLOCK_BYTES).astype(np.int64)
+        cb.append(blocks)
+        off = a.group_cluster_offset.astype(np.int64)
+        cnt = a.group_cluster_count.astype(np.int64)
+        csum = np.concatenate([[0], np.cumsum(blocks)])
+        gb.append(csum[off + cnt] - csum[off])
+        gw.append(cnt * worst)
+        goff.append(off + base)
+        base += blocks.size
+    blocks = np.concatenate(gb)
+    units = np.maximum(MIN_ALLOCATION, -(-blocks // unit_blocks))
+    return ClasTablesNP(
+        blocks=blocks.astype(np.int32),
+        units=units.astype(np.int32),
+        worst_blocks=np.concatenate(gw).astype(np.int32),
+        cluster_blocks=np.concatenate(cb).astype(np.int32),
+        cluster_offsets=np.concatenate(goff).astype(np.int64),
+        worst_cluster_blocks=worst,
+        per_group=per_group,
+    )
+
+
+def device_clas_tables(t: ClasTablesNP) -> ClasTables:
+    return ClasTables(blocks=jnp.asarray(t.blocks), units=jnp.asarray(t.units), worst_blocks=jnp.asarray(t.worst_blocks))
+
+
+def _persistent_extent(tables_np, scheme, unit_blocks, sector_units) -> int:
+    """Blocks up to the end of the persistent groups' CLAS as `init_clas` places them."""
+    offs, sizes = _persistent_layout(tables_np, scheme, unit_blocks, sector_units)
+    return int((offs + sizes).max(initial=0))
+
+
+def _persistent_layout(tables_np, scheme, unit_blocks, sector_units):
+    """Persistent groups in group order, packed from block 0: compaction by actual size;
+    the allocator by its allocation (units), moving to the next sector rather than crossing one."""
+    pg = np.flatnonzero(np.asarray(tables_np.group_persistent))
+    c = tables_np.clas
+    blocks, units = np.asarray(c.blocks), np.asarray(c.units)
+    if scheme == "compaction":
+        sizes = blocks[pg].astype(np.int64)
+        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if sizes.size else sizes
+        return offs, sizes
+    offs, sizes, pos = [], [], 0
+    for g in pg:
+        u = int(units[g])
+        if pos % sector_units + u > sector_units:
+            pos = (pos // sector_units + 1) * sector_units
+        offs.append(pos * unit_blocks)
+        sizes.append(u * unit_blocks)
+        pos += u
+    return np.array(offs, np.int64), np.array(sizes, np.int64)
+
+
+def init_clas(tables_np, static: ClasStatic, resident_capacity: int) -> ClasState:
+    """Persistent groups (resident ids 0..P-1 in group order, as `init_state`) get their CLAS
+    at initialization; the allocator's status comes from a first free-gap scan."""
+    offs, sizes = _persistent_layout(tables_np, static.scheme, static.unit_blocks, static.sector_units)
+    P = offs.size
+    R = resident_capacity
+    offset = np.full(R, -1, np.int32)
+    alloc = np.zeros(R, np.int32)
+    offset[:P] = offs
+    alloc[:P] = sizes
+    pg = np.flatnonzero(np.asarray(tables_np.group_persistent))
+    used = int(np.asarray(tables_np.clas.blocks)[pg].astype(np.int64).sum())
+    j = jnp.asarray
+    state = ClasState(
+        offset=j(offset),
+        alloc=j(alloc),
+        reserved_blocks=j(np.int32(static.initial_blocks)),
+        used_blocks=j(np.int32(used)),
+        alloc_blocks=j(np.int32(int(sizes.sum()))),
+    )
+    if static.scheme == "compaction":
+        return state
+    bits = np.zeros(static.max_units, bool)
+    ub = static.unit_blocks
+    for o, s in zip(offs, sizes):
+        bits[o // ub : (o + s) // ub] = True
+    words = np.packbits(bits.reshape(-1, 32), axis=1, bitorder="little").view("<u4").reshape(-1).astype(np.uint32)
+    state = dataclasses.replace(state, bitmap=j(words), max_sized_left=j(np.int32(0)))
+    gaps = _init_scan(state, static)
+    return dataclasses.replace(state, max_sized_left=gaps.counts[static.max_allocation - MIN_ALLOCATION])
+
+
+def _init_scan(state, static):
+    return jax.jit(allocator_build_freegaps, static_argnames=("static",))(state, static=static)
+
+
+# ----------------------------------------------------------------------------- bit helpers
+
+_FULL = np.uint32(0xFFFFFFFF)
+
+
+def _low_mask(n):
+    """uint32 with bits [0, n) set, n in [0, 32]."""
+    n = jnp.asarray(n, jnp.uint32)
+    return jnp.where(n >= 32, _FULL, (jnp.uint32(1) << jnp.minimum(n, 31)) - jnp.uint32(1))
+
+
+def range_masks(starts, lengths, valid, words: int, span: int) -> jax.Array:
+    """(words,) uint32 with the bits of every valid unit range [start, start + length) set.
+
+    Ranges must be disjoint (their masks are added); `span` bounds the words one range
+    touches (ceil(max length / 32) + 1)."""
+    starts = jnp.asarray(starts, jnp.int32)
+    ends = starts + jnp.asarray(lengths, jnp.int32)
+    w0 = starts // 32
+    j = jnp.arange(span, dtype=jnp.int32)
+    w = w0[:, None] + j[None, :]
+    lo = jnp.clip(starts[:, None] - 32 * w, 0, 32)
+    hi = jnp.clip(ends[:, None] - 32 * w, 0, 32)
+    mask = _low_mask(hi) & ~_low_mask(lo)
+    ok = valid[:, None] & (hi > lo)
+    idx = jnp.where(ok, w, words)
+    return jnp.zeros(words, jnp.uint32).at[idx.reshape(-1)].add(jnp.where(ok, mask, 0).reshape(-1), mode="drop")
+
+
+def select_bit(x, k):
+    """Position of the k-th (0-based) set bit of uint32 `x` (k < popcount(x)), elementwise."""
+    x = jnp.asarray(x, jnp.uint32)
+    k = jnp.asarray(k, jnp.int32)
+    p = jnp.zeros(jnp.broadcast_shapes(x.shape, k.shape), jnp.int32)
+    for w in (16, 8, 4, 2, 1):
+        below = jax.lax.population_count(x & _low_mask(p + w)).astype(jnp.int32)
+        p = jnp.where(below <= k, p + w, p)
+    return p
+
+
+# ----------------------------------------------------------------------------- allocator
+
+
+@pytree_dataclass
+class FreeGaps:
+    """Free pieces of one scan (PC = static capacity; the first `count` are valid, in run order).
+
+      offset, size (PC,) int32  units
+      count        ()    int32
+      counts       (M - 31,) int32  pieces per size 32..M (the histogram)
+      empty_sectors ()   int32  sectors taken by the shortcut
+    """
+
+    offset: jax.Array
+    size: jax.Array
+    count: jax.Array
+    counts: jax.Array
+    empty_sectors: jax.Array
+
+
+@pytree_dataclass
+class Bins:
+    """Pieces binned by size: bin s (size 32 + s) is binned[start[s] : start[s] + counts[s]],
+    by address; `taken[s]` pieces of it are already used (from its front)."""
+
+    binned: jax.Array
+    start: jax.Array
+    counts: jax.Array
+    taken: jax.Array
+
+
+def _run_capacity(static: ClasStatic, R: int) -> int:
+    # free runs inside used sectors: at most one more than the allocations there
+    return R + static.sectors + 1
+
+
+def _piece_capacity(static: ClasStatic, R: int) -> int:
+    return _run_capacity(static, R) + static.sectors + static.max_units // static.max_allocation + 1
+
+
+def allocator_unload_groups(clas: ClasState, rids, count, tables_blocks_of_rid, static: ClasStatic) -> ClasState:
+    """Clear the bits of the unloaded groups' allocations; forget their CLAS."""
+    n = rids.shape[0]
+    live = jnp.arange(n) < count
+    r = jnp.where(live, rids, 0)
+    ub = static.unit_blocks
+    starts = clas.offset[r] // ub
+    lengths = clas.alloc[r] // ub
+    span = -(-static.max_allocation // 32) + 1
+    clear = range_masks(starts, lengths, live, static.words, span)
+    R = clas.offset.shape[0]
+    gone = jnp.where(live, r, R)
+    return dataclasses.replace(
+        clas,
+        bitmap=clas.bitmap & ~clear,
+        offset=clas.offset.at[gone].set(-1, mode="drop"),
+        alloc=clas.alloc.at[gone].set(0, mode="drop"),
+        used_blocks=clas.used_blocks - jnp.sum(jnp.where(live, tables_blocks_of_rid, 0), dtype=jnp.int32),
+        alloc_blocks=clas.alloc_blocks - jnp.sum(jnp.where(live, clas.alloc[r], 0), dtype=jnp.int32),
+    )
+
+
+def allocator_build_freegaps(clas: ClasState, static: ClasStatic) -> FreeGaps:
+    """Free runs of every reserved sector, split into pieces of at most `max_allocation` units
+    (from the run's start; a remainder kept when at least 32 units), and their histogram.
+
+    A sector with no bit set takes the shortcut: its pieces are made directly, its bits not
+    scanned. Runs never cross a sector (the scan resets at each sector's first word)."""
+    S, M, W = static.sector_units, static.max_allocation, static.words
+    wps = S // 32  # words per sector
+    nS = static.sectors
+    R = clas.offset.shape[0]
+    NR, PC = _run_capacity(static, R), _piece_capacity(static, R)
+    bits = clas.bitmap
+    sector_used = jnp.any(bits.reshape(nS, wps) != 0, axis=1)
+    reserved_sectors = clas.reserved_blocks // static.sector_blocks
+    live = jnp.arange(nS) < reserved_sectors
+    empty = live & ~sector_used
+    scan_word = jnp.broadcast_to((live & sector_used)[:, None], (nS, wps)).reshape(W)
+    free = jnp.where(scan_word, ~bits, jnp.uint32(0))
+    w = jnp.arange(W, dtype=jnp.int32)
+    first = (w % wps) == 0
+    last = (w % wps) == wps - 1
+    prev_top = jnp.where(first, jnp.uint32(0), jnp.roll(free, 1) >> 31)
+    next_low = jnp.where(last, jnp.uint32(0), jnp.roll(free, -1) & 1)
+    starts = free & ~((free << 1) | prev_top)
+    lasts = free & ~((free >> 1) | (next_low << 31))
+    r = jnp.arange(NR, dtype=jnp.int32)
+
+    def rth_bit(marks):
+        """Unit of the r-th set bit of `marks`, for every r (the runs in address order)."""
+        cnt = jax.lax.population_count(marks).astype(jnp.int32)
+        word, first, total = _owner_of_rank(cnt, NR)
+        return word * 32 + select_bit(marks[word], r - first[word]), total
+
+    run_start, n_runs = rth_bit(starts)
+    run_last, _ = rth_bit(lasts)  # runs do not nest: the r-th last ends the r-th run
+    ok_r = r < n_runs
+    run_len = jnp.where(ok_r, run_last - run_start + 1, 0)
+    # the shortcut: an empty sector is one whole run, merged in address order with the
+    # scanned runs (its place: the scanned runs before it plus the empty sectors before it)
+    e_sec = jnp.arange(nS, dtype=jnp.int32)
+    cnt_s = jax.lax.population_count(starts).astype(jnp.int32).reshape(nS, wps).sum(axis=1)
+    scanned_before = jnp.cumsum(cnt_s) - cnt_s
+    empty_before = jnp.cumsum(empty.astype(jnp.int32)) - empty.astype(jnp.int32)
+    NA = NR + nS
+    at_r = jnp.where(ok_r, r + empty_before[jnp.clip(run_start // S, 0, nS - 1)], NA)
+    at_e = jnp.where(empty, scanned_before + empty_before, NA)
+    all_start = jnp.zeros(NA, jnp.int32).at[at_r].set(run_start, mode="drop").at[at_e].set(e_sec * S, mode="drop")
+    all_len = jnp.zeros(NA, jnp.int32).at[at_r].set(run_len, mode="drop").at[at_e].set(S, mode="drop")
+    q = all_len // M
+    rem = all_len - q * M
+    has_rem = rem >= MIN_ALLOCATION
+    per = q + has_rem.astype(jnp.int32)
+    total = jnp.sum(per, dtype=jnp.int32)
+    p = jnp.arange(PC, dtype=jnp.int32)
+    ok_p = p < total
+    run, pfirst, _ = _owner_of_rank(per, PC)
+    i = p - pfirst[run]
+    off = all_start[run] + i * M
+    size = jnp.where(i < q[run], M, rem[run])
+    off = jnp.where(ok_p, off, 0)
+    size = jnp.where(ok_p, size, 0)
+    counts = jnp.zeros(M - MIN_ALLOCATION + 1, jnp.int32).at[jnp.where(ok_p, size - MIN_ALLOCATION, M)].add(1, mode="drop")
+    return FreeGaps(offset=off, size=size, count=total, counts=counts, empty_sectors=jnp.sum(empty, dtype=jnp.int32))
+
+
+def _owner_of_rank(cnt, n):
+    """For ranks 0..n-1 of items counted per owner (`cnt`, owners in order): the owner of
+    each rank, each owner's first rank, and the total. A scatter of each non-empty owner at
+    its first rank and a running maximum (no search)."""
+    first = jnp.cumsum(cnt) - cnt
+    owners = jnp.arange(cnt.shape[0], dtype=jnp.int32)
+    mark = jnp.zeros(n, jnp.int32).at[jnp.where(cnt > 0, first, n)].set(owners, mode="drop")
+    return jax.lax.cummax(mark), first, first[-1] + cnt[-1]
+
+
+def allocator_setup_insertion(gaps: FreeGaps) -> jax.Array:
+    """Each size's first slot in the binned array: the exclusive prefix sum of the histogram."""
+    return jnp.cumsum(gaps.counts) - gaps.counts
+
+
+def allocator_freegaps_insert(gaps: FreeGaps, start: jax.Array, static: ClasStatic) -> Bins:
+    """Bin the pieces by size (in address order within a size) at the offsets just computed."""
+    PC = gaps.offset.shape[0]
+    p = jnp.arange(PC, dtype=jnp.int32)
+    ok = p < gaps.count
+    key = jnp.where(ok, gaps.size, static.max_allocation + 1)
+    if (static.max_allocation + 2) * PC < 2**31:
+        # pieces come in address order: one int32 sort of size * PC + index bins them
+        order = jnp.sort(key * PC + p) % PC
+    else:
+        order = jnp.lexsort((p, key))
+    binned = gaps.offset[order]
+    return Bins(binned=binned, start=start, counts=gaps.counts, taken=jnp.zeros_like(gaps.counts))
+
+
+def _take(bins: Bins, size, tries, growth, M, enabled):
+    """Try bins size, size + growth, ... (`tries` of them, none above M); take the first
+    non-empty one's next piece. Returns (bins, found, offset, size found)."""
+    t = jnp.arange(tries, dtype=jnp.int32)
+    sizes = size + growth * t
+    b = jnp.clip(sizes - MIN_ALLOCATION, 0, M - MIN_ALLOCATION)
+    avail = (sizes <= M) & (sizes >= MIN_ALLOCATION) & (bins.counts[b] - bins.taken[b] > 0)
+    found = enabled & jnp.any(avail)
+    pick = jnp.argmax(avail)
+    s = sizes[pick]
+    bi = b[pick]
+    off = bins.binned[jnp.clip(bins.start[bi] + bins.taken[bi], 0, bins.binned.shape[0] - 1)]
+    taken = bins.taken.at[bi].add(found.astype(jnp.int32))
+    return dataclasses.replace(bins, taken=taken), found, off, s
+
+
+def allocator_load_groups(clas: ClasState, bins: Bins, rids, groups, count, tables, static: ClasStatic):
+    """Place the newly loaded groups (in load order) and set their bits.
+
+    1. each group alone: a piece of exactly its size, else up to 15 more sizes growing by 1;
+       the whole piece is its allocation (the leftover, under 16 units, is absorbed);
+    2. groups still without a place, in order, form batches whose sizes sum to at most
+       `max_allocation`; each batch tries its total, then 7 more sizes growing by 32 (the
+       whole piece is taken), and last a maximum-size piece, of which a leftover of 32 units
+       or fewer is absorbed while a larger one stays free; the groups sit one after another
+       in the batch's piece, the last one takes the absorbed leftover;
+    3. the status: maximum-size pieces left.
+    Returns (clas, stats dict: built blocks, failed groups)."""
+    M = static.max_allocation
+    n = rids.shape[0]
+    live = jnp.arange(n) < count
+    g = jnp.where(live, groups, 0)
+    need = tables.units[g]
+
+    def stage1(k, c):
+        bins, found, off, size = c
+        bins, f, o, s = _take(bins, need[k], STAGE1_TRIES, STAGE1_GROWTH, M, True)
+        return bins, found.at[k].set(f), off.at[k].set(o), size.at[k].set(s)
+
+    zi = jnp.zeros(n, jnp.int32)
+    bins, found, off, size = jax.lax.fori_loop(0, count, stage1, (bins, jnp.zeros(n, bool), zi, zi))
+
+    # batches of the groups still without a place
+    def batch_of(k, c):
+        bid, inoff, cur, nb, totals = c
+        fresh = live[k] & ~found[k]
+        opens = fresh & ((nb == 0) | (cur + need[k] > M))
+        nb = nb + opens.astype(jnp.int32)
+        cur = jnp.where(opens, 0, cur)
+        b = jnp.maximum(nb - 1, 0)
+        bid = bid.at[k].set(jnp.where(fresh, b, -1))
+        inoff = inoff.at[k].set(jnp.where(fresh, cur, 0))
+        add = jnp.where(fresh, need[k], 0)
+        return bid, inoff, cur + add, nb, totals.at[b].add(add)
+
+    bid, inoff, _, nb, totals = jax.lax.fori_loop(
+        0, count, batch_of, (jnp.full(n, -1, jnp.int32), zi, jnp.int32(0), jnp.int32(0), zi)
+    )
+
+    def place_batch(b, c):
+        bins, bpos, bsize, bok = c
+        T = totals[b]
+        bins, f, o, s = _take(bins, T, BATCH_TRIES, BATCH_GROWTH, M, True)
+        bins, f2, o2, _ = _take(bins, M, 1, 0, M, ~f)
+        s2 = jnp.where(T + MIN_ALLOCATION >= M, M, T)
+        return (
+            bins,
+            bpos.at[b].set(jnp.where(f, o, o2)),
+            bsize.at[b].set(jnp.where(f, s, s2)),
+            bok.at[b].set(f | f2),
+        )
+
+    bins, bpos, bsize, bok = jax.lax.fori_loop(0, nb, place_batch, (bins, zi, zi, jnp.zeros(n, bool)))
+    in_batch = bid >= 0
+    bb = jnp.maximum(bid, 0)
+    last_in_batch = in_batch & (jnp.arange(n) == _last_index_of(bid, n))
+    waste = bsize[bb] - totals[bb]
+    off = jnp.where(in_batch, bpos[bb] + inoff, off)
+    size = jnp.where(in_batch, need + jnp.where(last_in_batch, waste, 0), size)
+    placed = live & (found | (in_batch & bok[bb]))
+    failed = jnp.sum(live & ~placed, dtype=jnp.int32)
+
+    span = -(-M // 32) + 1
+    setm = range_masks(off, size, placed, static.words, span)
+    ub = static.unit_blocks
+    R = clas.offset.shape[0]
+    dst = jnp.where(placed, rids, R)
+    actual = jnp.where(placed, tables.blocks[g], 0)
+    clas = dataclasses.replace(
+        clas,
+        bitmap=clas.bitmap | setm,
+        offset=clas.offset.at[dst].set(off * ub, mode="drop"),
+        alloc=clas.alloc.at[dst].set(size * ub, mode="drop"),
+        used_blocks=clas.used_blocks + jnp.sum(actual, dtype=jnp.int32),
+        alloc_blocks=clas.alloc_blocks + jnp.sum(jnp.where(placed, size * ub, 0), dtype=jnp.int32),
+        max_sized_left=bins.counts[M - MIN_ALLOCATION] - bins.taken[M - MIN_ALLOCATION],
+    )
+    return clas, {"built": jnp.sum(actual, dtype=jnp.int32), "failed": failed}
+
+
+def _last_index_of(bid, n):
+    """For each k, the largest index k' with bid[k'] == bid[k] (-1 entries: anything)."""
+    nb = n
+    b = jnp.where(bid >= 0, bid, nb)
+    last = jnp.full(nb + 1, -1, jnp.int32).at[b].max(jnp.arange(n, dtype=jnp.int32))
+    return last[b]
+
+
+# ----------------------------------------------------------------------------- compaction
+
+
+def compaction_unload_groups(clas: ClasState, rids, count, blocks_of_rid) -> ClasState:
+    n = rids.shape[0]
+    live = jnp.arange(n) < count
+    R = clas.offset.shape[0]
+    gone = jnp.where(live, rids, R)
+    return dataclasses.replace(
+        clas,
+        offset=clas.offset.at[gone].set(-1, mode="drop"),
+        alloc=clas.alloc.at[gone].set(0, mode="drop"),
+        used_blocks=clas.used_blocks - jnp.sum(jnp.where(live, blocks_of_rid, 0), dtype=jnp.int32),
+    )
+
+
+def compaction_pack(clas: ClasState):
+    """Pack every resident CLAS from block 0, keeping their order by address (so every move
+    goes down). Returns (clas, blocks moved)."""
+    R = clas.offset.shape[0]
+    has = clas.offset >= 0
+    key = jnp.where(has, clas.offset, jnp.iinfo(jnp.int32).max)
+    order = jnp.argsort(key, stable=True)
+    sizes = jnp.where(has[order], clas.alloc[order], 0)
+    new_sorted = jnp.cumsum(sizes) - sizes
+    new = jnp.zeros(R, jnp.int32).at[order].set(new_sorted)
+    new = jnp.where(has, new, -1)
+    moved = jnp.sum(jnp.where(has & (new != clas.offset), clas.alloc, 0), dtype=jnp.int32)
+    end = jnp.sum(sizes, dtype=jnp.int32)
+    return dataclasses.replace(clas, offset=new, alloc_blocks=end), moved
+
+
+def compaction_append(clas: ClasState, rids, groups, count, tables):
+    """New CLAS appended after the packed ones, in load order."""
+    n = rids.shape[0]
+    live = jnp.arange(n) < count
+    g = jnp.where(live, groups, 0)
+    b = jnp.where(live, tables.blocks[g], 0)
+    off = clas.alloc_blocks + jnp.cumsum(b) - b
+    total = jnp.sum(b, dtype=jnp.int32)
+    fits = live & (off + b <= clas.reserved_blocks)
+    R = clas.offset.shape[0]
+    dst = jnp.where(fits, rids, R)
+    placed_blocks = jnp.sum(jnp.where(fits, b, 0), dtype=jnp.int32)
+    clas = dataclasses.replace(
+        clas,
+        offset=clas.offset.at[dst].set(off, mode="drop"),
+        alloc=clas.alloc.at[dst].set(b, mode="drop"),
+        used_blocks=clas.used_blocks + placed_blocks,
+        alloc_blocks=clas.alloc_blocks + placed_blocks,
+    )
+    del total
+    return clas, {"built": placed_blocks, "failed": jnp.sum(live & ~fits, dtype=jnp.int32)}
+
+
+# ----------------------------------------------------------------------------- the frame's CLAS work
+
+
+def clas_before_traversal(clas: ClasState, task, tables, resident_group_before, static: ClasStatic):
+    """SPEC 6.3 step 3 for the configured scheme. `resident_group_before` is the resident
+    table's group column before the update (the unloaded ids' groups). Returns (clas, carry
+    for `clas_after_traversal`, stats)."""
+    ct = tables.clas
+    urid = task.unload_rid
+    nu = task.unload_count
+    ug = resident_group_before[jnp.where(jnp.arange(urid.shape[0]) < nu, urid, 0)]
+    ublocks = ct.blocks[jnp.maximum(ug, 0)]
+    clas = dataclasses.replace(clas, reserved_blocks=jnp.maximum(clas.reserved_blocks, task.clas_reserved_blocks))
+    if static.scheme == "compaction":
+        clas = compaction_unload_groups(clas, urid, nu, ublocks)
+        clas, moved = jax.lax.cond(
+            nu > 0, compaction_pack, lambda c: (c, jnp.int32(0)), clas
+        )
+        return clas, None, {"moved": moved}
+    clas = jax.lax.cond(
+        nu > 0,
+        lambda c: allocator_unload_groups(c, urid, nu, ublocks, static),
+        lambda c: c,
+        clas,
+    )
+    gaps = allocator_build_freegaps_if(clas, nu + task.load_count > 0, static)
+    start = allocator_setup_insertion(gaps)
+    bins = allocator_freegaps_insert(gaps, start, static)
+    status = jnp.where(
+        nu + task.load_count > 0, gaps.counts[static.max_allocation - MIN_ALLOCATION], clas.max_sized_left
+    )
+    clas = dataclasses.replace(clas, max_sized_left=status)
+    return clas, bins, {"moved": jnp.int32(0), "empty_sectors": gaps.empty_sectors}
+
+
+def allocator_build_freegaps_if(clas, pred, static):
+    """The scan only when anything was loaded or unloaded (an empty result otherwise)."""
+
+    def none(c):
+        R = c.offset.shape[0]
+        PC = _piece_capacity(static, R)
+        z = jnp.zeros(PC, jnp.int32)
+        return FreeGaps(
+            offset=z, size=z, count=jnp.int32(0),
+            counts=jnp.zeros(static.max_allocation - MIN_ALLOCATION + 1, jnp.int32), empty_sectors=jnp.int32(0),
+        )  # fmt: skip
+
+    return jax.lax.cond(pred, lambda c: allocator_build_freegaps(c, static), none, clas)
+
+
+def clas_after_traversal(clas: ClasState, bins, task, tables, static: ClasStatic):
+    """SPEC 6.3 step 6: place the newly loaded groups' CLAS. Returns (clas, stats)."""
+    if static.scheme == "compaction":
+        return compaction_append(clas, task.load_rid, task.load_group, task.load_count, tables.clas)
+    return jax.lax.cond(
+        task.load_count > 0,
+        lambda c: allocator_load_groups(c, bins, task.load_rid, task.load_group, task.load_count, tables.clas, static),
+        lambda c: (c, {"built": jnp.int32(0), "failed": jnp.int32(0)}),
+        clas,
+    )

@@ -1,0 +1,396 @@
+"""Benchmark ray tracing's CLAS memory: the allocator and compaction side by side.
+
+    python scripts/bench_clas.py            # measure on the default JAX backend
+    python scripts/bench_clas.py --report   # only re-render docs/clas.md from the JSON files
+    python scripts/bench_clas.py --quick    # a short smoke run
+
+Each run writes docs/clas_<backend>.json; docs/clas.md is rendered from every such file
+present (CPU and GPU runs side by side). The 100k asset comes from .bench_cache/ as in the
+streaming benchmark (carry it to a GPU machine).
+
+In one run, per scene, over the same camera path (a flythrough that loads and unloads a lot):
+
+- three compiled replays (`_replay`, one `lax.scan`, lowered and compiled apart, then the
+  compiled call timed, median of `--repeat` runs): raster only, ray tracing with the
+  persistent allocator, ray tracing with compaction; default `StreamingConfig()` otherwise;
+- what each scheme did: bytes moved per frame (compaction's packing; both schemes also copy
+  every new CLAS once from scratch, reported as built bytes), waste (allocated minus actual)
+  against used bytes, peak CLAS memory, growth, maximum-size pieces left, failures;
+- the raster replay of the code before the CLAS work (`--baseline-ref`, a git worktree run in
+  a subprocess on the same scene and path), for "raster costs the same with or without it".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if "--child-raster" not in sys.argv:  # the baseline child imports the old package from PYTHONPATH
+    sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import jax  # noqa: E402
+
+import bench_traversal as bt  # noqa: E402
+import jaxstream as js  # noqa: E402
+from jaxstream.host.streamer import _replay, finish_stats, frame_inputs, initial_carry  # noqa: E402
+from jaxstream.runtime import RuntimeConfig, scene_arrays, scene_shape  # noqa: E402
+from jaxstream.runtime.streaming import StreamingConfig, scene_tables  # noqa: E402
+
+SPACING = 2.2 * 1.45
+WASTE_TARGET = 0.10
+RT_COST_TARGET = 1.5
+VARIANTS = {
+    "raster": dict(),
+    "allocator": dict(ray_tracing=True, clas_scheme="allocator"),
+    "compaction": dict(ray_tracing=True, clas_scheme="compaction"),
+}
+
+
+def scenes(big, quick):
+    b = bt.grid_scene([big] * 64, 64, SPACING)
+    out = [("(b) 64 unique copies", b)]
+    if not quick:
+        out.append(("(c) 4096 instances of 16", bt.grid_scene([big] * 16, 4096, SPACING)))
+    return out
+
+
+def compiled(scene, config, cams):
+    static = config.static(scene_tables(scene, to_device=False, config=config))
+    budgets = config.budgets()
+    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=config), scene_shape(scene)
+    carry = initial_carry(arrays, tables, static)
+    inputs = frame_inputs(cams)
+    t = time.perf_counter()
+    fn = _replay.lower(arrays, tables, carry, inputs, budgets, static, shape).compile()
+    compile_s = time.perf_counter() - t
+
+    def run():
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn(arrays, tables, carry, inputs, budgets))
+        return time.perf_counter() - t, out[1]
+
+    return run, compile_s
+
+
+def summarize(stats: dict, n: int) -> dict:
+    s = {
+        "loads_served": int(stats["loads_served"].sum()),
+        "unloads_served": int(stats["unloads_served"].sum()),
+        "rendered_clusters_sum": int(stats["rendered_clusters"].sum()),
+    }
+    if "clas_used_bytes" not in stats:
+        return s
+    used = stats["clas_used_bytes"].astype(np.float64)
+    wasted = stats["clas_wasted_bytes"].astype(np.float64)
+    moved = stats["clas_moved_bytes"].astype(np.float64)
+    built = stats["clas_built_bytes"].astype(np.float64)
+    peak = int(np.argmax(stats["clas_allocated_bytes"]))
+    s.update(
+        used_peak=int(used.max()),
+        allocated_peak=int(stats["clas_allocated_bytes"].max()),
+        reserved_peak=int(stats["clas_reserved_bytes"].max()),
+        reserved_start=int(stats["clas_reserved_bytes"][0]),
+        waste_at_peak=float(wasted[peak] / max(used[peak], 1)),
+        # the worst frame among those using at least a tenth of the peak (the first frames hold
+        # only the small persistent CLAS, where the 32-unit minimum dominates)
+        waste_max_ratio=float(np.max((wasted / np.maximum(used, 1))[used >= 0.1 * used.max()])),
+        waste_mean_ratio=float(np.mean(wasted / np.maximum(used, 1))),
+        moved_total=int(moved.sum()),
+        moved_mean=float(moved.mean()),
+        moved_max=int(moved.max()),
+        moved_frames=int((moved > 0).sum()),
+        moved_mean_when_moving=float(moved[moved > 0].mean()) if (moved > 0).any() else 0.0,
+        built_total=int(built.sum()),
+        built_max=int(built.max()),
+        grow_events=int(stats["clas_grow_events"].sum()),
+        max_sized_left_min=int(stats["clas_max_sized_left"].min()),
+        load_fail_clas=int(stats["load_fail_clas"].sum()),
+        alloc_failures=int(stats["clas_alloc_failures"].sum()),
+        frames=n,
+    )
+    return s
+
+
+def size_model(scene, config) -> dict:
+    t = scene_tables(scene, to_device=False, config=config).clas
+    per_cluster = t.cluster_blocks.astype(np.float64) * 128
+    worst = t.worst_cluster_blocks * 128
+    tri = np.concatenate([a.cluster_triangle_count for a in scene.assets]).astype(np.float64)
+    return {
+        "worst_cluster_bytes": int(worst),
+        "mean_cluster_bytes": float(per_cluster.mean()),
+        "worst_over_actual_mean": float(np.mean(worst / per_cluster)),
+        "bytes_per_triangle": float(per_cluster.sum() / tri.sum()),
+        "max_allocation_units": int(config.static(scene_tables(scene, to_device=False, config=config)).clas.max_allocation),
+    }
+
+
+def baseline(ref: str, scene_name: str, frames: int, repeat: int) -> dict | None:
+    """The raster replay of the code at `ref`, in a subprocess on a git worktree."""
+    if not ref:
+        return None
+    tmp = Path(tempfile.mkdtemp(prefix="jaxstream_base_"))
+    wt = tmp / "wt"
+    r = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), ref], capture_output=True, text=True)
+    if r.returncode:
+        print("baseline: git worktree failed:", r.stderr.strip(), flush=True)
+        return None
+    try:
+        env = dict(os.environ, PYTHONPATH=str(wt))
+        cache = ROOT / ".bench_cache"
+        cmd = [sys.executable, str(ROOT / "scripts" / "bench_clas.py"), "--child-raster", scene_name,
+               "--frames", str(frames), "--repeat", str(repeat), "--cache", str(cache)]  # fmt: skip
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(wt))
+        line = [x for x in out.stdout.splitlines() if x.startswith("CHILD ")]
+        if not line:
+            print("baseline child failed:", out.stderr[-2000:], flush=True)
+            return None
+        res = json.loads(line[-1][6:])
+        res["ref"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", ref], capture_output=True, text=True).stdout.strip()
+        return res
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], capture_output=True)
+
+
+def child_raster(args) -> None:
+    """Run by `baseline` with PYTHONPATH at the old checkout: its raster replay, timed."""
+    import jaxstream as old  # noqa: F401  (the old package, from PYTHONPATH)
+    from jaxstream.host import streamer as S
+    from jaxstream.lod import load_asset
+
+    big = load_asset(str(Path(args.cache) / "demo100k.lod.npz"))
+    scene = dict(scenes(big, quick=False))[args.child_raster]
+    cams = js.CameraPath.flythrough(*scene.bounds()).cameras(args.frames)
+    cfg = StreamingConfig(runtime=RuntimeConfig())
+    tables_np = scene_tables(scene, to_device=False)
+    static = cfg.static(tables_np)
+    arrays, tables, shape = scene_arrays(scene), scene_tables(scene), scene_shape(scene)
+    carry = S.initial_carry(arrays, tables, static)
+    inputs = S.frame_inputs(cams)
+    budgets = cfg.budgets()
+    t = time.perf_counter()
+    fn = S._replay.lower(arrays, tables, carry, inputs, budgets, static, shape).compile()
+    compile_s = time.perf_counter() - t
+    runs = []
+    for _ in range(args.repeat):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(arrays, tables, carry, inputs, budgets))
+        runs.append(time.perf_counter() - t)
+    print("CHILD " + json.dumps({"compile_s": compile_s, "run_s": float(np.median(runs)), "runs": runs}), flush=True)
+
+
+def machine() -> dict:
+    d = jax.devices()[0]
+    return {
+        "backend": jax.default_backend(),
+        "device_kind": d.device_kind,
+        "cpu": bt._cpu_name(),
+        "cores": os.cpu_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def run(args) -> dict:
+    info = machine()
+    info.update(frames=args.frames, repeat=args.repeat)
+    print(info, flush=True)
+    big = bt.asset("demo100k", 100_000)
+    rows = []
+    for name, scene in scenes(big, args.quick):
+        cams = js.CameraPath.flythrough(*scene.bounds()).cameras(args.frames)
+        row = {"scene": name, "instances": scene.num_instances, "variants": {}}
+        runs = {}
+        for v, kw in VARIANTS.items():
+            cfg = StreamingConfig(runtime=RuntimeConfig(), **kw)
+            runs[v], c = compiled(scene, cfg, cams)
+            row["variants"][v] = {"compile_s": c, "runs": []}
+            if v == "allocator":
+                row["size_model"] = size_model(scene, cfg)
+        # alternate the variants (noisy machine): each round times every variant once
+        for _ in range(args.repeat):
+            for v in VARIANTS:
+                t, out = runs[v]()
+                row["variants"][v]["runs"].append(t)
+                if "stats" not in row["variants"][v]:
+                    row["variants"][v]["stats"] = finish_stats(jax.device_get(out))
+                del out
+        base = row["variants"]["raster"]["stats"]
+        for v, d in row["variants"].items():
+            d["run_s"] = float(np.median(d["runs"]))
+            d["fps"] = args.frames / d["run_s"]
+            st = d.pop("stats")
+            d["summary"] = summarize(st, args.frames)
+            d["same_render_as_raster"] = bool(
+                np.array_equal(st["rendered_clusters"], base["rendered_clusters"])
+                and np.array_equal(st["loads_served"], base["loads_served"])
+            )
+            if v != "raster":
+                d["moved_per_frame"] = st["clas_moved_bytes"].astype(np.int64).tolist()
+                d["allocated_per_frame"] = st["clas_allocated_bytes"].astype(np.int64).tolist()
+                d["used_per_frame"] = st["clas_used_bytes"].astype(np.int64).tolist()
+            print(name, v, {k: x for k, x in d.items() if not k.endswith("_per_frame")}, flush=True)
+        for v in ("allocator", "compaction"):
+            row["variants"][v]["over_raster"] = float(
+                np.median(np.array(row["variants"][v]["runs"]) / np.array(row["variants"]["raster"]["runs"]))
+            )
+        row["baseline"] = baseline(args.baseline_ref, name, args.frames, args.repeat) if not args.quick else None
+        if row["baseline"]:
+            row["baseline"]["raster_now_over_before"] = row["variants"]["raster"]["run_s"] / row["baseline"]["run_s"]
+            print(name, "baseline", row["baseline"], flush=True)
+        rows.append(row)
+    return {"machine": info, "scenes": rows}
+
+
+# ----------------------------------------------------------------------------- the page
+
+
+def _worst(d) -> float:
+    """Worst waste / used over frames using at least a tenth of the peak."""
+    if "used_per_frame" not in d:
+        return d["summary"]["waste_max_ratio"]
+    used = np.array(d["used_per_frame"], np.float64)
+    wasted = np.array(d["allocated_per_frame"], np.float64) - used
+    keep = used >= 0.1 * used.max()
+    return float(np.max(wasted[keep] / used[keep]))
+
+
+def _mb(x) -> str:
+    return f"{x / 2**20:.1f} MiB"
+
+
+def _verdict(ok) -> str:
+    return "pass" if ok else "**FAIL**"
+
+
+def render(docs: Path) -> str:
+    runs = [json.loads(p.read_text()) for p in sorted(docs.glob("clas_*.json"))]
+    runs.sort(key=lambda r: r["machine"]["backend"] != "cpu")
+    out = [
+        "# CLAS memory benchmark",
+        "",
+        "Written by `scripts/bench_clas.py` (`--report` re-renders it from the `docs/clas_*.json` present). "
+        "Scenes from the streaming benchmark (the cached 100k-triangle demo asset), flown through with "
+        "`CameraPath.flythrough` of their bounds, which loads and unloads a lot. Three compiled replays per scene, "
+        "default `StreamingConfig()` (CLAS buffer 128 MiB at the start, growing in 128 MiB steps up to 1 GiB, "
+        "128-byte units, sectors of 32 << 10 units) and budgets: raster only, ray tracing with the persistent "
+        "allocator, ray tracing with compaction; the three alternated `repeat` times, medians. CLAS sizes come from "
+        "`ClasSizeModel` (docs/clas.md of the design explains it). Moved bytes: existing CLAS moved by compaction's "
+        "packing; both schemes also copy each new CLAS once from its build scratch (built bytes).",
+        "",
+    ]
+    tgt = ["## Targets", "", "| target | machine | scene | measured | limit | verdict |", "|---|---|---|---|---|---|"]
+    body = []
+    for r in runs:
+        m = r["machine"]
+        mname = f"{m['device_kind']} ({m['backend']})"
+        body += [
+            f"## {m['backend'].upper()}: {m['device_kind']}, {m['cpu']} ({m['cores']} cores), jax {m['jax']}, {m['date']}",
+            "",
+            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds.",
+            "",
+            "| scene | variant | compile s | replay s | fps | x raster | loads | unloads | peak allocated | peak reserved "
+            "| waste at peak | worst waste | moved total | moved / frame (mean, max) | frames moving | built total "
+            "| growth | min max-size pieces left | CLAS load failures | alloc failures | same render |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        ]
+        for row in r["scenes"]:
+            for v, d in row["variants"].items():
+                s = d["summary"]
+                cells = [row["scene"], v, f"{d['compile_s']:.1f}", f"{d['run_s']:.2f}", f"{d['fps']:.1f}",
+                         "1.00x" if v == "raster" else f"{d['over_raster']:.2f}x", str(s["loads_served"]),
+                         str(s["unloads_served"])]  # fmt: skip
+                if v == "raster":
+                    cells += [""] * 12
+                else:
+                    cells += [
+                        _mb(s["allocated_peak"]), _mb(s["reserved_peak"]), f"{100 * s['waste_at_peak']:.1f}%",
+                        f"{100 * _worst(d):.1f}%", _mb(s["moved_total"]),
+                        f"{s['moved_mean'] / 2**10:.0f} KiB, {_mb(s['moved_max'])}", str(s["moved_frames"]),
+                        _mb(s["built_total"]), str(s["grow_events"]), str(s["max_sized_left_min"]),
+                        str(s["load_fail_clas"]), str(s["alloc_failures"]),
+                    ]  # fmt: skip
+                cells.append("yes" if d["same_render_as_raster"] else "**no**")
+                body.append("| " + " | ".join(cells) + " |")
+            body.append("")
+            sm = row.get("size_model")
+            if sm:
+                body.append(
+                    f"- {row['scene']}: size model: {sm['mean_cluster_bytes']:.0f} B per cluster CLAS on average, "
+                    f"{sm['bytes_per_triangle']:.1f} B per triangle; the host's worst case {sm['worst_cluster_bytes']} B "
+                    f"per cluster, {sm['worst_over_actual_mean']:.2f}x the actual on average; maximum allocation "
+                    f"{sm['max_allocation_units']} units."
+                )
+            b = row.get("baseline")
+            if b:
+                body.append(
+                    f"- {row['scene']}: raster replay of the code before the CLAS work (commit {b['ref']}, same scene and "
+                    f"path, run in a subprocess right after): {b['run_s']:.2f} s; now {row['variants']['raster']['run_s']:.2f} s "
+                    f"({b['raster_now_over_before']:.2f}x)."
+                )
+            body.append("")
+            al, co = row["variants"]["allocator"], row["variants"]["compaction"]
+            w = al["summary"]["waste_at_peak"]
+            tgt.append(
+                f"| allocator waste at most 10% of used CLAS bytes (at peak use) | {mname} | {row['scene']} | "
+                f"{100 * w:.1f}% (worst frame {100 * _worst(al):.1f}%); compaction moves "
+                f"{co['summary']['moved_mean'] / 2**10:.0f} KiB a frame on average, {_mb(co['summary']['moved_max'])} at most | "
+                f"<= 10% | {_verdict(w <= WASTE_TARGET)} |"
+            )
+            for v in ("allocator", "compaction"):
+                q = row["variants"][v]["over_raster"]
+                tgt.append(
+                    f"| ray-traced replay ({v}) vs raster-only | {mname} | {row['scene']} | {q:.2f}x | <= 1.5x | "
+                    f"{_verdict(q <= RT_COST_TARGET)} |"
+                )
+            if b:
+                q = b["raster_now_over_before"]
+                tgt.append(
+                    f"| raster-only replay with vs without the CLAS code | {mname} | {row['scene']} | {q:.2f}x | ~1x "
+                    f"(noise) | {_verdict(q <= 1.1)} |"
+                )
+    return "\n".join(out + tgt + [""] + body) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--frames", type=int, default=None, help="frames per replay (default 1000; --quick 100)")
+    p.add_argument("--repeat", type=int, default=None, help="alternated rounds (default 3; --quick 1)")
+    p.add_argument("--baseline-ref", default="6bf4ada", help="git ref of the code before the CLAS work ('' to skip)")
+    p.add_argument("--docs", default=str(ROOT / "docs"))
+    p.add_argument("--report", action="store_true")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--child-raster", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    args.frames = args.frames or (100 if args.quick else 1000)
+    args.repeat = args.repeat or (1 if args.quick else 3)
+    if args.child_raster:
+        child_raster(args)
+        return
+    docs = Path(args.docs)
+    docs.mkdir(parents=True, exist_ok=True)
+    if not args.report:
+        t = time.perf_counter()
+        res = run(args)
+        path = docs / f"clas_{res['machine']['backend']}.json"
+        path.write_text(json.dumps(res, indent=1))
+        print(f"wrote {path} ({time.perf_counter() - t:.0f} s)", flush=True)
+    (docs / "clas.md").write_text(render(docs))
+    print("wrote", docs / "clas.md")
+
+
+if __name__ == "__main__":
+    main()
