@@ -55,6 +55,17 @@ Readings of the model where its text leaves a choice (the simplest one was taken
 - `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
   at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
 
+Ray tracing (`ray_tracing=True`, SPEC 7): the CLAS memory of either scheme ("allocator" or
+"compaction"), device passes and host guarantee, lives in `jaxstream.reference.clas`, whose
+docstring lists its readings. In the frame: the CLAS work before the traversal runs right
+after the update (with the task applied this frame), the work after it right after the age
+filter; the request carries the CLAS status. In the host's step b the CLAS guarantee is the
+last load check (cause `load_fail_clas`, after the clusters), growing the buffer by one step
+where that lets the load in; the adaptive load factor is the larger of the storage and the
+CLAS one. Ray tracing adds `CLAS_STATS_KEYS` to the stats (CLAS quantities in bytes, like
+the geometry) and bit `CLAS_ERROR_BIT` (a new CLAS found no place) to the error bits; a
+raster-only streamer has none of it, and its behaviour does not depend on the CLAS code.
+
 The scene's global tables come from `jaxstream.runtime.scene_arrays(scene, to_device=False)`
 (which imports JAX); this module's import itself does not.
 """
@@ -67,8 +78,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..lod.select import FLT_MAX, coarse_enough
+from .clas import CLAS_ERROR_BIT, CLAS_STATS_KEYS, ClasDevice, ClasHost, ClasStatus, clas_settings
 
-__all__ = ["ReferenceStreamer", "Request", "Task", "STREAMING_ERROR_BITS", "STATS_KEYS", "UNIT_BYTES"]
+__all__ = [
+    "ReferenceStreamer",
+    "Request",
+    "Task",
+    "STREAMING_ERROR_BITS",
+    "STATS_KEYS",
+    "CLAS_STATS_KEYS",
+    "CLAS_ERROR_BIT",
+    "UNIT_BYTES",
+]
 
 f32 = np.float32
 UNIT_BYTES = 16
@@ -119,6 +140,7 @@ class Request:
     load_count: int  # unclamped
     unload_count: int  # unclamped
     error_bits: int
+    clas: ClasStatus | None = None  # ray tracing: the CLAS buffer at the end of the frame
 
 
 @dataclass
@@ -131,6 +153,8 @@ class Task:
     loads: list = field(default_factory=list)
     transfer_units: int = 0
     free_units: int = 0  # storage of its unloads, freed at apply + L
+    clas_worst: int = 0  # ray tracing: worst-case CLAS blocks of its loads
+    clas_reserved: int = 0  # ray tracing: the CLAS buffer size (blocks) the host decided with it
 
 
 def _units_ceil(nbytes: int) -> int:
@@ -169,7 +193,11 @@ class ReferenceStreamer:
     `task_queue`, `pending_frees` [(complete frame, units)]; this frame's `render_instance`,
     `render_cluster` (clamped), `load_list`, `unload_list` (clamped), `load_count`,
     `unload_count` (unclamped), `request_error_bits`, `last_task` (made this frame, or None),
-    `applied_task` (applied this frame, or None).
+    `applied_task` (applied this frame, or None). Ray tracing: `clas` (the device's CLAS
+    buffer, `reference.clas.ClasDevice`: `offset` and `alloc` per resident id in 128-byte
+    blocks, `bitmap`, `reserved_blocks`, `used_blocks`, `alloc_blocks`, `max_sized_left`),
+    `clas_host` (`ClasHost`: the host's `reserved_blocks`, `seen_alloc`), `clas_settings`;
+    None otherwise.
     """
 
     def __init__(
@@ -194,6 +222,14 @@ class ReferenceStreamer:
         transfer_bandwidth=64 << 20,
         resident_groups=None,
         resident_clusters=None,
+        ray_tracing=False,
+        clas_scheme="allocator",
+        clas_unit_shift=0,
+        clas_sector_shift=10,
+        clas_initial_bytes=128 << 20,
+        clas_max_bytes=1 << 30,
+        clas_grow_bytes=128 << 20,
+        clas_model=None,
     ):
         from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
 
@@ -241,6 +277,24 @@ class ReferenceStreamer:
         self.resident_clusters = (
             self.CS if resident_clusters is None else _check_int("resident_clusters", resident_clusters, 0)
         )
+        # ---- ray tracing: the CLAS buffer (reference/clas.py)
+        self.ray_tracing = bool(ray_tracing)
+        self.clas = self.clas_host = self.clas_settings = None
+        if self.ray_tracing:
+            from ..runtime.clas import ClasSizeModel
+
+            self.clas_settings = clas_settings(
+                scene,
+                [int(g) for g in np.flatnonzero(self.group_persistent)],
+                [int(n) for n in self.group_clusters],
+                scheme=clas_scheme,
+                unit_shift=_check_int("clas_unit_shift", clas_unit_shift, 0),
+                sector_shift=_check_int("clas_sector_shift", clas_sector_shift, 0),
+                initial_bytes=_check_int("clas_initial_bytes", clas_initial_bytes, 1),
+                max_bytes=_check_int("clas_max_bytes", clas_max_bytes, 1),
+                grow_bytes=_check_int("clas_grow_bytes", clas_grow_bytes, 1),
+                model=ClasSizeModel() if clas_model is None else clas_model,
+            )
 
         # ---- device state
         self.address = np.full(G, -1, dtype=np.int32)
@@ -283,6 +337,10 @@ class ReferenceStreamer:
         self.request_error_bits = 0
         self.last_task: Task | None = None
         self.applied_task: Task | None = None
+        if self.ray_tracing:  # persistent groups (ids 0..P-1) get their CLAS now
+            persistent_groups = [int(g) for g in np.flatnonzero(self.group_persistent)]
+            self.clas = ClasDevice(self.clas_settings, persistent_groups, R)
+            self.clas_host = ClasHost(self.clas_settings)
 
     # ------------------------------------------------------------------ views of the state
     @property
@@ -302,7 +360,7 @@ class ReferenceStreamer:
     # ------------------------------------------------------------------ one frame
     def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01) -> dict:
         f = self.frame
-        stats = {k: 0 for k in STATS_KEYS}
+        stats = {k: 0 for k in STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())}
 
         # 1. Host begin.
         self.applied_task = self._host_begin(f, f32(pixel_error), stats)
@@ -313,6 +371,10 @@ class ReferenceStreamer:
         stats["resident_groups"] = int(np.count_nonzero(self.resident_group >= 0))
         occupied = self.resident_group[self.resident_group >= 0]
         stats["resident_clusters"] = int(self.group_clusters[occupied].sum())
+
+        # CLAS work before the traversal (unloads; compaction's packing / the allocator's scan).
+        if self.clas is not None:
+            self.clas.before_traversal(self.applied_task)
 
         # 3. Traversal with residency.
         pixel = f32(pixel_scale)
@@ -330,6 +392,15 @@ class ReferenceStreamer:
                     unloads.append(int(self.resident_group[r]))
                 unload_count += 1
 
+        # CLAS work after the traversal (the new groups' CLAS placed; the status).
+        clas_status = None
+        if self.clas is not None:
+            self.clas.after_traversal(self.applied_task)
+            clas_status = self.clas.status()
+            stats.update(self.clas.stats())
+            if clas_status.failed:
+                bits |= CLAS_ERROR_BIT
+
         # 5. End: the request of frame f.
         stats["load_list_overflow"] = int(self.load_count > self.max_loads)
         stats["unload_list_overflow"] = int(unload_count > self.max_unloads)
@@ -337,7 +408,7 @@ class ReferenceStreamer:
         self.unload_count = unload_count
         self.request_error_bits = bits
         self._requests[f] = Request(
-            f, [int(g) for g in self.load_list], unloads, self.load_count, unload_count, bits
+            f, [int(g) for g in self.load_list], unloads, self.load_count, unload_count, bits, clas_status
         )
         stats["loads_requested"] = self.load_count
         stats["unloads_requested"] = unload_count
@@ -361,6 +432,8 @@ class ReferenceStreamer:
         if f >= L:
             request = self._requests.pop(f - L)
             stats["error_bits"] = request.error_bits
+            if self.clas_host is not None:
+                self.clas_host.seen_alloc = request.clas.alloc_blocks
             if len(self.task_queue) >= self.max_tasks:
                 stats["requests_dropped"] = 1
             else:
@@ -387,6 +460,8 @@ class ReferenceStreamer:
         applied = None
         if self.task_queue and self.task_queue[0].apply <= f:
             applied = self.task_queue.pop(0)
+            if self.clas_host is not None:
+                self.clas_host.applied.append((f, len(applied.loads), applied.clas_worst))
         stats["pending_loads"] = sum(len(t.loads) for t in self.task_queue)
 
         # d. Adaptive error.
@@ -394,6 +469,8 @@ class ReferenceStreamer:
             self.pixel_error = configured
         if self.adaptive_error:
             load = f32(f32(self.storage_units) / f32(max(_units_floor(self.geometry_bytes), 1)))
+            if self.clas_host is not None:  # CLAS use counts too: allocated over the largest buffer
+                load = max(load, f32(f32(self.clas_host.seen_alloc) / f32(self.clas_settings.max_blocks)))
             self.load_factor_ema = f32(f32(f32(0.95) * self.load_factor_ema) + f32(f32(0.05) * load))
             current = self.pixel_error
             if self.load_factor_ema > f32(0.85):
@@ -417,6 +494,9 @@ class ReferenceStreamer:
             load_fail_groups=0,
             load_fail_clusters=0,
         )
+        clas = self.clas_host
+        if clas is not None:
+            counts["load_fail_clas"] = 0
         task = Task(made=f, apply=f)
 
         # Unloads first.
@@ -433,6 +513,8 @@ class ReferenceStreamer:
         # Loads in list order.
         transfer_budget = _units_floor(self.transfer_bytes_per_frame)
         storage_budget = _units_floor(self.geometry_bytes)
+        if clas is not None:
+            clas.begin_loads(request, self.task_queue)
         for g in request.loads[: min(request.load_count, self.max_loads)]:
             if len(task.loads) >= self.loads_per_frame:
                 break
@@ -447,6 +529,8 @@ class ReferenceStreamer:
                 cause = "load_fail_groups"
             elif self.clusters_used + n > self._budget_clusters():
                 cause = "load_fail_clusters"
+            elif clas is not None and not clas.admit(int(g), len(task.loads), task.clas_worst):
+                cause = "load_fail_clas"
             else:
                 cause = None
             if cause is not None:
@@ -462,6 +546,8 @@ class ReferenceStreamer:
             self.storage_units += units
             self.groups_used += 1
             self.clusters_used += n
+            if clas is not None:
+                task.clas_worst += self.clas_settings.group_worst[g]
 
         # The unloads' ids and clusters are released after the loads were placed.
         for g, r in task.unloads:
@@ -470,6 +556,9 @@ class ReferenceStreamer:
             self.groups_used -= 1
         counts["unloads_served"] = len(task.unloads)
         counts["loads_served"] = len(task.loads)
+        if clas is not None:
+            task.clas_reserved = clas.reserved_blocks
+            counts["clas_grow_events"] = clas.grew
         return task, counts
 
     # ------------------------------------------------------------------ device passes
@@ -660,3 +749,6 @@ class ReferenceStreamer:
         need(np.unique(used).size == used.size, "two in-table groups share a resident id")
         need(np.intersect1d(free, used).size == 0, "free_ids overlaps used ids")
         need(free.size + used.size == R, f"free ids {free.size} + used ids {used.size} != R {R}")
+        # CLAS memory (ray tracing).
+        if self.clas is not None:
+            self.clas.check(self.resident_group, need)

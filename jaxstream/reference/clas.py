@@ -1,0 +1,554 @@
+"""CLAS memory of ray tracing (SPEC 7) for the sequential oracle: both schemes, device and host.
+
+`ReferenceStreamer(..., ray_tracing=True)` holds one `ClasDevice` (the CLAS buffer and the
+passes of SPEC 6.3 steps 3 and 6) and one `ClasHost` (the host's guarantee of SPEC 7 and the
+buffer's growth). Everything is plain Python over lists, ints and one `bytearray` holding a
+byte per allocator unit (0 free, 1 used), written from SPEC 7, not from the JAX passes.
+
+Units: every CLAS quantity is a count of 128-byte *blocks* (the CLAS alignment); the
+allocator works in *units* of `unit_blocks = 1 << clas_unit_shift` blocks; offsets and
+allocations stored per resident id are in blocks for both schemes. A sector has
+`32 << clas_sector_shift` units. The stats report bytes (blocks * 128), like the JAX
+history after `finish_stats`.
+
+Readings of SPEC 7 where its text leaves a choice (jaxstream/runtime/clas.py and
+jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that they agree):
+
+- Sizes: a group's CLAS is the sum of its clusters' actual sizes (`ClasSizeModel`, each
+  cluster aligned to 128 bytes); its request is `max(32, ceil(blocks / unit_blocks))` units;
+  the host's worst case of a group is `clusters * worst cluster` blocks, the worst cluster
+  from the largest cluster any asset's build allows. `max_allocation` =
+  `max(32, ceil(worst cluster / unit_blocks) * clusters_per_group)` units, where
+  `clusters_per_group` is the largest of every asset's `group_clusters` and its largest group;
+  it must fit a sector.
+- The buffer sizes (initial, growth step, maximum) are whole sectors. Persistent groups get
+  their CLAS at initialization, in global group order from block 0: compaction packed by
+  actual size; the allocator by its request in units, moving to the next sector's start
+  rather than crossing a sector. The initial buffer grows by whole steps (up to the maximum)
+  until it holds them.
+- The CLAS work of a frame uses the update task applied this frame: the device's buffer size
+  becomes `max(current, the size the host decided for that task)` before anything else.
+- Compaction, before the traversal: unloaded groups lose their CLAS; when any group was
+  unloaded, every resident CLAS is packed from block 0 in address order (a CLAS moves when
+  its offset changes; "moved" counts its blocks). After the traversal: the new CLAS are
+  appended in the task's load order; one that would end past the buffer fails (and the
+  append pointer does not advance for it: with the host's guarantee it never happens).
+- Allocator, before the traversal: unloaded groups clear their bits; when anything is loaded
+  or unloaded, every reserved sector is scanned in address order: a sector without a used
+  unit is one free run (the shortcut), otherwise its free runs are found walking its units;
+  each run is cut from its start into pieces of `max_allocation` units and a last piece of
+  the remainder, kept when at least 32 units; the pieces are binned by size, in address order
+  within a bin; the status (`max_sized_left`) becomes the number of maximum-size pieces.
+  After the traversal (when there are loads):
+  1. each new group in load order takes the lowest-addressed piece of the first non-empty
+     bin among its size and the 15 sizes above it (16 tries growing by one unit, none above
+     `max_allocation`); the whole piece is its allocation;
+  2. the groups still without a place, in load order, form batches: a group joins the
+     current batch when the batch's total plus its size stays within `max_allocation`,
+     otherwise it opens a new one; each batch in order tries its total and the 7 sizes above
+     growing by 32 (the whole piece is taken), then one maximum-size piece, of which it takes
+     everything when the leftover is 32 units or fewer and its total otherwise (the leftover
+     stays free, for the next scan); its groups sit one after another in the piece in load
+     order, the last one's allocation including the absorbed leftover; a batch finding no
+     piece fails with all its groups (never, with the host's guarantee);
+  3. the status becomes the maximum-size pieces left in the bins.
+  Pieces are not re-binned within a frame (a batch's leftover becomes a piece at the next
+  scan). Without loads and unloads the status stays as it was.
+- The request carries the CLAS status at the end of its frame: allocated, used and reserved
+  blocks, `max_sized_left` (0 for compaction) and the groups that found no place; a failure
+  sets bit `CLAS_ERROR_BIT` of its error bits.
+- The host's guarantee (step b, for each load that fits every other budget, after them in
+  the failure order, cause "clas"), with the latest completed request (frame f - L) and the
+  tasks it does not see: those still queued and those applied in frames f - L + 1 .. f - 1:
+  - allocator: pieces = the request's `max_sized_left` + (host's buffer size - the
+    request's buffer size) / sector size * (sector units // max_allocation) (grown sectors are
+    empty) - the unseen tasks' loads; a load is served only while this task's served loads
+    are fewer than the pieces (each new group takes at most one maximum-size piece);
+  - compaction: room = host's buffer size - the request's allocated blocks - the unseen
+    tasks' worst cases; a load is served only if this task's served worst cases plus its own
+    fit the room.
+  When it does not hold and the buffer can grow by one step without passing the maximum, the
+  host grows it by one step (a "clas_grow_event"; the pieces gain the new sectors' pieces,
+  the room the step) and checks once more; failing that, the load fails with cause "clas".
+  The host's buffer size is kept even when no task is made; a task carries the size as it is
+  after its loads and the device adopts it when the task is applied.
+- Adaptive error: the load factor is `max(storage / geometry budget, allocated / maximum
+  blocks)` (float32 each), the allocated blocks those of the latest completed request (the
+  last value read while no request completes; 0 at first).
+- Stats: `clas_used/allocated/wasted/free/reserved/moved/built_bytes`, after the frame
+  (free = reserved - allocated; moved and built this frame), `clas_max_sized_left` (allocator:
+  the status; compaction: free blocks // the largest allocation in blocks), and
+  `clas_alloc_failures`; from the host `load_fail_clas` and `clas_grow_events` (steps taken).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "BLOCK_BYTES",
+    "MIN_ALLOCATION",
+    "CLAS_ERROR_BIT",
+    "CLAS_STATS_KEYS",
+    "ClasSettings",
+    "ClasStatus",
+    "ClasDevice",
+    "ClasHost",
+    "clas_settings",
+]
+
+BLOCK_BYTES = 128  # CLAS alignment
+MIN_ALLOCATION = 32  # units: the smallest allocation, and the smallest free piece kept
+STAGE1_TRIES, STAGE1_GROWTH = 16, 1
+BATCH_TRIES, BATCH_GROWTH = 8, 32
+CLAS_ERROR_BIT = 1 << 5  # as jaxstream.runtime.types.ERROR_BITS["clas_alloc_failed"]
+
+CLAS_STATS_KEYS = (
+    "clas_used_bytes",
+    "clas_allocated_bytes",
+    "clas_wasted_bytes",
+    "clas_free_bytes",
+    "clas_reserved_bytes",
+    "clas_moved_bytes",
+    "clas_built_bytes",
+    "clas_max_sized_left",
+    "clas_alloc_failures",
+    "load_fail_clas",
+    "clas_grow_events",
+)
+
+SCHEMES = ("allocator", "compaction")
+
+
+@dataclass(frozen=True)
+class ClasSettings:
+    """The CLAS buffer's fixed numbers (blocks, or units where named) and per-group sizes."""
+
+    scheme: str
+    unit_blocks: int
+    sector_units: int
+    max_allocation: int  # units
+    max_blocks: int
+    grow_blocks: int
+    initial_blocks: int  # grown to hold the persistent CLAS
+    worst_cluster_blocks: int
+    group_blocks: tuple  # (G,) actual CLAS blocks of each group
+    group_units: tuple  # (G,) the allocator's request, units
+    group_worst: tuple  # (G,) the host's worst case, blocks
+
+    @property
+    def sector_blocks(self) -> int:
+        return self.sector_units * self.unit_blocks
+
+    @property
+    def max_units(self) -> int:
+        return self.max_blocks // self.unit_blocks
+
+    @property
+    def pieces_per_sector(self) -> int:
+        """Maximum-size pieces of an empty sector."""
+        return self.sector_units // self.max_allocation
+
+    @property
+    def max_allocation_blocks(self) -> int:
+        return self.max_allocation * self.unit_blocks
+
+
+@dataclass
+class ClasStatus:
+    """The CLAS part of a request (the device's state at the end of its frame)."""
+
+    alloc_blocks: int
+    used_blocks: int
+    reserved_blocks: int
+    max_sized_left: int  # 0 for compaction
+    failed: int
+
+
+def _persistent_layout(s: ClasSettings, persistent_groups) -> list:
+    """(offset, size) in blocks of each persistent group, in the order given."""
+    out = []
+    if s.scheme == "compaction":
+        pos = 0
+        for g in persistent_groups:
+            b = s.group_blocks[g]
+            out.append((pos, b))
+            pos += b
+        return out
+    S, pos = s.sector_units, 0  # units
+    for g in persistent_groups:
+        u = s.group_units[g]
+        if pos % S + u > S:  # would cross a sector: start the next one
+            pos = (pos // S + 1) * S
+        out.append((pos * s.unit_blocks, u * s.unit_blocks))
+        pos += u
+    return out
+
+
+def clas_settings(scene, persistent_groups, group_clusters, *, scheme, unit_shift, sector_shift, initial_bytes,
+                  max_bytes, grow_bytes, model) -> ClasSettings:  # fmt: skip
+    """Validate the CLAS settings and derive the fixed numbers (see the module doc)."""
+    from ..runtime.clas import clas_tables  # the size model summed per group (NumPy)
+
+    if scheme not in SCHEMES:
+        raise ValueError(f"ReferenceStreamer: clas_scheme must be one of {SCHEMES}, got {scheme!r}")
+    unit_blocks = 1 << unit_shift
+    sector_units = 32 << sector_shift
+    sector_bytes = sector_units * unit_blocks * BLOCK_BYTES
+    sizes = {"clas_initial_bytes": initial_bytes, "clas_max_bytes": max_bytes, "clas_grow_bytes": grow_bytes}
+    for name, v in sizes.items():
+        if v <= 0 or v % sector_bytes:
+            raise ValueError(f"ReferenceStreamer: {name} ({v}) must be a positive multiple of a sector ({sector_bytes})")
+    if initial_bytes > max_bytes:
+        raise ValueError("ReferenceStreamer: clas_initial_bytes exceeds clas_max_bytes")
+    t = clas_tables(scene, model, unit_shift)
+    worst = int(t.worst_cluster_blocks)
+    per_group = int(t.clusters_per_group)
+    blocks = tuple(int(b) for b in t.blocks)
+    units = tuple(max(MIN_ALLOCATION, -(-b // unit_blocks)) for b in blocks)
+    group_worst = tuple(int(n) * worst for n in group_clusters)
+    max_allocation = max(MIN_ALLOCATION, -(-worst // unit_blocks) * per_group)
+    if max_allocation > sector_units:
+        raise ValueError(f"ReferenceStreamer: max_allocation {max_allocation} exceeds a sector ({sector_units} units)")
+    s = ClasSettings(
+        scheme=scheme,
+        unit_blocks=unit_blocks,
+        sector_units=sector_units,
+        max_allocation=max_allocation,
+        max_blocks=max_bytes // BLOCK_BYTES,
+        grow_blocks=grow_bytes // BLOCK_BYTES,
+        initial_blocks=initial_bytes // BLOCK_BYTES,
+        worst_cluster_blocks=worst,
+        group_blocks=blocks,
+        group_units=units,
+        group_worst=group_worst,
+    )
+    layout = _persistent_layout(s, persistent_groups)
+    end = max((o + b for o, b in layout), default=0)
+    if end > s.max_blocks:
+        raise ValueError("ReferenceStreamer: the persistent CLAS do not fit clas_max_bytes")
+    initial = s.initial_blocks
+    while initial < end:
+        initial = min(s.max_blocks, initial + s.grow_blocks)
+    return dataclasses.replace(s, initial_blocks=initial)
+
+
+class ClasDevice:
+    """The CLAS buffer on the device (R resident ids).
+
+    State: `offset`, `alloc` (R,) int32 blocks (-1 / 0 without a CLAS), `reserved_blocks`,
+    `used_blocks`, `alloc_blocks` (compaction: the append pointer), and for the allocator
+    `bitmap` ((max units,) bool, a copy of the unit bytes) and `max_sized_left`
+    (compaction: None); `moved`, `built`, `failed`: this frame's blocks moved by packing,
+    blocks of new CLAS placed, and new groups without a place.
+
+    `events` counts, over all frames, what the passes did (tests read it to show which cases
+    happened): free-piece `scans`, `empty_sectors` taken by the shortcut, groups placed in
+    `stage1`, `batches` and the `batch_groups` in them, batches placed through their 8
+    `batch_tries`, or on a maximum-size piece with the leftover absorbed
+    (`batch_max_absorbed`) or left free (`batch_max_split`); compaction's `packs`, CLAS
+    `moves` and `appends`; `unloads` of either scheme.
+    """
+
+    def __init__(self, s: ClasSettings, persistent_groups, R: int):
+        self.s = s
+        self.offset = np.full(R, -1, dtype=np.int32)
+        self.alloc = np.zeros(R, dtype=np.int32)
+        self.reserved_blocks = s.initial_blocks
+        self.used_blocks = 0
+        self.alloc_blocks = 0
+        self.events = dict.fromkeys(
+            ("scans", "empty_sectors", "stage1", "batches", "batch_groups", "batch_tries", "batch_max_absorbed",
+             "batch_max_split", "packs", "moves", "unloads", "appends"), 0,
+        )  # fmt: skip
+        self._units = bytearray(s.max_units) if s.scheme == "allocator" else None
+        self._bins = None
+        for r, (g, (o, b)) in enumerate(zip(persistent_groups, _persistent_layout(s, persistent_groups))):
+            self.offset[r], self.alloc[r] = o, b
+            self.used_blocks += s.group_blocks[g]
+            self.alloc_blocks += b
+            if self._units is not None:
+                self._set(o // s.unit_blocks, b // s.unit_blocks)
+        self.max_sized_left = None
+        if self._units is not None:
+            self.max_sized_left = len(self._free_pieces()[s.max_allocation])
+        self.moved = self.built = self.failed = 0
+
+    # ------------------------------------------------------------------ views
+    @property
+    def bitmap(self) -> np.ndarray | None:
+        if self._units is None:
+            return None
+        return np.frombuffer(bytes(self._units), dtype=np.uint8).astype(bool)
+
+    def status(self) -> ClasStatus:
+        msl = self.max_sized_left if self.max_sized_left is not None else 0
+        return ClasStatus(self.alloc_blocks, self.used_blocks, self.reserved_blocks, msl, self.failed)
+
+    def stats(self) -> dict:
+        s, b = self.s, BLOCK_BYTES
+        free = self.reserved_blocks - self.alloc_blocks
+        if s.scheme == "allocator":
+            left = self.max_sized_left
+        else:
+            left = free // s.max_allocation_blocks
+        return {
+            "clas_used_bytes": self.used_blocks * b,
+            "clas_allocated_bytes": self.alloc_blocks * b,
+            "clas_wasted_bytes": (self.alloc_blocks - self.used_blocks) * b,
+            "clas_free_bytes": free * b,
+            "clas_reserved_bytes": self.reserved_blocks * b,
+            "clas_moved_bytes": self.moved * b,
+            "clas_built_bytes": self.built * b,
+            "clas_max_sized_left": left,
+            "clas_alloc_failures": self.failed,
+        }
+
+    # ------------------------------------------------------------------ bits
+    def _set(self, start: int, n: int) -> None:
+        assert self._units.find(1, start, start + n) < 0, "CLAS oracle: an allocation overlaps used units"
+        self._units[start : start + n] = b"\x01" * n
+
+    def _clear(self, start: int, n: int) -> None:
+        assert self._units.find(0, start, start + n) < 0, "CLAS oracle: freeing units that are not used"
+        self._units[start : start + n] = b"\x00" * n
+
+    # ------------------------------------------------------------------ SPEC 6.3 step 3
+    def before_traversal(self, task) -> None:
+        """The buffer size of the applied task; unloads; compaction's packing or the
+        allocator's scan (the bins for this frame's loads, and the status)."""
+        self.moved = self.built = self.failed = 0
+        unloads = task.unloads if task is not None else []
+        loads = task.loads if task is not None else []
+        if task is not None:
+            self.reserved_blocks = max(self.reserved_blocks, task.clas_reserved)
+        s = self.s
+        for g, r in unloads:
+            self.events["unloads"] += 1
+            if s.scheme == "allocator":
+                self._clear(int(self.offset[r]) // s.unit_blocks, int(self.alloc[r]) // s.unit_blocks)
+                self.alloc_blocks -= int(self.alloc[r])
+            self.used_blocks -= s.group_blocks[g]
+            self.offset[r] = -1
+            self.alloc[r] = 0
+        if s.scheme == "compaction":
+            if unloads:
+                self._compaction_pack()
+            return
+        self._bins = None
+        if unloads or loads:
+            self._bins = self._free_pieces()
+            self.max_sized_left = len(self._bins[s.max_allocation])
+
+    def _compaction_pack(self) -> None:
+        """Every resident CLAS packed from block 0, in address order."""
+        self.events["packs"] += 1
+        order = sorted((int(self.offset[r]), r) for r in range(self.offset.size) if self.offset[r] >= 0)
+        pos = 0
+        for off, r in order:
+            if off != pos:
+                self.moved += int(self.alloc[r])
+                self.events["moves"] += 1
+                self.offset[r] = pos
+            pos += int(self.alloc[r])
+        self.alloc_blocks = pos
+
+    def _free_pieces(self) -> dict:
+        """Scan the reserved sectors: {size: deque of piece offsets (units), by address}."""
+        s = self.s
+        S, M = s.sector_units, s.max_allocation
+        bins = {size: deque() for size in range(MIN_ALLOCATION, M + 1)}
+        self.events["scans"] += 1
+        for sector in range(self.reserved_blocks // s.sector_blocks):
+            lo, hi = sector * S, (sector + 1) * S
+            runs = []
+            if self._units.find(1, lo, hi) < 0:  # no used unit: the whole sector (the shortcut)
+                self.events["empty_sectors"] += 1
+                runs.append((lo, S))
+            else:
+                u = lo
+                while True:
+                    u = self._units.find(0, u, hi)  # the next free unit
+                    if u < 0:
+                        break
+                    e = self._units.find(1, u, hi)  # the next used unit: the run's end
+                    e = hi if e < 0 else e
+                    runs.append((u, e - u))
+                    u = e
+            for start, n in runs:
+                while n >= M:
+                    bins[M].append(start)
+                    start, n = start + M, n - M
+                if n >= MIN_ALLOCATION:
+                    bins[n].append(start)
+        return bins
+
+    # ------------------------------------------------------------------ SPEC 6.3 step 6
+    def after_traversal(self, task) -> None:
+        loads = task.loads if task is not None else []
+        if self.s.scheme == "compaction":
+            self._compaction_append(loads)
+        elif loads:
+            self._allocator_load(loads)
+
+    def _compaction_append(self, loads) -> None:
+        for g, r in loads:
+            b = self.s.group_blocks[g]
+            if self.alloc_blocks + b > self.reserved_blocks:
+                self.failed += 1
+                continue
+            self.events["appends"] += 1
+            self.offset[r] = self.alloc_blocks
+            self.alloc[r] = b
+            self.alloc_blocks += b
+            self.used_blocks += b
+            self.built += b
+
+    def _take(self, size: int, tries: int, growth: int):
+        """The first non-empty bin among size, size + growth, ... (`tries`, none above the
+        largest allocation): (its lowest-addressed piece, the bin's size), or None."""
+        for t in range(tries):
+            want = size + growth * t
+            if want > self.s.max_allocation:
+                return None
+            if self._bins[want]:
+                return self._bins[want].popleft(), want
+        return None
+
+    def _allocator_load(self, loads) -> None:
+        s = self.s
+        M = s.max_allocation
+        need = [s.group_units[g] for g, _ in loads]
+        place = {}  # load index -> (unit offset, units)
+        # 1. each group alone
+        waiting = []
+        for k in range(len(loads)):
+            got = self._take(need[k], STAGE1_TRIES, STAGE1_GROWTH)
+            if got is None:
+                waiting.append(k)
+            else:
+                place[k] = got
+                self.events["stage1"] += 1
+        # 2. batches of the rest, in load order
+        batches = []
+        for k in waiting:
+            if not batches or sum(need[j] for j in batches[-1]) + need[k] > M:
+                batches.append([])
+            batches[-1].append(k)
+        for batch in batches:
+            total = sum(need[k] for k in batch)
+            self.events["batches"] += 1
+            self.events["batch_groups"] += len(batch)
+            got = self._take(total, BATCH_TRIES, BATCH_GROWTH)
+            if got is not None:
+                piece, size = got
+                self.events["batch_tries"] += 1
+            elif self._bins[M]:
+                piece = self._bins[M].popleft()
+                if M - total <= MIN_ALLOCATION:  # the leftover is absorbed
+                    size = M
+                    self.events["batch_max_absorbed"] += 1
+                else:  # the leftover stays free
+                    size = total
+                    self.events["batch_max_split"] += 1
+            else:
+                continue  # no place: its groups fail
+            pos = piece
+            for i, k in enumerate(batch):
+                n = need[k] + (size - total if i == len(batch) - 1 else 0)
+                place[k] = (pos, n)
+                pos += need[k]
+        # set the bits, record the CLAS
+        for k, (g, r) in enumerate(loads):
+            if k not in place:
+                self.failed += 1
+                continue
+            u, n = place[k]
+            self._set(u, n)
+            self.offset[r] = u * s.unit_blocks
+            self.alloc[r] = n * s.unit_blocks
+            self.alloc_blocks += n * s.unit_blocks
+            self.used_blocks += s.group_blocks[g]
+            self.built += s.group_blocks[g]
+        # 3. the status
+        self.max_sized_left = len(self._bins[M])
+
+    # ------------------------------------------------------------------ invariants
+    def check(self, resident_group, need) -> None:
+        s = self.s
+        held = [r for r in range(self.offset.size) if resident_group[r] >= 0]
+        need(sorted(int(r) for r in np.flatnonzero(self.offset >= 0)) == held, "CLAS: ids with a CLAS != resident ids")
+        used = sum(s.group_blocks[resident_group[r]] for r in held)
+        need(self.used_blocks == used, f"CLAS: used_blocks {self.used_blocks} != {used}")
+        spans = sorted((int(self.offset[r]), int(self.offset[r] + self.alloc[r])) for r in held)
+        for (a0, a1), (b0, _) in zip(spans, spans[1:]):
+            need(a1 <= b0, "CLAS: two allocations overlap")
+        need(not spans or spans[-1][1] <= self.reserved_blocks, "CLAS: a CLAS lies outside the reserved buffer")
+        need(self.reserved_blocks <= s.max_blocks, "CLAS: the buffer grew past its maximum")
+        need(self.alloc_blocks == int(self.alloc.sum()), "CLAS: alloc_blocks != sum of allocations")
+        for r in held:
+            need(int(self.alloc[r]) >= s.group_blocks[resident_group[r]], "CLAS: an allocation smaller than its CLAS")
+        if s.scheme == "compaction":
+            need(self.alloc_blocks == self.used_blocks, "CLAS: compaction's append pointer != used blocks")
+            return
+        ub = s.unit_blocks
+        bits = self._units.count(1)
+        need(bits * ub == self.alloc_blocks, f"CLAS: set bits {bits} != allocated units {self.alloc_blocks // ub}")
+        for a0, a1 in spans:
+            u0, u1 = a0 // ub, a1 // ub
+            need(a0 % ub == 0 and a1 % ub == 0, "CLAS: an allocation is not whole units")
+            need(MIN_ALLOCATION <= u1 - u0 <= s.max_allocation, "CLAS: allocation size outside [32, max_allocation]")
+            need(u0 // s.sector_units == (u1 - 1) // s.sector_units, "CLAS: an allocation crosses a sector")
+            need(self._units.find(0, u0, u1) < 0, "CLAS: an allocation's bits are not set")
+
+
+class ClasHost:
+    """The host's CLAS bookkeeping: its decided buffer size, the tasks applied in the last
+    frames (frame, loads, worst case), and the allocated blocks of the latest request."""
+
+    def __init__(self, s: ClasSettings):
+        self.s = s
+        self.reserved_blocks = s.initial_blocks
+        self.applied: list[tuple[int, int, int]] = []
+        self.seen_alloc = 0
+        self._room = 0
+        self.grew = 0
+
+    def begin_loads(self, request, queue) -> None:
+        """Before the loads of `request`: what the buffer can still take (see the module doc)."""
+        s = self.s
+        self.applied = [a for a in self.applied if a[0] > request.frame]  # the request saw the others
+        pending_loads = sum(len(t.loads) for t in queue) + sum(n for _, n, _ in self.applied)
+        pending_worst = sum(t.clas_worst for t in queue) + sum(w for _, _, w in self.applied)
+        c = request.clas
+        if s.scheme == "allocator":
+            grown_sectors = (self.reserved_blocks - c.reserved_blocks) // s.sector_blocks
+            self._room = c.max_sized_left + grown_sectors * s.pieces_per_sector - pending_loads
+        else:
+            self._room = self.reserved_blocks - c.alloc_blocks - pending_worst
+        self.grew = 0
+
+    def _holds(self, g, served, served_worst) -> bool:
+        if self.s.scheme == "allocator":
+            return served < self._room  # one maximum-size piece per load at most
+        return served_worst + self.s.group_worst[g] <= self._room
+
+    def admit(self, g, served, served_worst) -> bool:
+        """The guarantee for one more load (that fits everything else); grows the buffer by
+        one step when that is what it takes."""
+        if self._holds(g, served, served_worst):
+            return True
+        s = self.s
+        if self.reserved_blocks + s.grow_blocks > s.max_blocks:
+            return False
+        self.reserved_blocks += s.grow_blocks
+        self.grew += 1
+        if s.scheme == "allocator":
+            self._room += (s.grow_blocks // s.sector_blocks) * s.pieces_per_sector
+        else:
+            self._room += s.grow_blocks
+        return self._holds(g, served, served_worst)
