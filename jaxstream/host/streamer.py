@@ -9,7 +9,6 @@ vmaps that replay over budget settings. Nothing of the logic exists twice.
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +29,7 @@ from ..runtime.streaming import (
 from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
 from .plan import FAIL_CAUSES, HostState, host_begin, init_host
+from .sharding import batch_call
 
 __all__ = ["Streamer", "replay", "replay_chunked", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
 
@@ -341,22 +341,40 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
     return finish_stats(raw)
 
 
-@partial(jax.jit, static_argnames=("static", "shape"))
-def _sweep(arrays, tables, carry, inputs, budgets, static, shape):
+def _sweep_batch(arrays, tables, carry, inputs, budgets, static, shape):
+    """The replay `vmap`ped over the leading axis of `budgets` (one device's whole batch,
+    or its slice of a sharded one)."""
+
     def one(b):
         return _replay_scan(arrays, tables, carry, inputs, b, static, shape)[1]
 
     return jax.vmap(one)(budgets)
 
 
-def sweep(scene, configs_or_budgets, cameras, config: StreamingConfig | None = None, pixel_error=1.0) -> list[dict]:
+_sweep = jax.jit(_sweep_batch, static_argnames=("static", "shape"))
+
+
+def sweep(
+    scene, configs_or_budgets, cameras, config: StreamingConfig | None = None, pixel_error=1.0, devices=None
+) -> list[dict]:
     """Replays under several budget settings at once (`vmap`); one stats dict per setting.
 
     `configs_or_budgets`: StreamingBudgets, StreamingConfig (their budgets are used; their
     static parts must equal `config`'s), or dicts of `StreamingBudgets.make` arguments. New
-    budget values never recompile."""
+    budget values never recompile.
+
+    Sharding (`host/sharding.py`): the settings are split over `devices` (a list of devices;
+    default all of `jax.local_devices()`) along a one-axis `Mesh` ("batch"): the stacked
+    budgets carry `NamedSharding(mesh, PartitionSpec("batch"))`, the scene arrays, tables,
+    initial carry and frame inputs are replicated, and each device runs the plain `vmap` over
+    its slice (`jax.shard_map`, no collectives): the unsharded results, every integer stat bit
+    for bit (the float32 error sum behind `delivered_error_mean_px` may round differently when
+    XLA compiles its reduction differently for the per-device batch size, as it may for any
+    two batch sizes). The batch is padded to a multiple of the device count with copies of the
+    last setting and the padding dropped. One compile per (padded batch size, device set); with
+    one device there is no mesh and no padding (the plain jitted `vmap`)."""
     config = config or StreamingConfig()
-    tables_np = scene_tables(scene, to_device=False)
+    tables_np = scene_tables(scene, to_device=False, config=config)
     static = config.static(tables_np)
     items = []
     for b in configs_or_budgets:
@@ -369,10 +387,18 @@ def sweep(scene, configs_or_budgets, cameras, config: StreamingConfig | None = N
         _check_budgets(b, static)
         items.append(b)
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)
-    arrays, tables = scene_arrays(scene), scene_tables(scene)
+    arrays, tables = scene_arrays(scene), scene_tables(scene, config=config)
     carry = initial_carry(arrays, tables, static)
-    raw = _sweep(arrays, tables, carry, frame_inputs(list(cameras), pixel_error), stacked, static, scene_shape(scene))
-    raw = jax.device_get(raw)
+    call = batch_call(
+        _sweep_batch,
+        _sweep,
+        (arrays, tables, carry, frame_inputs(list(cameras), pixel_error)),
+        stacked,
+        devices=devices,
+        static=static,
+        shape=scene_shape(scene),
+    )
+    raw = call.results(call())
     return [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(len(items))]
 
 
