@@ -9,12 +9,9 @@ replay over its own slice of the batch. No collective is emitted (nothing to gat
 or exchange); letting the automatic partitioner split a `vmap` of a `lax.scan` full of
 gathers, scatters and loops instead could replicate parts of it and add communication.
 
-Each setting's result is the unsharded `vmap`'s: every integer stat bit for bit (the tests
-check every key). One float32 sum, the delivered error behind `delivered_error_mean_px`, is
-a reduction whose compiled form XLA chooses by its shape, so it can round differently at a
-different batch size per device, exactly as a plain one-device `vmap` of 8 settings and of 2
-can (on XLA:CPU a large enough batch's reduction goes to YNNPACK, another summation order;
-`--xla_cpu_experimental_ynn_fusion_type=-reduce` keeps it on XLA's loop). See docs/sweep.md.
+Each setting's result is the unsharded `vmap`'s bit for bit, floats included (the tests
+check every key): the frame's one float32 sum is added in a fixed order
+(`runtime.traversal._halving_sum`), so the batch size each device gets cannot change it.
 
 The batch is padded to a multiple of the device count with copies of its last setting; the
 padding is dropped from the results. With one device there is no mesh at all: the plain

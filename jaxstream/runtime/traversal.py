@@ -271,7 +271,7 @@ def traversal_run(
                 r_cl,
                 tris,
                 jnp.maximum(err_max, px.max()),
-                err_sum + px.sum(),
+                err_sum + _halving_sum(px.reshape(-1)),
                 forced,
             )
 
@@ -302,3 +302,19 @@ def traversal_run(
         ),
         new_work,
     ) + ((residency,) if streaming else ())
+
+
+def _halving_sum(x):
+    """Sum of a 1-D float32 array in a fixed order: pad to a power of two, then add the upper
+    half onto the lower one until one element is left. A plain `sum` lets the compiler pick
+    the order by shape, so the same frame could sum differently inside a `vmap` of another
+    batch size (a sweep sharded over devices would then differ from the unsharded one in the
+    last bits); elementwise adds of slices keep one order for every shape."""
+    n = x.shape[0]
+    p = 1 << max(0, (n - 1).bit_length())
+    if p != n:
+        x = jnp.concatenate([x, jnp.zeros(p - n, x.dtype)])
+    while x.shape[0] > 1:
+        h = x.shape[0] // 2
+        x = x[:h] + x[h:]
+    return x[0]
