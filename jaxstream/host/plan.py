@@ -240,17 +240,16 @@ def host_begin(
         what it takes (and the load fits everything else). Returns (ok, room, reserved, grew)."""
         if cs is None:
             return jnp.bool_(True), room, reserved, i32(0)
-        if cs.scheme == "allocator":
-            ok = n < room
-            gain = (cs.grow_blocks // cs.sector_blocks) * cs.pieces_per_sector
-        else:
-            ok = worst + tables.clas.worst_blocks[g] <= room
-            gain = cs.grow_blocks
+
+        def fits(room):  # allocator: pieces left for this load; compaction: blocks for its worst case
+            return n < room if cs.scheme == "allocator" else worst + tables.clas.worst_blocks[g] <= room
+
+        gain = (cs.grow_blocks // cs.sector_blocks) * cs.pieces_per_sector if cs.scheme == "allocator" else cs.grow_blocks
+        ok = fits(room)
         grow = active & other_ok & ~ok & (reserved + cs.grow_blocks <= cs.max_blocks)
         room = room + jnp.where(grow, gain, 0)
         reserved = reserved + jnp.where(grow, cs.grow_blocks, 0)
-        ok = ok | (grow & (n < room if cs.scheme == "allocator" else worst + tables.clas.worst_blocks[g] <= room))
-        return ok, room, reserved, grow.astype(i32)
+        return ok | (grow & fits(room)), room, reserved, grow.astype(i32)
 
     def load_one(k, c):
         (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr, worst, room, reserved, grew) = c

@@ -9,6 +9,7 @@ vmaps that replay over budget settings. Nothing of the logic exists twice.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +24,7 @@ from ..runtime.streaming import (
     StreamingConfig,
     StreamingState,
     device_frame,
+    device_tables,
     init_state,
     scene_tables,
 )
@@ -52,18 +54,28 @@ class FrameInputs:
     zero: jax.Array
 
 
-def frame_inputs(cameras, pixel_error=1.0) -> FrameInputs:
-    """Stack cameras (a list, or one camera) into FrameInputs with a leading frame axis."""
-    cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
-    n = len(cams)
-    pe = np.broadcast_to(np.asarray(pixel_error, np.float32), (n,))
+def camera_inputs(camera, pixel_error=1.0) -> FrameInputs:
+    """One camera's FrameInputs with NumPy leaves (a jitted call takes them without extra
+    dispatches)."""
     return FrameInputs(
-        eye=jnp.asarray(np.array([c.position for c in cams], np.float32)),
-        pixel_scale=jnp.asarray(np.array([c.threshold(1.0) for c in cams], np.float32)),
-        near=jnp.asarray(np.array([c.near for c in cams], np.float32)),
-        pixel_error=jnp.asarray(pe.copy()),
-        zero=jnp.zeros(n, jnp.int32),
+        eye=np.asarray(camera.position, np.float32),
+        pixel_scale=np.float32(camera.threshold(1.0)),
+        near=np.float32(camera.near),
+        pixel_error=np.float32(pixel_error),
+        zero=np.int32(0),
     )
+
+
+def frame_inputs(cameras, pixel_error=1.0) -> FrameInputs:
+    """Stack cameras (a list, or one camera) into FrameInputs with a leading frame axis;
+    `pixel_error` is one value or one per camera."""
+    cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
+    pe = np.broadcast_to(np.asarray(pixel_error, np.float32), (len(cams),))
+    if not cams:  # an empty replay: empty leaves of the right shapes
+        z = np.zeros(0, np.float32)
+        return FrameInputs(jnp.zeros((0, 3)), jnp.asarray(z), jnp.asarray(z), jnp.asarray(z), jnp.zeros(0, jnp.int32))
+    rows = [camera_inputs(c, p) for c, p in zip(cams, pe)]
+    return jax.tree_util.tree_map(lambda *x: jnp.asarray(np.stack(x)), *rows)
 
 
 @pytree_dataclass
@@ -95,7 +107,6 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
     slot = request.frame % L
     requests = jax.tree_util.tree_map(lambda ring, x: ring.at[slot].set(x), carry.host.requests, request)
     host = dataclasses.replace(carry.host, requests=requests)
-    R = state.resident_group.shape[0]
     rg = state.resident_group
     resident_clusters = jnp.sum(jnp.where(rg >= 0, tables.group_clusters[jnp.maximum(rg, 0)], 0), dtype=jnp.int32)
     stats = dict(hstats)
@@ -118,7 +129,6 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
     )
     if clas_stats is not None:
         stats.update(_clas_stats(state.clas, clas_stats, static.clas))
-    del R
     return Carry(state=state, work=work, host=host), stats
 
 
@@ -195,15 +205,9 @@ class Streamer:
 
     def __init__(self, scene, config: StreamingConfig | None = None, budgets: StreamingBudgets | None = None):
         self.scene = scene
-        self.config = config or StreamingConfig()
-        tables_np = scene_tables(scene, to_device=False, config=self.config)
-        self.static = self.config.static(tables_np)
-        self.budgets = budgets if budgets is not None else self.config.budgets()
-        _check_budgets(self.budgets, self.static)
-        self.arrays = scene_arrays(scene)
-        self.tables = scene_tables(scene, config=self.config)
-        self.shape = scene_shape(scene)
-        self.carry = initial_carry(self.arrays, self.tables, self.static)
+        s = _setup(scene, config, budgets)
+        self.config, self.static, self.budgets = s.config, s.static, s.budgets
+        self.arrays, self.tables, self.shape, self.carry = s.arrays, s.tables, s.shape, s.carry
         self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
         # Module-level jitted halves: Streamers of the same static settings share compiled code.
         self._host = _host_jit
@@ -219,13 +223,7 @@ class Streamer:
         return self.carry.host
 
     def step(self, camera, pixel_error: float = 1.0) -> dict:
-        inp = FrameInputs(  # NumPy leaves: the jitted calls take them without extra dispatches
-            eye=np.asarray(camera.position, np.float32),
-            pixel_scale=np.float32(camera.threshold(1.0)),
-            near=np.float32(camera.near),
-            pixel_error=np.float32(pixel_error),
-            zero=np.int32(0),
-        )
+        inp = camera_inputs(camera, pixel_error)
         carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
         self.carry, ints, floats = self._device(
             self.arrays, self.tables, carry, task, inp, self.budgets, hstats, static=self.static, shape=self.shape
@@ -279,6 +277,31 @@ def _check_budgets(b: StreamingBudgets, static) -> None:
         raise ValueError("budgets must not be negative")
 
 
+class _Setup(NamedTuple):
+    config: StreamingConfig
+    tables_np: object
+    static: object
+    budgets: StreamingBudgets
+    arrays: object
+    tables: object
+    shape: SceneShape
+    carry: Carry
+
+
+def _setup(scene, config=None, budgets=None, check_budgets=True) -> _Setup:
+    """What every entry point needs: the static settings, checked budgets, the scene's
+    device arrays and tables (built once), and the initial carry."""
+    config = config or StreamingConfig()
+    tables_np = scene_tables(scene, to_device=False, config=config)
+    static = config.static(tables_np)
+    budgets = budgets if budgets is not None else config.budgets()
+    if check_budgets:
+        _check_budgets(budgets, static)
+    arrays, tables = scene_arrays(scene), device_tables(tables_np)
+    return _Setup(config, tables_np, static, budgets, arrays, tables, scene_shape(scene),
+                  initial_carry(arrays, tables, static))  # fmt: skip
+
+
 def initial_carry(arrays, tables, static) -> Carry:
     return Carry(
         state=init_state(tables, static),
@@ -300,28 +323,17 @@ _replay = jax.jit(_replay_scan, static_argnames=("static", "shape"))
 def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error=1.0, budgets=None) -> dict:
     """N frames of streaming in one compiled call (`lax.scan`); the per-frame stats as a
     dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras."""
-    config = config or StreamingConfig()
-    tables_np = scene_tables(scene, to_device=False, config=config)
-    static = config.static(tables_np)
-    budgets = budgets if budgets is not None else config.budgets()
-    _check_budgets(budgets, static)
-    arrays, tables = scene_arrays(scene), scene_tables(scene, config=config)
-    carry = initial_carry(arrays, tables, static)
-    _, raw = _replay(arrays, tables, carry, frame_inputs(list(cameras), pixel_error), budgets, static, scene_shape(scene))
+    s = _setup(scene, config, budgets)
+    _, raw = _replay(s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error), s.budgets, s.static, s.shape)
     return finish_stats(jax.device_get(raw))
 
 
 def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None, chunk=64, progress=False) -> dict:
     """`replay` in compiled chunks of `chunk` frames carried over, with a progress bar; the same
     results as `replay` (at most two compiled lengths: the chunk and the remainder)."""
-    config = config or StreamingConfig()
     cameras = list(cameras)
-    tables_np = scene_tables(scene, to_device=False, config=config)
-    static = config.static(tables_np)
-    budgets = budgets if budgets is not None else config.budgets()
-    _check_budgets(budgets, static)
-    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=config), scene_shape(scene)
-    carry = initial_carry(arrays, tables, static)
+    s = _setup(scene, config, budgets)
+    arrays, tables, shape, carry, budgets, static = s.arrays, s.tables, s.shape, s.carry, s.budgets, s.static
     inputs = frame_inputs(cameras, pixel_error)
     bar = None
     if progress:
@@ -367,15 +379,12 @@ def sweep(
     default all of `jax.local_devices()`) along a one-axis `Mesh` ("batch"): the stacked
     budgets carry `NamedSharding(mesh, PartitionSpec("batch"))`, the scene arrays, tables,
     initial carry and frame inputs are replicated, and each device runs the plain `vmap` over
-    its slice (`jax.shard_map`, no collectives): the unsharded results, every integer stat bit
-    for bit (the float32 error sum behind `delivered_error_mean_px` may round differently when
-    XLA compiles its reduction differently for the per-device batch size, as it may for any
-    two batch sizes). The batch is padded to a multiple of the device count with copies of the
+    its slice (`jax.shard_map`, no collectives): the unsharded results bit for bit, floats
+    included (the frame's one float32 sum has a fixed order, `traversal._halving_sum`). The batch is padded to a multiple of the device count with copies of the
     last setting and the padding dropped. One compile per (padded batch size, device set); with
     one device there is no mesh and no padding (the plain jitted `vmap`)."""
-    config = config or StreamingConfig()
-    tables_np = scene_tables(scene, to_device=False, config=config)
-    static = config.static(tables_np)
+    s = _setup(scene, config, check_budgets=False)
+    config, tables_np, static = s.config, s.tables_np, s.static
     items = []
     for b in configs_or_budgets:
         if isinstance(b, StreamingConfig):
@@ -387,16 +396,14 @@ def sweep(
         _check_budgets(b, static)
         items.append(b)
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)
-    arrays, tables = scene_arrays(scene), scene_tables(scene, config=config)
-    carry = initial_carry(arrays, tables, static)
     call = batch_call(
         _sweep_batch,
         _sweep,
-        (arrays, tables, carry, frame_inputs(list(cameras), pixel_error)),
+        (s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error)),
         stacked,
         devices=devices,
         static=static,
-        shape=scene_shape(scene),
+        shape=s.shape,
     )
     raw = call.results(call())
     return [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(len(items))]

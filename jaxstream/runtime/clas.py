@@ -729,8 +729,7 @@ def compaction_append(clas: ClasState, rids, groups, count, tables):
     g = jnp.where(live, groups, 0)
     b = jnp.where(live, tables.blocks[g], 0)
     off = clas.alloc_blocks + jnp.cumsum(b) - b
-    total = jnp.sum(b, dtype=jnp.int32)
-    fits = live & (off + b <= clas.reserved_blocks)
+    fits = live & (off + b <= clas.reserved_blocks)  # a prefix of the loads: offsets only grow
     R = clas.offset.shape[0]
     dst = jnp.where(fits, rids, R)
     placed_blocks = jnp.sum(jnp.where(fits, b, 0), dtype=jnp.int32)
@@ -741,7 +740,6 @@ def compaction_append(clas: ClasState, rids, groups, count, tables):
         used_blocks=clas.used_blocks + placed_blocks,
         alloc_blocks=clas.alloc_blocks + placed_blocks,
     )
-    del total
     return clas, {"built": placed_blocks, "failed": jnp.sum(live & ~fits, dtype=jnp.int32)}
 
 
@@ -777,7 +775,7 @@ def clas_before_traversal(clas: ClasState, task, tables, resident_group_before, 
         nu + task.load_count > 0, gaps.counts[static.max_allocation - MIN_ALLOCATION], clas.max_sized_left
     )
     clas = dataclasses.replace(clas, max_sized_left=status)
-    return clas, bins, {"moved": jnp.int32(0), "empty_sectors": gaps.empty_sectors}
+    return clas, bins, {"moved": jnp.int32(0)}
 
 
 def allocator_build_freegaps_if(clas, pred, static):

@@ -41,6 +41,7 @@ __all__ = [
     "UpdateTask",
     "SceneTables",
     "scene_tables",
+    "device_tables",
     "init_state",
     "update_scene",
     "agefilter_groups",
@@ -242,12 +243,21 @@ def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None"
         group_level=np.concatenate([a.group_lod_level for a in scene.assets]).astype(np.int32),
         group_persistent=np.concatenate([a.group_terminal for a in scene.assets]).astype(bool),
     )
-    if to_device:
-        arrays = {k: jnp.asarray(v) for k, v in arrays.items()}
     if config is not None and config.ray_tracing:
-        ct = clas_tables(scene, config.clas_model, config.clas_unit_shift)
-        arrays["clas"] = device_clas_tables(ct) if to_device else ct
-    return SceneTables(**arrays)
+        arrays["clas"] = clas_tables(scene, config.clas_model, config.clas_unit_shift)
+    tables = SceneTables(**arrays)
+    return device_tables(tables) if to_device else tables
+
+
+def device_tables(tables: SceneTables) -> SceneTables:
+    """The NumPy tables of `scene_tables(..., to_device=False)` as device arrays."""
+    return SceneTables(
+        group_units=jnp.asarray(tables.group_units),
+        group_clusters=jnp.asarray(tables.group_clusters),
+        group_level=jnp.asarray(tables.group_level),
+        group_persistent=jnp.asarray(tables.group_persistent),
+        clas=None if tables.clas is None else device_clas_tables(tables.clas),
+    )
 
 
 @pytree_dataclass
