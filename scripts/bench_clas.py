@@ -42,8 +42,8 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import jax  # noqa: E402
 
 import bench_traversal as bt  # noqa: E402
+from bench_streaming import compile_replay  # noqa: E402
 import jaxstream as js  # noqa: E402
-from jaxstream.host.streamer import _replay, finish_stats, frame_inputs, initial_carry  # noqa: E402
 from jaxstream.runtime import RuntimeConfig, scene_arrays, scene_shape  # noqa: E402
 from jaxstream.runtime.streaming import StreamingConfig, scene_tables  # noqa: E402
 
@@ -63,24 +63,6 @@ def scenes(big, quick):
     if not quick:
         out.append(("(c) 4096 instances of 16", bt.grid_scene([big] * 16, 4096, SPACING)))
     return out
-
-
-def compiled(scene, config, cams):
-    static = config.static(scene_tables(scene, to_device=False, config=config))
-    budgets = config.budgets()
-    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=config), scene_shape(scene)
-    carry = initial_carry(arrays, tables, static)
-    inputs = frame_inputs(cams)
-    t = time.perf_counter()
-    fn = _replay.lower(arrays, tables, carry, inputs, budgets, static, shape).compile()
-    compile_s = time.perf_counter() - t
-
-    def run():
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn(arrays, tables, carry, inputs, budgets))
-        return time.perf_counter() - t, out[1]
-
-    return run, compile_s
 
 
 def summarize(stats: dict, n: int) -> dict:
@@ -165,7 +147,6 @@ def baseline(ref: str, scene_name: str, frames: int, repeat: int) -> dict | None
 
 def child_raster(args) -> None:
     """Run by `baseline` with PYTHONPATH at the old checkout: its raster replay, timed."""
-    import jaxstream as old  # noqa: F401  (the old package, from PYTHONPATH)
     from jaxstream.host import streamer as S
     from jaxstream.lod import load_asset
 
@@ -215,18 +196,16 @@ def run(args) -> dict:
         runs = {}
         for v, kw in VARIANTS.items():
             cfg = StreamingConfig(runtime=RuntimeConfig(), **kw)
-            runs[v], c = compiled(scene, cfg, cams)
+            runs[v], c = compile_replay(scene, cams, cfg)
             row["variants"][v] = {"compile_s": c, "runs": []}
             if v == "allocator":
                 row["size_model"] = size_model(scene, cfg)
         # alternate the variants (noisy machine): each round times every variant once
         for _ in range(args.repeat):
             for v in VARIANTS:
-                t, out = runs[v]()
+                t, stats = runs[v]()
                 row["variants"][v]["runs"].append(t)
-                if "stats" not in row["variants"][v]:
-                    row["variants"][v]["stats"] = finish_stats(jax.device_get(out))
-                del out
+                row["variants"][v].setdefault("stats", stats)
         base = row["variants"]["raster"]["stats"]
         for v, d in row["variants"].items():
             d["run_s"] = float(np.median(d["runs"]))

@@ -94,13 +94,14 @@ def scenes(big) -> list[tuple[str, js.Scene, js.CameraPath, bool]]:
 # ----------------------------------------------------------------------------- replay
 
 
-def compile_replay(scene, cams):
-    """`_replay` for len(cams) frames, lowered and compiled apart. Returns (run, compile
-    seconds); run() times one compiled call and returns (seconds, per-frame stats)."""
-    cfg = config()
-    static = cfg.static(scene_tables(scene, to_device=False))
+def compile_replay(scene, cams, cfg: StreamingConfig | None = None):
+    """`_replay` for len(cams) frames under `cfg` (default `config()`), lowered and compiled
+    apart. Returns (run, compile seconds); run() times one compiled call and returns
+    (seconds, per-frame stats)."""
+    cfg = cfg or config()
+    static = cfg.static(scene_tables(scene, to_device=False, config=cfg))
     budgets = cfg.budgets()
-    arrays, tables, shape = scene_arrays(scene), scene_tables(scene), scene_shape(scene)
+    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=cfg), scene_shape(scene)
     carry = initial_carry(arrays, tables, static)
     inputs = frame_inputs(list(cams), 1.0)
     t = time.perf_counter()

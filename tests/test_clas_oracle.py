@@ -4,7 +4,6 @@ oracle's allocator and compaction on small cases worked out by hand."""
 
 from __future__ import annotations
 
-import math
 from functools import partial
 from types import SimpleNamespace
 
@@ -28,6 +27,7 @@ from jaxstream.runtime.clas import (
     clas_before_traversal,
 )
 from jaxstream.runtime.streaming import StreamingConfig, UpdateTask
+from streaming_paths import moving_cameras
 
 CAPS = dict(max_groups=1024, max_clusters=1 << 14)
 RT = dict(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
@@ -43,16 +43,6 @@ def scene():
     # 4 geometries of 62 groups (one persistent each), one instance each.
     a = build_lod(*P.demo_mesh(3000), LodConfig(cluster_triangles=16, group_clusters=8))
     return js.Scene.grid(a, 4, unique=True)
-
-
-def moving_cameras(n, near=3.0, far=300.0):
-    """Around the scene, in and out between `near` and `far` twice: loads and unloads both happen."""
-    out = []
-    for f in range(n):
-        a = 2.0 * math.pi * f / n
-        d = near * (far / near) ** (0.5 - 0.5 * math.cos(2.0 * math.pi * f / (n / 2)))
-        out.append(js.Camera(eye=(d * math.cos(a), 0.3 * d, d * math.sin(a)), target=(0.0, 0.0, 0.0)))
-    return out
 
 
 def bits_of(words) -> np.ndarray:
@@ -100,7 +90,7 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
     assert np.array_equal(np.asarray(tables.units), rs.group_units)
     assert np.array_equal(np.asarray(tables.worst_blocks), rs.group_worst)
     assert_same_clas(jx, ref, -1)  # the persistent groups' CLAS at initialization
-    for f, cam in enumerate(moving_cameras(n)):
+    for f, cam in enumerate(moving_cameras(n, far=300.0)):
         got = jx.step(cam)
         want = ref.step(cam.position, cam.threshold(1.0))
         jx.check()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from jaxstream.lod import procedural as P
 from jaxstream.reference.streaming import ReferenceStreamer
 from jaxstream.runtime import RuntimeConfig
 from jaxstream.runtime.streaming import StreamingConfig
+from streaming_paths import moving_cameras
 
 CAPS = dict(max_groups=1024, max_clusters=1 << 14)
 RT = dict(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
@@ -25,16 +25,6 @@ def scenes():
     unique = js.Scene.grid(a, 4, unique=True)
     shared = js.Scene.from_assets([a, b], [(0, np.eye(3, 4)), (0, np.eye(3, 4) + [[0, 0, 0, 3]] * 3), (1, np.eye(3, 4))])
     return {"unique": unique, "shared": shared}
-
-
-def moving_cameras(n, near=3.0, far=60.0):
-    """Around the scene, in and out between `near` and `far`: loads and unloads both happen."""
-    out = []
-    for f in range(n):
-        a = 2.0 * math.pi * f / n
-        d = near * (far / near) ** (0.5 - 0.5 * math.cos(2.0 * math.pi * f / (n / 2)))
-        out.append(js.Camera(eye=(d * math.cos(a), 0.3 * d, d * math.sin(a)), target=(0.0, 0.0, 0.0)))
-    return out
 
 
 def run_both(scene, cams, static: dict, budgets: dict):
