@@ -29,6 +29,14 @@ def open_mesh():
     return build_lod(*P.terrain(60, detail=0.2))
 
 
+BOUND = LodConfig(error_metric="bound")
+
+
+@pytest.fixture(scope="module")
+def closed_bound():
+    return build_lod(*P.demo_mesh(12_000), BOUND)
+
+
 def test_builder_does_not_import_jax():
     code = "import sys, jaxstream.lod, jaxstream.lod.build; assert 'jax' not in sys.modules, sorted(m for m in sys.modules if m.startswith('jax'))"
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -78,14 +86,17 @@ def _contains(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     return np.linalg.norm(o[:, :3] - i[:, :3], axis=1) + i[:, 3] <= o[:, 3]
 
 
-@pytest.mark.parametrize("name", ["closed", "open_mesh"])
+@pytest.mark.parametrize("name", ["closed", "open_mesh", "closed_bound"])
 def test_monotonic_error_and_nested_spheres(name, request):
     a = request.getfixturevalue(name)
     has = a.cluster_generating_group >= 0
     g = a.cluster_group[has]
     x = a.cluster_generating_group[has]
     assert np.all(a.group_error[g] >= a.group_error[x])
-    assert np.all(a.group_error[g][~a.group_terminal[g]] > a.group_error[x][~a.group_terminal[g]]) or True
+    # Strictly larger wherever the child's error is not zero (a flat region may measure 0).
+    strict = ~a.group_terminal[g] & (a.group_error[x] > 0)
+    assert strict.sum() > 0
+    assert np.all(a.group_error[g][strict] > a.group_error[x][strict])
     assert np.all(a.group_lod_level[g] > a.group_lod_level[x])
     assert np.all(_contains(a.group_sphere[g], a.group_sphere[x]))
     # Spheres hold their own vertices (in float64 from the stored float32 values).
@@ -124,7 +135,7 @@ def _exact_distances(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("mesh", ["torus", "terrain"])
 def test_error_bounds_exact_deviation(mesh):
     v, f = P.demo_mesh(3_000) if mesh == "torus" else P.terrain(36, detail=0.3)
-    a = build_lod(v, f)
+    a = build_lod(v, f, BOUND)
     checked = 0
     for g in np.flatnonzero(~a.group_terminal):
         own = np.arange(a.group_cluster_offset[g], a.group_cluster_offset[g] + a.group_cluster_count[g])
@@ -139,8 +150,133 @@ def test_error_bounds_exact_deviation(mesh):
     assert checked >= 3
 
 
+def _brute_force_quadric_error(points, faces, collapses, final):
+    """meshoptimizer's error by its definition, one collapse at a time, with no quadric matrices:
+    replay the collapses in order, keep the set of input vertices merged into each vertex, and
+    measure each removed set (and each survivor's final set) by the sqrt(2 area)-weighted mean
+    squared distance from the final position to the planes of the sets' corner triangles."""
+    n = points.shape[0]
+    members = {v: [v] for v in range(n)}
+    survivor = np.arange(n)
+    for keep, gone in collapses:
+        survivor[survivor == gone] = keep
+    corner_tris = [[] for _ in range(n)]
+    for t, tri in enumerate(faces):
+        for v in tri:
+            corner_tris[v].append(t)
+
+    def mean_sq(vertex_set, p):
+        num = den = 0.0
+        for v in vertex_set:
+            for t in corner_tris[v]:
+                a, b, c = points[faces[t]]
+                nrm = np.cross(b - a, c - a)
+                area2 = np.linalg.norm(nrm)
+                if area2 == 0.0:
+                    continue
+                d = np.dot(nrm / area2, p - a)
+                num += np.sqrt(area2) * d * d
+                den += np.sqrt(area2)
+        return num / den if den else 0.0
+
+    worst = 0.0
+    for keep, gone in collapses:
+        worst = max(worst, mean_sq(members[gone], final[survivor[gone]]))
+        members[keep] = members[keep] + members.pop(gone)
+    for v, group in members.items():
+        worst = max(worst, mean_sq(group, final[v]))
+    return float(np.sqrt(worst))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_quadric_error_equals_brute_force_over_the_collapses(seed):
+    import fast_simplification
+
+    from jaxstream.lod.simplify import quadric_error
+
+    rng = np.random.default_rng(seed)
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v = np.asarray(sphere.vertices) * (1.0 + 0.05 * rng.standard_normal((len(sphere.vertices), 1)))
+    f = np.asarray(sphere.faces, dtype=np.int64)
+    out_v, out_f, collapses = fast_simplification.simplify(v, f.astype(np.int32), target_reduction=0.6, agg=4.0, return_collapses=True)
+    collapses = np.asarray(collapses, dtype=np.int64).reshape(-1, 2)
+    assert collapses.shape[0] > 50
+    parent = np.arange(len(v))
+    parent[collapses[:, 1]] = collapses[:, 0]
+    root = parent.copy()
+    for _ in range(len(v)):
+        root = parent[root]
+    mapped = root[f]
+    alive = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 0] != mapped[:, 2])
+    survivors = np.unique(mapped[alive])
+    assert np.array_equal(np.searchsorted(survivors, mapped[alive]), out_f)  # the map is the library's
+    final = v.copy()
+    final[survivors] = out_v
+    ours = quadric_error(v, f, final, parent)
+    exact = _brute_force_quadric_error(v, f, collapses.tolist(), final)
+    assert exact > 1e-4
+    assert ours == pytest.approx(exact, rel=1e-9)
+    # Nothing collapsed: a vertex measured at its own position is on all its planes.
+    assert quadric_error(v, f, v, np.arange(len(v))) < 1e-6  # the square root of rounding noise
+
+
+def test_edge_length_limit():
+    from jaxstream.lod.simplify import edge_length_limit
+
+    equilateral = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [1.0, np.sqrt(3.0), 0.0]])
+    assert edge_length_limit(equilateral, np.array([[0, 1, 2]])) == pytest.approx(2.0)  # the shortest edge
+    wire = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 0.1, 0.0]])
+    assert edge_length_limit(wire, np.array([[0, 1, 2]])) == pytest.approx(np.hypot(10.0, 0.1) / 2)  # longest / 2
+    both = np.concatenate([equilateral, wire])
+    assert edge_length_limit(both, np.array([[0, 1, 2], [3, 4, 5]])) == pytest.approx(np.hypot(10.0, 0.1) / 2)
+
+
+def _child_error(a):
+    child = np.zeros(a.num_groups)
+    has = a.cluster_generating_group >= 0
+    np.maximum.at(child, a.cluster_group[has], a.group_error[a.cluster_generating_group[has]].astype(np.float64))
+    return child
+
+
+def test_sample_metric_merges_children_and_caps_by_edge_length(closed):
+    # merge_previous: a group's error is at least 1.5 times the largest error it was made from.
+    child = _child_error(closed)
+    inner = ~closed.group_terminal
+    assert np.all(closed.group_error[inner] >= 1.5 * child[inner] * (1 - 1e-6))
+    # The edge cap, set low enough to bind: level 0 groups get min(quadric error, cap).
+    from jaxstream.lod.simplify import edge_length_limit
+
+    limit = 1e-3
+    capped = build_lod(*P.demo_mesh(12_000), LodConfig(error_edge_limit=limit))
+    level0 = np.flatnonzero((closed.group_lod_level == 0) & inner)
+    assert np.array_equal(capped.group_lod_level, closed.group_lod_level)  # the cap changes errors only
+    bound_hit = 0
+    for g in level0:
+        own = np.arange(closed.group_cluster_offset[g], closed.group_cluster_offset[g] + closed.group_cluster_count[g])
+        tris = closed.cluster_triangles(own)
+        cap = limit * edge_length_limit(closed.vertices.astype(np.float64), tris)
+        want = min(float(closed.group_error[g]), cap)
+        assert capped.group_error[g] == pytest.approx(want, rel=1e-4)
+        bound_hit += cap < closed.group_error[g]
+    assert bound_hit > 0
+
+
+def test_error_metric_names_the_cache_key_and_the_report(closed, closed_bound):
+    assert LodConfig().error_metric == "sample"
+    assert LodConfig().digest() != BOUND.digest()
+    assert "quadric estimate" in str(closed.report()) and "deviation bound" in str(closed_bound.report())
+    assert closed.report().totals["error_metric"] == "sample"
+    # The conservative bound is the larger measure, level 0 included.
+    l0 = (closed.group_lod_level == 0) & ~closed.group_terminal
+    assert np.median(closed_bound.group_error[l0]) > np.median(closed.group_error[l0])
+    with pytest.raises(ValueError, match="error_metric"):
+        LodConfig(error_metric="quadric")
+    with pytest.raises(ValueError, match="error_merge_previous"):
+        LodConfig(error_merge_previous=0.5)
+
+
 # ----------------------------------------------------------------------------- the cut
-@pytest.mark.parametrize("name", ["closed", "open_mesh"])
+@pytest.mark.parametrize("name", ["closed", "open_mesh", "closed_bound"])
 def test_watertight_cut_random_views(name, request):
     a = request.getfixturevalue(name)
     check = EdgeChecker(a)

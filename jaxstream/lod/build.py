@@ -19,7 +19,7 @@ from .group import group_clusters
 from .hierarchy import build_hierarchy
 from .mesh import unique_ints, edge_counts, mesh_digest, prepare_mesh
 from .select import FLT_MAX
-from .simplify import GroupResult, deviation_bound, simplify_group
+from .simplify import GroupResult, deviation_bound, edge_length_limit, simplify_group
 
 __all__ = ["build_lod"]
 
@@ -92,8 +92,19 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
 
     The mesh is welded by float32 position and cleaned first (see `prepare_mesh`); the loop
     then runs until one root cluster remains or a level stops reducing. Errors are
-    object-space (see `LodAsset`): E(X) = (max error of X's clusters + deviation bound of X's
-    simplification) * (1 + error_margin), rounded up to float32.
+    object-space (see `LodAsset`). With E_c the largest error among the groups that generated
+    X's clusters (0 at level 0) and e the error of X's own simplification:
+
+    - `error_metric="sample"` (the default, what the sample streams with): e is the quadric
+      estimate of the collapses (`simplify.quadric_error`), capped by `error_edge_limit` times
+      the edge-length limit of X's triangles; E(X) = max(E_c * error_merge_previous, e) +
+      e * error_merge_additive.
+    - `error_metric="bound"`: e is a conservative bound of the surface deviation
+      (`simplify.deviation_bound`); E(X) = E_c + e, so E(X) bounds the deviation from level 0.
+
+    Either way E(X) is then multiplied by (1 + error_margin) and rounded up to float32, so
+    errors strictly grow up the DAG where they are non-zero; terminal groups get the largest
+    float32.
     """
     if not isinstance(config, LodConfig):
         raise TypeError(f"config must be a LodConfig, got {type(config).__name__}")
@@ -221,9 +232,12 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
                             terminal[g] = True
                         continue
                     ids = np.concatenate([sub_v, new_ids[starts[g] : starts[g + 1]]])
-                    if nudged[starts[g] : starts[g + 1]].any():
-                        bounds[g] = deviation_bound(allp[sub_v], local, allp[ids], r.faces, r.root, r.new_source)
-                    err64[g] += bounds[g]
+                    if config.error_metric == "bound":
+                        if nudged[starts[g] : starts[g + 1]].any():
+                            bounds[g] = deviation_bound(allp[sub_v], local, allp[ids], r.faces, r.root, r.new_source)
+                        err64[g] += bounds[g]
+                    else:
+                        err64[g] = max(err64[g] * config.error_merge_previous, bounds[g]) + bounds[g] * config.error_merge_additive
                     out_faces = ids[r.faces]
                     next_tris.append(out_faces)
                     next_gen.append(np.full(out_faces.shape[0], gid))
@@ -296,14 +310,20 @@ def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int)
 
 
 def _simplify_one(task) -> tuple[GroupResult, float]:
-    """Simplify one group and bound its deviation (run in a worker process when asked).
+    """Simplify one group and measure its error (run in a worker process when asked).
 
-    The bound is measured with the new vertices rounded to float32, as the asset stores
-    them; the caller re-measures the rare group whose vertices had to be nudged."""
-    p, local, locked, target, centre, scale, agg, stuck_ratio = task
+    "sample": the quadric estimate, capped by the edge-length limit. "bound": the deviation
+    bound, measured with the new vertices rounded to float32, as the asset stores them; the
+    caller re-measures the rare group whose vertices had to be nudged."""
+    p, local, locked, target, centre, scale, agg, stuck_ratio, metric, edge_limit = task
     r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio)
     if not r.ok:
         return r, 0.0
+    if metric == "sample":
+        error = r.quadric_error
+        if edge_limit > 0.0:
+            error = min(error, edge_limit * edge_length_limit(p.astype(np.float32).astype(np.float64), local))
+        return r, error
     out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
     return r, deviation_bound(p, local, out, r.faces, r.root, r.new_source)
 
@@ -358,7 +378,20 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
         p = pts[sub_v]
         centre = (p.min(axis=0) + p.max(axis=0)) * 0.5
         target = max(1, int(ftri.shape[0] * config.decimation))
-        tasks.append((p, local, locked[sub_v], target, centre, scale, config.simplify_aggressiveness, config.stuck_ratio))
+        tasks.append(
+            (
+                p,
+                local,
+                locked[sub_v],
+                target,
+                centre,
+                scale,
+                config.simplify_aggressiveness,
+                config.stuck_ratio,
+                config.error_metric,
+                config.error_edge_limit,
+            )
+        )
     done = workers.map(_simplify_one, tasks)
     results = [r for r, _ in done]
     bounds = np.array([b for _, b in done], dtype=np.float64)

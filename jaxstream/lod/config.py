@@ -5,9 +5,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 
 __all__ = ["LodConfig"]
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -23,8 +28,17 @@ class LodConfig:
     stuck_policy: str = "carry"  # stuck groups: "carry" their clusters up a level, or make them "terminal"
     level_progress: float = 0.95  # stop when a level keeps more than this fraction of the previous level
     max_levels: int = 64  # safety stop for the level loop
+    # How a group's error is measured (see `build_lod`): "sample" is the quadric estimate the
+    # sample's builder (meshoptimizer clusterlod) streams with; "bound" a conservative bound of
+    # the surface deviation, never below the true one, several times larger.
+    error_metric: str = "sample"
+    error_merge_previous: float = 1.5  # "sample": E = max(E_children * this, e) + e * additive
+    error_merge_additive: float = 0.0  # "sample": see error_merge_previous
+    error_edge_limit: float = 1.0  # "sample": e is capped by this times the edge-length limit; 0 turns it off
     error_margin: float = 2.0**-16  # relative margin added to every group error, so float32 ties keep order
-    simplify_aggressiveness: float = 7.0  # fast-simplification's `agg` (5..8 are its sane values)
+    # fast-simplification's `agg`: how fast its collapse threshold grows per pass. Lower collapses
+    # closer to error order, as meshoptimizer does; 4.1 matched the sample's errors (docs/build.md).
+    simplify_aggressiveness: float = 4.1
     processes: int = 1  # worker processes for simplification (fast-simplification is not thread-safe)
 
     def __post_init__(self) -> None:
@@ -44,6 +58,13 @@ class LodConfig:
         need(self.stuck_policy in ("carry", "terminal"), f"stuck_policy must be 'carry' or 'terminal', got {self.stuck_policy!r}")
         need(0.0 < self.level_progress <= 1.0, f"level_progress must lie in (0, 1], got {self.level_progress}")
         need(self.max_levels >= 1, f"max_levels must be at least 1, got {self.max_levels}")
+        need(self.error_metric in ("sample", "bound"), f"error_metric must be 'sample' or 'bound', got {self.error_metric!r}")
+        need(
+            _finite(self.error_merge_previous) and self.error_merge_previous >= 1.0,
+            f"error_merge_previous must be a finite number >= 1 (errors must not shrink up the DAG), got {self.error_merge_previous!r}",
+        )
+        need(_finite(self.error_merge_additive) and self.error_merge_additive >= 0.0, f"error_merge_additive must be a finite number >= 0, got {self.error_merge_additive!r}")
+        need(_finite(self.error_edge_limit) and self.error_edge_limit >= 0.0, f"error_edge_limit must be a finite number >= 0, got {self.error_edge_limit!r}")
         need(0.0 <= self.error_margin < 0.01, f"error_margin must lie in [0, 0.01), got {self.error_margin}")
         need(isinstance(self.processes, int) and self.processes >= 1, f"processes must be an int >= 1, got {self.processes!r}")
 

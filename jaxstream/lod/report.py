@@ -110,7 +110,7 @@ class LodReport:
         head = (
             f"LoD asset: {t['input_triangles']} triangles in, {t['levels']} levels, {t['groups']} groups, "
             f"{t['clusters']} clusters, {t['nodes']} nodes, {t['bytes'] / 1024:.1f} KiB "
-            f"({t['persistent_bytes'] / 1024:.1f} KiB persistent)"
+            f"({t['persistent_bytes'] / 1024:.1f} KiB persistent); group errors: {_METRIC_NAMES.get(t['error_metric'], t['error_metric'])}"
         )
         lines = [head, self.table()]
         facts = {k: v for k, v in self.repairs.items() if k in _MESH_FACTS}
@@ -121,6 +121,13 @@ class LodReport:
                 lines.append(f"repair: {name}: {count}")
         lines += [f"note: {note}" for note in self.notes]
         return "\n".join(lines)
+
+
+# How the report names each `LodConfig.error_metric`.
+_METRIC_NAMES = {
+    "sample": "the sample's quadric estimate (error_metric='sample')",
+    "bound": "a conservative deviation bound (error_metric='bound')",
+}
 
 
 def build_report(asset) -> LodReport:
@@ -186,6 +193,7 @@ def build_report(asset) -> LodReport:
         # SPEC section 3: the loop ends with one group holding one cluster, unless nothing
         # simplifies further (open borders, locked vertices).
         "single_root": bool(last is not None and last.groups == 1 and last.clusters == 1),
+        "error_metric": asset.config.error_metric,
     }
 
     info = asset.build_info or {}

@@ -15,7 +15,9 @@ done here:
 * It sometimes leaves two triangles on the same three vertices with opposite winding. Such
   pairs are removed, and the result is checked: its open edges are exactly the input's, and
   no edge is used more than twice (or more than the input used it).
-* It does not report its error. `deviation_bound` measures one.
+* It does not report its error. Two measures are made here: `quadric_error`, the estimate
+  meshoptimizer reports (what the sample streams with), from the replayed collapses, and
+  `deviation_bound`, a conservative bound of the surface deviation.
 * Its quadric thresholds are absolute, so coordinates are normalised (group centre, mesh
   scale) before the call; locked vertices keep their original global ids and positions.
 """
@@ -29,7 +31,14 @@ import numpy as np
 from .bounds import point_triangle_distance
 from .mesh import unique_ints, edge_counts
 
-__all__ = ["GroupResult", "simplify_group", "deviation_bound", "remove_doubled_triangles"]
+__all__ = [
+    "GroupResult",
+    "simplify_group",
+    "quadric_error",
+    "edge_length_limit",
+    "deviation_bound",
+    "remove_doubled_triangles",
+]
 
 
 @dataclass
@@ -43,6 +52,7 @@ class GroupResult:
     new_source: np.ndarray  # (k,) the input vertex each new vertex survived from
     root: np.ndarray  # (n_in,) the output vertex (same numbering as faces) each input vertex merged into
     throwaway: int = 0  # locked vertices that needed a throwaway triangle
+    quadric_error: float = 0.0  # `quadric_error` of the collapses, object units (0 when not ok)
 
 
 def remove_doubled_triangles(faces: np.ndarray) -> tuple[np.ndarray, int]:
@@ -131,6 +141,7 @@ def simplify_group(
     if collapses.size:
         collapses = np.asarray(collapses, dtype=np.int64).reshape(-1, 2)
         parent[collapses[:, 1]] = collapses[:, 0]
+    collapse_parent = parent.copy()  # one step: the vertex each removed vertex collapsed into
     while True:
         nxt = parent[parent]
         if np.array_equal(nxt, parent):
@@ -181,7 +192,87 @@ def simplify_group(
     new_id = np.arange(n_sim)
     new_id[new_src] = n + np.arange(new_src.size)
     new_points = pos_used[moved] * scale + centre
-    return GroupResult(True, "", new_id[res_faces], new_points, new_src, new_id[parent[:n]], need.size)
+    # The quadric estimate, with every surviving vertex at the position the library gave it.
+    final = sim_pts.copy()
+    final[survivors] = np.asarray(out_pts, dtype=np.float64)
+    q_err = quadric_error(local, faces, final, collapse_parent) * scale
+    return GroupResult(True, "", new_id[res_faces], new_points, new_src, new_id[parent[:n]], need.size, q_err)
+
+
+def quadric_error(points: np.ndarray, faces: np.ndarray, final_points: np.ndarray, collapse_parent: np.ndarray) -> float:
+    """The simplification error meshoptimizer reports (absolute units), from a list of collapses.
+
+    Every input triangle contributes its plane quadric, weighted by the square root of its
+    (doubled) area, to each of its three corners. A quadric Q with summed weight w measures a
+    point p by |Q(p)| / w: the weighted mean of the squared distances from p to the planes it
+    carries. A collapse moves the removed vertex, with the quadrics of every vertex that had
+    collapsed into it before, onto the vertex it merges into; its error is that quadric at the
+    place it ends (the survivor's final position, since the simplifier also moves survivors).
+    The reported error is the square root of the largest of these, over every vertex of the
+    collapse forest (a survivor counts too: all its merged quadrics at its final position). It
+    is an estimate, not a bound: on a flat region it is zero whatever happened to the outline.
+
+    points (n, 3) and faces (f, 3): the input mesh; final_points (m, 3), m >= n: positions
+    after simplification, of every vertex id the collapses use (ids >= n carry no triangle);
+    collapse_parent (m,): the vertex each removed vertex collapsed into, itself for survivors.
+    """
+    if faces.shape[0] == 0:
+        return 0.0
+    m = final_points.shape[0]
+    p0, p1, p2 = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
+    normal = np.cross(p1 - p0, p2 - p0)
+    length = np.linalg.norm(normal, axis=1)
+    good = length > 0.0
+    unit = np.zeros_like(normal)
+    unit[good] = normal[good] / length[good, None]
+    dist = -np.einsum("ij,ij->i", unit, p0)
+    # The coefficients of w (n.p + d)^2: six of n n^T, three of n d (doubled when evaluated),
+    # d^2, and the weight w itself.
+    nx, ny, nz = unit[:, 0], unit[:, 1], unit[:, 2]
+    coeff = np.stack([nx * nx, ny * ny, nz * nz, nx * ny, nx * nz, ny * nz, nx * dist, ny * dist, nz * dist, dist * dist, np.ones_like(nx)], axis=1)
+    coeff *= np.sqrt(length)[:, None]
+    corner = faces.reshape(-1)
+    quadric = np.stack([np.bincount(corner, weights=np.repeat(coeff[:, k], 3), minlength=m) for k in range(coeff.shape[1])], axis=1)
+    # Subtree sums of the collapse forest, deepest vertices first; and each vertex's survivor.
+    parent = np.asarray(collapse_parent, dtype=np.int64)
+    depth = np.zeros(m, dtype=np.int64)
+    root = parent.copy()
+    while True:
+        moving = root != parent[root]
+        if not moving.any():
+            break
+        depth += moving
+        root = parent[root]
+    depth += root != np.arange(m)
+    for d in range(int(depth.max()), 0, -1):
+        at = np.flatnonzero(depth == d)
+        np.add.at(quadric, parent[at], quadric[at])
+    used = quadric[:, 10] > 0.0
+    a = quadric[used]
+    x, y, z = final_points[root[used]].T
+    value = (
+        a[:, 0] * x * x + a[:, 1] * y * y + a[:, 2] * z * z
+        + 2.0 * (a[:, 3] * x * y + a[:, 4] * x * z + a[:, 5] * y * z)
+        + 2.0 * (a[:, 6] * x + a[:, 7] * y + a[:, 8] * z)
+        + a[:, 9]
+    )
+    if value.size == 0:
+        return 0.0
+    return float(np.sqrt(np.max(np.abs(value) / a[:, 10])))
+
+
+def edge_length_limit(points: np.ndarray, faces: np.ndarray) -> float:
+    """The edge-length cap of meshoptimizer's clusterlod, before its factor: sqrt(m), m the
+    largest over the triangles of max(shortest edge^2, longest edge^2 / 4).
+
+    The shortest edge removes triangles thinner than the error; the longest over four is a
+    stopgap for long thin triangles such as wires.
+    """
+    if faces.shape[0] == 0:
+        return 0.0
+    c = points[faces]
+    e = np.stack([((c[:, i] - c[:, (i + 1) % 3]) ** 2).sum(axis=1) for i in range(3)], axis=1)
+    return float(np.sqrt(np.max(np.maximum(e.min(axis=1), e.max(axis=1) / 4.0))))
 
 
 # Extra triangles tried per point when bounding the deviation (nearest by centroid).
