@@ -384,6 +384,188 @@ def targets(results: list[dict]) -> list[dict]:
     return rows
 
 
+# ---------------------------------------------------------------- the sample's own build
+
+# The sample's build of nefertiti-lowres.obj (70,000 triangles, welded): meshoptimizer's
+# clusterlod with the sample's parameters (128/128 clusters, groups toward 24 clusters, ratio
+# 0.5, merge_previous 1.5, edge limit 1), run with meshoptimizer at commit b5b2c43. Per level:
+# the group error range (min, max; None for the terminal level) and the triangles.
+ANCHOR_MESH = "nefertiti-lowres.obj"
+ANCHOR_LEVELS = [
+    ((0.0898, 0.310), 70000), ((0.246, 0.465), 34988), ((0.496, 0.698), 17484), ((1.047, 1.047), 8738),
+    ((1.571, 1.571), 4368), ((2.356, 2.356), 2182), ((3.534, 3.534), 1090), ((5.301, 5.301), 544),
+    ((7.952, 7.952), 272), ((16.04, 16.04), 136), (None, 66),
+]  # fmt: skip
+# The same build's cut, everything resident (error / distance against a threshold, near 1e-3):
+# from one eye at two thresholds, and from 12 views at 1.5, 3, 6 and 12 bounding radii around
+# the bounding-box centre at one pixel (1080 rows, 60 degrees, the half-pixel convention),
+# directions drawn as `_anchor_views` draws them.
+ANCHOR_EYE_CUTS = [((238.76, 494.75, 362.48), 0.00200, 11584), ((238.76, 494.75, 362.48), 0.00093, 17896)]
+ANCHOR_VIEW_CUTS = [44264, 25218, 11584, 4368, 40922, 25218, 11584, 4368, 42062, 25218, 11614, 4368]
+ANCHOR_RANGE = (0.67, 1.5)  # the issue's target for every ratio ours / the sample's
+ANCHOR_TIME_LIMIT = 1.2  # build time, the sample metric's default against the previous default
+AGG_SCAN = (3.0, 4.0, 4.1, 4.2, 4.35, 5.0, 7.0)  # fast-simplification aggressiveness values compared
+
+
+def _anchor_views(vertices: np.ndarray):
+    """(eye, threshold) of the 12 views: normal-distributed directions from seed 0."""
+    v = np.asarray(vertices, dtype=np.float64)
+    centre = (v.min(0) + v.max(0)) / 2
+    radius = float(np.linalg.norm(v - centre, axis=1).max())
+    threshold = float(np.tan(np.radians(30.0)) / 1080)
+    rng = np.random.default_rng(0)
+    views = []
+    for k in range(len(ANCHOR_VIEW_CUTS)):
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        views.append((centre + direction * radius * (1.5, 3, 6, 12)[k % 4], threshold))
+    return views
+
+
+def bench_anchor(path: Path, repeat: int) -> dict:
+    """Our build of the anchor mesh beside the sample's, level by level and cut by cut, with the
+    default (sample) metric and, timed beside it, the previous default (the bound, agg 7)."""
+    from jaxstream.lod import select_clusters
+
+    vertices, faces = load_mesh(path)
+    configs = {"sample": LodConfig(), "previous": LodConfig(error_metric="bound", simplify_aggressiveness=7.0)}
+    runs: dict[str, list[float]] = {k: [] for k in configs}
+    assets = {}
+    for rep in range(repeat):
+        for name in configs if rep % 2 == 0 else list(configs)[::-1]:
+            assets[name], wall, _ = _timed(lambda: build_lod(vertices, faces, config=configs[name]))
+            runs[name].append(wall)
+    out: dict = {"mesh": path.name, "timing": {k: _stats(v) for k, v in runs.items()}}
+    out["time_ratio"] = out["timing"]["sample"]["median"] / out["timing"]["previous"]["median"]
+    for name, asset in assets.items():
+        out[name] = _against_anchor(asset, vertices)
+    # How the match moves with fast-simplification's aggressiveness (one build each).
+    out["agg_scan"] = []
+    for agg in AGG_SCAN:
+        r = _against_anchor(build_lod(vertices, faces, config=LodConfig(simplify_aggressiveness=agg)), vertices)
+        ratios = [x for row in r["levels"] if row["ratio"] for x in row["ratio"]]
+        out["agg_scan"].append({"agg": agg, "levels_within": r["levels_within"], "cuts_within": r["cuts_within"],
+                                "cut_ratio_median": r["cut_ratio_median"], "cut_ratio_range": r["cut_ratio_range"],
+                                "level_ratio_range": [min(ratios), max(ratios)]})  # fmt: skip
+    return out
+
+
+def _against_anchor(asset, vertices) -> dict:
+    """One asset against the anchor: per level error ranges, and the cuts."""
+    from jaxstream.lod import select_clusters
+
+    level = asset.group_lod_level
+    err = asset.group_error.astype(np.float64)
+    rows = []
+    for lvl, (want, want_tris) in enumerate(ANCHOR_LEVELS):
+        mine = (level == lvl) & ~asset.group_terminal
+        tris = int(asset.group_triangle_count[level == lvl].sum())
+        ours = (float(err[mine].min()), float(err[mine].max())) if mine.any() else None
+        ratio = None if want is None or ours is None else (ours[0] / want[0], ours[1] / want[1])
+        rows.append({"level": lvl, "sample": want, "sample_triangles": want_tris, "ours": ours, "triangles": tris, "ratio": ratio})
+    extra = [{"level": int(lvl), "triangles": int(asset.group_triangle_count[level == lvl].sum())} for lvl in range(len(ANCHOR_LEVELS), int(level.max()) + 1)]
+    tri = asset.cluster_triangle_count
+
+    def cut(eye, thr):
+        return int(tri[select_clusters(asset, np.asarray(eye, np.float32), float(thr), near=1e-3)].sum())
+
+    eye_cuts = [{"eye": list(e), "threshold": t, "sample": n, "ours": cut(e, t)} for e, t, n in ANCHOR_EYE_CUTS]
+    view_cuts = [{"sample": n, "ours": cut(e, t)} for (e, t), n in zip(_anchor_views(vertices), ANCHOR_VIEW_CUTS)]
+    for c in eye_cuts + view_cuts:
+        c["ratio"] = c["ours"] / c["sample"]
+    lo, hi = ANCHOR_RANGE
+    # A level our build lacks (or where only we are terminal) counts as out of range.
+    level_ok = [r["sample"] is None or (r["ratio"] is not None and all(lo <= x <= hi for x in r["ratio"])) for r in rows]
+    cut_ratios = [c["ratio"] for c in eye_cuts + view_cuts]
+    return {
+        "config": asset.config.to_dict(),
+        "levels": rows,
+        "levels_beyond": extra,
+        "eye_cuts": eye_cuts,
+        "view_cuts": view_cuts,
+        "levels_within": int(sum(level_ok)),
+        "cuts_within": int(sum(lo <= x <= hi for x in cut_ratios)),
+        "cut_ratio_median": float(np.median(cut_ratios)),
+        "cut_ratio_range": [float(min(cut_ratios)), float(max(cut_ratios))],
+    }
+
+
+def anchor_section(a: dict | None) -> list[str]:
+    """The page's comparison with the sample's own build."""
+    lo, hi = ANCHOR_RANGE
+    out = ["## Against the sample's own build", ""]
+    if a is None:
+        return out + [f"Not measured: {ANCHOR_MESH} is not in the mesh folder.", ""]
+    s, prev = a["sample"], a["previous"]
+    t = a["timing"]
+    out += [
+        f"The sample builds its DAG with meshoptimizer's clusterlod. Its build of {a['mesh']} (meshoptimizer at "
+        "commit b5b2c43, the sample's parameters) is the anchor below. Our default, `error_metric=\"sample\"`, measures a "
+        "group by the quadric estimate meshoptimizer reports, from the collapses fast-simplification made, caps it "
+        "by the edge-length limit, and merges it with the children's errors by 1.5, as the sample does. "
+        f"The target: every ratio ours / the sample's within {lo}-{hi}x.",
+        "",
+        _table_str(["level", "sample error", "our error", "ratio (min, max)", "sample triangles", "our triangles"], [
+            [r["level"], _rng(r["sample"]), _rng(r["ours"]),
+             "-" if r["ratio"] is None else f"{r['ratio'][0]:.2f}, {r['ratio'][1]:.2f}"
+             + ("" if all(lo <= x <= hi for x in r["ratio"]) else " **out**"),
+             r["sample_triangles"], r["triangles"]]
+            for r in s["levels"]
+        ] + [[e["level"], "", "", "", "", e["triangles"]] for e in s["levels_beyond"]]),
+        "",
+        f"{s['levels_within']} of {len(s['levels'])} levels within the range (the terminal level has no error).",
+        "",
+        "Cut sizes, everything resident (triangles selected, near plane 1e-3):",
+        "",
+        _table_str(["view", "sample", "ours (sample metric)", "ratio", "ours (bound, agg 7)", "ratio"], [
+            [f"eye {tuple(c['eye'])}, threshold {c['threshold']}", c["sample"], c["ours"], f"{c['ratio']:.2f}x",
+             p["ours"], f"{p['ratio']:.2f}x"]
+            for c, p in zip(s["eye_cuts"], prev["eye_cuts"])
+        ] + [
+            [f"view {k} at {(1.5, 3, 6, 12)[k % 4]} radii, 1 px", c["sample"], c["ours"], f"{c['ratio']:.2f}x", p["ours"], f"{p['ratio']:.2f}x"]
+            for k, (c, p) in enumerate(zip(s["view_cuts"], prev["view_cuts"]))
+        ]),
+        "",
+        f"With the sample metric {s['cuts_within']} of {len(s['eye_cuts']) + len(s['view_cuts'])} cuts lie within the range, "
+        f"median ratio {s['cut_ratio_median']:.2f}x ({s['cut_ratio_range'][0]:.2f}-{s['cut_ratio_range'][1]:.2f}x); "
+        f"the previous default (the conservative bound at agg 7) gives a median of {prev['cut_ratio_median']:.2f}x "
+        f"({prev['cut_ratio_range'][0]:.2f}-{prev['cut_ratio_range'][1]:.2f}x).",
+        "",
+        f"Build time, medians of {len(t['sample']['runs'])} interleaved runs: {_fmt_s(t['sample']['median'])} with the sample "
+        f"metric against {_fmt_s(t['previous']['median'])} for the previous default, {a['time_ratio']:.2f}x "
+        f"(target <= {ANCHOR_TIME_LIMIT}x: {'pass' if a['time_ratio'] <= ANCHOR_TIME_LIMIT else '**fail**'}).",
+        "",
+        "Why the far cuts are sensitive: above level 2 the sample's errors are one maximum times 1.5 per level "
+        "(merge_previous dominates), so every level's error is a rung of the same ladder. A far view selects whole "
+        "levels, so an error 10% below the sample's moves the cut one rung down for about a quarter of all distances "
+        "(half the triangles), and 10% above one rung up (twice). fast-simplification's `agg` sets how close its "
+        "collapse order comes to meshoptimizer's error order; with the sample metric, one build each:",
+        "",
+        _table_str(["agg", "levels within", "level ratios", "cuts within", "cut ratio median", "cut ratios"], [
+            [f"{r['agg']:g}" + (" (default)" if r["agg"] == LodConfig().simplify_aggressiveness else ""),
+             f"{r['levels_within']}/{len(ANCHOR_LEVELS)}", f"{r['level_ratio_range'][0]:.2f}-{r['level_ratio_range'][1]:.2f}",
+             f"{r['cuts_within']}/{len(ANCHOR_EYE_CUTS) + len(ANCHOR_VIEW_CUTS)}", f"{r['cut_ratio_median']:.2f}x",
+             f"{r['cut_ratio_range'][0]:.2f}-{r['cut_ratio_range'][1]:.2f}x"]
+            for r in a["agg_scan"]
+        ]),
+        "",
+        "The default was chosen from this scan on this one mesh. The match is not smooth in `agg`: neighbouring "
+        "values move single levels by a rung, so on other meshes expect some views a factor of about 2 either way.",
+        "",
+    ]  # fmt: skip
+    return out
+
+
+def _rng(r) -> str:
+    if r is None:
+        return "terminal"
+    return f"{r[0]:.4g}" if r[0] == r[1] else f"{r[0]:.4g}-{r[1]:.4g}"
+
+
+def _table_str(header: list[str], rows: list[list]) -> str:
+    return "\n".join(_table(header, rows))
+
+
 # ---------------------------------------------------------------- the page
 
 
@@ -583,6 +765,8 @@ def page(data: dict) -> str:
         f"SciPy {m['scipy']}, trimesh {m['trimesh']} ({m['platform']})",
         f"- Code: git {m['git_commit']}{' with uncommitted changes' if m['git_dirty'] else ''}",
         f"- Meshes: {data['meshes_dir']}" + ("" if data["meshes_found"] else " (absent: only the procedural mesh was measured)"),
+        f"- LoD error metric: `{data.get('error_metric', LodConfig().error_metric)}` (the default `LodConfig`, simplify_aggressiveness "
+        f"{data.get('aggressiveness', LodConfig().simplify_aggressiveness)}) for every build except where a section names another",
         "",
         "Method. Times are wall-clock medians of "
         f"{data['repeat']} runs in one process (after one warm-up build), with the decimation, the \"carry\" build and the "
@@ -706,9 +890,9 @@ def page(data: dict) -> str:
         "Each median of the same number of interleaved runs; the worker pool (fork) is started inside `build_lod` "
         "and its start-up is part of the time.",
         "",
-        "## Per-level reports",
-        "",
     ]
+    out += anchor_section(data.get("anchor"))
+    out += ["## Per-level reports", ""]
     for r in results:
         out += [f"### {r['name']}", ""]
         if "table" not in r:
@@ -760,7 +944,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         meshes = [(n, p) for n, p in meshes if n in args.only or (p is None and "demo" in args.only)]
 
-    data = {"repeat": args.repeat, "meshes_dir": str(folder), "meshes_found": found, "machine": machine()}
+    data = {"repeat": args.repeat, "meshes_dir": str(folder), "meshes_found": found, "machine": machine(),
+            "error_metric": LodConfig().error_metric, "aggressiveness": LodConfig().simplify_aggressiveness}  # fmt: skip
     print(f"bench_build: {data['machine']['cpu']}, {len(meshes)} meshes, {args.repeat} runs each")
     build_lod(*demo_mesh(3000))  # warm-up: imports and first calls out of the medians
 
@@ -783,6 +968,12 @@ def main(argv: list[str] | None = None) -> int:
         p = bench_processes(r["name"], by_name[r["name"]], args.repeat)
         data["processes"].append(p)
         print(f"  processes 1 vs 2 on {r['name']}: {p['speedup']:.2f}x")
+    anchor_path = folder / ANCHOR_MESH
+    data["anchor"] = bench_anchor(anchor_path, args.repeat) if anchor_path.is_file() and (not args.only or ANCHOR_MESH in args.only) else None
+    if data["anchor"]:
+        a = data["anchor"]
+        print(f"  against the sample's build: {a['sample']['levels_within']}/{len(a['sample']['levels'])} levels and "
+              f"{a['sample']['cuts_within']} cuts within range, time {a['time_ratio']:.2f}x the previous default")  # fmt: skip
     data["machine"]["load_average_end"] = list(os.getloadavg())
     data["targets"] = targets(results)
 
