@@ -375,13 +375,15 @@ RT_CAPS = RuntimeConfig(max_traversal_items=1 << 12, max_render_clusters=1 << 13
 
 
 def cams_for(scene, n):
-    """Near, far (everything but the persistent tops ages out), near, far again."""
+    """Near, middle (the finest levels age out, so compaction has survivors to move), near,
+    far (everything but the persistent tops ages out)."""
     lo, hi = scene.bounds()
     c = (lo + hi) / 2
     near = js.CameraPath.orbit(center=tuple(c), radius=2.5, height=0.8, turns=1)
+    middle = js.CameraPath.orbit(center=tuple(c), radius=80.0, height=0.8, turns=0.5)
     far = js.CameraPath.orbit(center=tuple(c), radius=500.0, height=50.0, turns=0.5)
     q = n // 4
-    return near.cameras(q) + far.cameras(q) + near.cameras(q)[::-1] + far.cameras(n - 3 * q)
+    return near.cameras(q) + middle.cameras(q) + near.cameras(q)[::-1] + far.cameras(n - 3 * q)
 
 
 def small_rt(scheme, **kw):
