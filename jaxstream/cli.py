@@ -61,19 +61,68 @@ def _load_scene(source: str | None):
     return Scene.from_file(source)
 
 
-def _load_path(scene, path: str | None):
-    from .scene import CameraPath, demo_path
+def _path_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--path", help="camera path file in the sample's format (default: the scene's own path)")
+    p.add_argument(
+        "--path-index",
+        type=int,
+        metavar="N",
+        help="which path of the --path file to play, counting from 0, as the sample's --runcamerapath "
+        "index (a file holds one path per 'smooth' header; default 0)",
+    )
 
-    if path is not None:
-        return CameraPath.load(path)
-    return scene.default_path or demo_path(scene)
+
+def _chosen_path(args: argparse.Namespace):
+    """The path that --path and --path-index choose, read and checked before any long work
+    (None without --path: the scene's own path, once the scene is loaded)."""
+    import warnings
+
+    from .scene import CameraPath, CameraPathError, CameraPathWarning
+
+    if args.path is None:
+        if args.path_index is not None:
+            raise ValueError("--path-index needs --path (the scene's own camera path is a single path)")
+        return None
+    index = 0 if args.path_index is None else args.path_index
+    if index < 0:
+        raise ValueError(f"--path-index must be >= 0, got {index}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CameraPathWarning)
+        try:
+            paths = CameraPath.load_all(args.path)
+        except CameraPathError as error:
+            raise ValueError(f"--path {error}") from error
+    for w in caught:  # what the sample would skip without a word: one line each
+        if issubclass(w.category, CameraPathWarning):
+            print(f"jaxstream {args.command}: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if index >= len(paths):
+        raise ValueError(
+            f"--path-index {index} is out of range: {args.path} holds {len(paths)} camera path(s) "
+            f"(indices 0 to {len(paths) - 1})"
+        )
+    path = paths[index]
+    if path.empty:
+        raise ValueError(
+            f"--path-index {index}: that path of {args.path} has no keyframes (a header only), so there is nothing to play"
+        )
+    return path
+
+
+def _scene_path(scene):
+    from .scene import demo_path
+
+    return scene.default_path if scene.default_path is not None else demo_path(scene)
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
+    path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
+
     from .runtime import PreloadedRenderer, RuntimeConfig, readback, view_of
 
     scene = _load_scene(args.scene)
-    path = _load_path(scene, args.path)
+    path = path if path is not None else _scene_path(scene)
     config = RuntimeConfig(max_traversal_items=args.max_traversal_items, max_render_clusters=args.max_render_clusters)
     renderer = PreloadedRenderer(scene, config)
     print(
@@ -94,6 +143,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
+
     import csv
 
     import numpy as np
@@ -103,7 +154,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from .runtime.streaming import StreamingConfig
 
     scene = _load_scene(args.scene)
-    path = _load_path(scene, args.path)
+    path = path if path is not None else _scene_path(scene)
     config = StreamingConfig(
         geometry_bytes=int(args.geometry_mb * (1 << 20)),
         transfer_bytes_per_frame=int(args.transfer_mb * (1 << 20)),
@@ -185,7 +236,7 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("preview", help="replay a camera path with everything resident (no streaming) and print each frame")
     p.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
-    p.add_argument("--path", help="camera path in the sample's format (default: the scene's own path)")
+    _path_options(p)
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--pixel-error", type=float, default=1.0)
     p.add_argument("--height", type=int, default=1080)
@@ -196,7 +247,7 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("replay", help="stream a camera path through a scene under budgets (the main job)")
     r.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
-    r.add_argument("--path", help="camera path in the sample's format (default: the scene's own path)")
+    _path_options(r)
     r.add_argument("--frames", type=int, default=240)
     r.add_argument("--out", default="jaxstream_out", help="folder for frames.csv, frames.json, summary.json")
     r.add_argument("--pixel-error", type=float, default=1.0)

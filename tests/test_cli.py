@@ -110,3 +110,48 @@ def test_preview_and_replay_on_a_saved_asset(tmp_path, capsys):
     frames = json.loads((out / "frames.json").read_text())
     assert len(frames["loads_served"]) == 12
     assert json.loads((out / "summary.json").read_text())["peak resident groups"] >= 1
+
+
+TWO_PATHS = """# a file as the sample's Save writes it: two paths, the second empty
+smooth 1 loop 0 dur 10 ;
+  {0, 2, 5}, {0, 0, 0}, {0, 1, 0}, {60} ;
+  {5, 2, 0}, {0, 0, 0}, {0, 1, 0}, {60}
+
+smooth 0 loop 0 dur 10
+smooth 0 loop 0 dur 10 ;
+  {3, 3, 3}, {0, 0, 0}, {0, 1, 0}, {50} ;
+  {0, 1} ;
+  {3, 3, -3}, {0, 0, 0}, {0, 1, 0}, {50}
+"""
+
+
+@pytest.mark.parametrize("command", ["preview", "replay"])
+def test_path_index_is_checked_before_the_scene_is_loaded(tmp_path, capsys, command):
+    from jaxstream.cli import _chosen_path, _parser
+    from jaxstream.scene import CameraPath, CameraPathWarning
+
+    file = tmp_path / "scene.camerapaths.txt"
+    file.write_text(TWO_PATHS)
+    # The scene file does not exist: each of these must fail on the path first.
+    missing_scene = str(tmp_path / "no-such-scene.obj")
+    for extra, message in [
+        (["--path-index", "3"], "--path-index 3 is out of range: " + str(file) + " holds 3 camera path(s)"),
+        (["--path-index", "-1"], "--path-index must be >= 0"),
+        (["--path-index", "1"], "--path-index 1: that path of " + str(file) + " has no keyframes"),
+    ]:
+        assert main([command, missing_scene, "--path", str(file), *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "no-such-scene" not in err, err
+    assert main([command, missing_scene, "--path-index", "1"]) == 2
+    assert "--path-index needs --path" in capsys.readouterr().err
+    (tmp_path / "junk.txt").write_text("nothing to see\n")
+    assert main([command, missing_scene, "--path", str(tmp_path / "junk.txt")]) == 2
+    assert "--path " in (err := capsys.readouterr().err) and "line 1, column 1: no camera path found" in err
+    # A good index picks that path; what the sample skips is reported, one line each.
+    args = _parser().parse_args([command, "--path", str(file), "--path-index", "2"])
+    path = _chosen_path(args)
+    err = capsys.readouterr().err
+    assert f"jaxstream {command}: warning: {file}: line 9, column 3: skipped a keyframe" in err
+    with pytest.warns(CameraPathWarning):
+        assert path == CameraPath.load(file, 2) and path.num_keyframes == 2 and not path.smooth
+        assert _chosen_path(_parser().parse_args([command, "--path", str(file)])) == CameraPath.load(file, 0)

@@ -1,13 +1,14 @@
 """Scenes, cameras and camera paths (SPEC section 4). Plain NumPy: no JAX in this package."""
 
 from .camera import FRUSTUM_PLANE_NAMES, Camera
-from .path import CameraPath, CameraPathError, Keyframe
+from .path import CameraPath, CameraPathError, CameraPathWarning, Keyframe
 from .scene import Scene, demo_path, demo_scene
 
 __all__ = [
     "Camera",
     "CameraPath",
     "CameraPathError",
+    "CameraPathWarning",
     "FRUSTUM_PLANE_NAMES",
     "Keyframe",
     "Scene",

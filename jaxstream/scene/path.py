@@ -1,61 +1,109 @@
-"""Camera paths in the sample's text format, and their playback (SPEC 4).
+"""Camera paths in the text format of vk_lod_clusters, read and played as the sample does.
 
-The format (vk_lod_clusters `docs/camera_paths.md`):
+A file (the sample's `<model>.camerapaths.txt`, its Save button's output):
 
-    smooth 1 loop 0 dur 10 ;                    # optional header, words in any order
-      {0, 2, 5}, {0, 0, 0}, {0, 1, 0}, {60} ;   # {eye}, {center}, {up}, {fov in degrees}
-      {5, 2, 0}, {0, 0, 0}, {0, 1, 0}         # the fov is optional
+    # anything after a '#' is a comment
+    smooth 1 loop 0 dur 10 ;                    # a header: each word with a number
+      {0, 2, 5}, {0, 0, 0}, {0, 1, 0}, {60} ;   # keyframes: {eye}, {center}, {up}, {fov}
+      {5, 2, 0}, {0, 0, 0}, {0, 1, 0}
+    smooth 0 loop 0 dur 5                       # every 'smooth' word starts a new path;
+                                                # a header alone is an empty path
 
-Keyframes are separated by `;`; `#` starts a comment that runs to the end of the line; spaces
-and newlines are free. A file may hold several paths, each starting with its header (the
-sample starts each with `smooth`); `CameraPath.parse_all` reads them all. We also accept a
-bare fov number (`..., 60`) and a header without the `;` after it; `to_text` writes the
-canonical form above.
+Reading (`_Reader` below), the way the sample reads:
+- Comments go first; then the text is cut into paths before every whitespace-separated word
+  `smooth`, and each path's text is split on `;`.
+- If a path's first `;`-part has no `{`, it is its header: the words `smooth`, `loop`, `dur`,
+  each followed by a number (any non-zero number means on: `smooth 2`, `smooth 1.0`).
+  Other words are skipped; a header word without a readable number ends the header.
+- Every other part is a keyframe, read leniently: its first 9 or 10 numbers are eye, center,
+  up and (optionally) fov; braces and commas are not needed and further numbers are ignored.
+  So the camera widget's copied string `{eye}, {center}, {up}, {fov}, {near, far},
+  {orthx, orthy}, {proj}` is a one-key path; its near value becomes the path's `near`.
+- Defaults: smooth on, loop off, dur 10, fov 60.
+Where the sample silently skips something (a part with fewer than 9 numbers, text that is
+not a number, an unknown header word, a path with nothing usable) we warn with a
+`CameraPathWarning` naming the line and column. `CameraPathError` (with line and column)
+is raised only where nothing usable is left (no path at all) or a keyframe cannot make a
+camera (a non-finite number, eye equal to center, up parallel to the view, fov outside
+(0, 180) degrees).
 
-Playback: the position t in [0, 1] is spread evenly over the segments between keys (each
-segment gets the same share of t, as the sample's fixed-frame playback does), and fixed-frame
-playback maps frame f of N to t = f / (N - 1). Smooth paths use uniform Catmull-Rom splines
-(tension 1/2) through eye, center, up and fov; otherwise interpolation is piecewise linear.
-An open Catmull-Rom path repeats its end keys as the missing outer neighbours. With loop on,
-the path closes with a segment from the last key back to the first (and Catmull-Rom
-neighbours wrap around), so t = 1 is t = 0 again; when the last key already equals the first
-(the sample's way of authoring a loop) that key is the join, not an extra zero-length segment.
+Playing a path of n keys at position u in [0, 1] (`CameraPath._evaluate`):
+- u is clamped to [0, 1]; segment i = floor(u (n - 1)) (at most n - 2), t = u (n - 1) - i.
+- Eye and center: Catmull-Rom when smooth (the neighbours beyond the ends are the end keys),
+  else linear. Up: linear, then normalised (the segment's first key's up if the mix is
+  shorter than 1e-9). Fov: always linear.
+- Loop adds no closing segment. With at least 3 keys whose first and last match (eye,
+  center and up within 1e-4 of max(1, their lengths)), the spline's neighbours wrap across
+  the join instead (key n - 2 before the first, key 1 after the last). Loop also makes
+  real-time playback (`camera_at_time`) start over after `duration` seconds.
+- Fixed-frame playback of N frames plays frame f at u = min(f, N - 1) / max(N - 1, 1).
+Arithmetic follows the sample's (glm's mix is a (1 - t) + b t, the spline's terms are summed
+in its order), in float64 as there.
 """
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import os
 import re
+import sys
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .camera import Camera
 
-__all__ = ["CameraPath", "CameraPathError", "Keyframe"]
+__all__ = ["CameraPath", "CameraPathError", "CameraPathWarning", "Keyframe", "DEFAULT_FOV"]
 
+# The sample's defaults for what a text leaves out.
+DEFAULT_FOV = 60.0  # degrees, a keyframe with 9 numbers
+_DEFAULT_SMOOTH, _DEFAULT_LOOP, _DEFAULT_DURATION = True, False, 10.0
 _HEADER_WORDS = ("smooth", "loop", "dur")
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_NON_FINITE = re.compile(r"[+-]?(?:inf|infinity|nan)", re.IGNORECASE)
-# Positions this close to a key (relative to the segment length) are the key itself, so
-# playback hits keyframes exactly despite rounding in f / (N - 1) * segments.
-_KEY_SNAP = 1e-9
+# First and last keys closer than this (relative to max(1, their lengths)) make a closed loop.
+_MATCH_TOLERANCE = 1e-4
+# An interpolated up shorter than this falls back to the segment's first key's up.
+_UP_EPSILON = 1e-9
+# The near plane a camera gets when neither the caller nor the path gives one.
+_CAMERA_NEAR = next(f.default for f in dataclasses.fields(Camera) if f.name == "near")
+
+# What the sample's keyframe reader takes as a number (C's strtod, started at a digit, a sign
+# or a '.'): hexadecimal, inf/nan after a sign, or decimal.
+_HEX = re.compile(r"[+-]?0[xX](?:[0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)(?:[pP][+-]?\d+)?")
+_SPECIAL = re.compile(r"[+-](?:inf(?:inity)?|nan(?:\([0-9A-Za-z_]*\))?)", re.IGNORECASE)
+_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_NUMBER_START = frozenset("0123456789+-.")
+# Characters of a keyframe that are layout, not ignored text.
+_LAYOUT = frozenset("{},")
 
 
 class CameraPathError(ValueError):
-    """A malformed camera path. `line` and `column` (1-based) point at the problem; both are
-    None for problems of the whole file (missing file, index out of range)."""
+    """A camera path text with nothing usable in it, or a keyframe that cannot make a camera.
+    `line` and `column` (1-based) point at the problem; both are None for problems of the
+    whole file (missing file, index out of range)."""
 
     def __init__(self, message: str, line: int | None = None, column: int | None = None, source: str | None = None):
         self.message, self.line, self.column, self.source = message, line, column, source
-        where = f"line {line}, column {column}" if line is not None else ""
-        if source and where:
-            where = f"{source}: {where}"
-        elif source:
-            where = source
-        super().__init__(f"{where}: {message}" if where else message)
+        super().__init__(_located(message, line, column, source))
+
+
+class CameraPathWarning(UserWarning):
+    """Something the sample's reader skips without a word (a `;`-part with fewer than 9
+    numbers, text that is not a number, an unknown header word, ...). `line` and `column`
+    (1-based) point at it; the path is read on as the sample reads it."""
+
+    def __init__(self, message: str, line: int, column: int, source: str | None = None):
+        self.message, self.line, self.column, self.source = message, line, column, source
+        super().__init__(_located(message, line, column, source))
+
+
+def _located(message: str, line: int | None, column: int | None, source: str | None) -> str:
+    where = f"line {line}, column {column}" if line is not None else ""
+    if source:
+        where = f"{source}: {where}" if where else source
+    return f"{where}: {message}" if where else message
 
 
 def _vec3(name: str, value) -> tuple[float, float, float]:
@@ -68,47 +116,81 @@ def _vec3(name: str, value) -> tuple[float, float, float]:
 
 
 def _check_fov(name: str, fov) -> float:
-    fov = float(fov)
+    try:
+        fov = float(fov)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number of degrees, got {fov!r}") from None
     if not (math.isfinite(fov) and 0.0 < fov < 180.0):
         raise ValueError(f"{name} must lie in (0, 180) degrees, got {fov!r}")
     return fov
 
 
+def _fmt(x: float) -> str:
+    """Shortest text that reads back to the same float64, as the sample's fmt writes it
+    (`10` rather than `10.0`, `1e-05`, `1e+16`)."""
+    text = repr(float(x))
+    return text[:-2] if text.endswith(".0") else text
+
+
 @dataclass(frozen=True)
 class Keyframe:
     """One key of a camera path: eye, center (the look-at point), up, and the vertical fov in
-    degrees (None: the path's `default_fov`). Validated like a `Camera`."""
+    degrees (60, the sample's default, when a text gives none). Validated like a `Camera`."""
 
     eye: tuple[float, float, float]
     center: tuple[float, float, float]
     up: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    fov: float | None = None
+    fov: float = DEFAULT_FOV
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "eye", _vec3("eye", self.eye))
         object.__setattr__(self, "center", _vec3("center", self.center))
         object.__setattr__(self, "up", _vec3("up", self.up))
-        if self.fov is not None:
-            object.__setattr__(self, "fov", _check_fov("fov", self.fov))
+        object.__setattr__(self, "fov", _check_fov("fov", self.fov))
         # Same rules as a camera: eye != center, up not parallel to the view.
         try:
-            Camera(self.eye, self.center, self.up, self.fov if self.fov is not None else 45.0)
+            Camera(self.eye, self.center, self.up, self.fov)
         except ValueError as error:
             message = str(error).removeprefix("Camera: ").replace("target", "center")
             raise ValueError(f"Keyframe: {message}") from None
 
     def to_text(self) -> str:
+        """`{eye}, {center}, {up}, {fov}`, as the sample writes a keyframe."""
         vec = lambda v: "{" + ", ".join(_fmt(x) for x in v) + "}"  # noqa: E731
-        text = f"{vec(self.eye)}, {vec(self.center)}, {vec(self.up)}"
-        return text if self.fov is None else text + ", {" + _fmt(self.fov) + "}"
+        return f"{vec(self.eye)}, {vec(self.center)}, {vec(self.up)}, {{{_fmt(self.fov)}}}"
 
 
-def _fmt(x: float) -> str:
-    """Shortest text that reads back to the same float64."""
-    x = float(x)
-    if x == int(x) and abs(x) < 1e15:
-        return str(int(x))
-    return repr(x)
+def _keys_match(a: np.ndarray, b: np.ndarray) -> bool:
+    """Eye, center and up of two control rows within the sample's closed-loop tolerance."""
+    for s in (slice(0, 3), slice(3, 6), slice(6, 9)):
+        u, v = a[s], b[s]
+        scale = max(1.0, _length(u), _length(v))
+        if _length(u - v) > _MATCH_TOLERANCE * scale:
+            return False
+    return True
+
+
+def _length(v):
+    """Euclidean length over the last axis, summed x, y, z in that order (as glm::length)."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2])
+
+
+def _mix(a, b, t):
+    """glm::mix for floats: a (1 - t) + b t."""
+    return a * (1.0 - t) + b * t
+
+
+def _catmull_rom(p0, p1, p2, p3, t):
+    """The uniform Catmull-Rom spline through p1 (t = 0) and p2 (t = 1), terms in the sample's order."""
+    t2 = t * t
+    t3 = t2 * t
+    return 0.5 * (
+        (2.0 * p1)
+        + (-p0 + p2) * t
+        + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t2
+        + (-p0 + 3.0 * p1 - 3.0 * p2 + p3) * t3
+    )
 
 
 # ============================================================================ playback
@@ -119,25 +201,28 @@ class CameraPath:
     """A keyframed camera path (immutable).
 
     Attributes:
-      keyframes    tuple[Keyframe]  at least one; a single key is a still camera
-      smooth       bool             Catmull-Rom (True) or piecewise linear (False)
-      loop         bool             close the path: t = 1 comes back to the first key
-      duration     float            seconds for real-time playback (`camera_at_time`); the
-                                    fixed-frame playback of `cameras` ignores it
-      default_fov  float            degrees, for keyframes that give no fov
+      keyframes  tuple[Keyframe]  any number; none is an empty path (valid, but it plays
+                                  nothing), one is a still camera
+      smooth     bool             Catmull-Rom on eye and center (True) or linear (False)
+      loop       bool             real-time playback starts over after `duration`; with
+                                  matching first and last keys, the spline wraps the join
+      duration   float            seconds of real-time playback (`camera_at_time`); 0 is
+                                  allowed (the path then stays at its start); fixed-frame
+                                  playback (`cameras`) ignores it
+      near       float | None     the near plane of the path's cameras when the caller of
+                                  `cameras` gives none (set by the camera widget's string)
     """
 
-    keyframes: tuple[Keyframe, ...]
-    smooth: bool = False
-    loop: bool = False
-    duration: float = 10.0
-    default_fov: float = 45.0
+    keyframes: tuple[Keyframe, ...] = ()
+    smooth: bool = _DEFAULT_SMOOTH
+    loop: bool = _DEFAULT_LOOP
+    duration: float = _DEFAULT_DURATION
+    near: float | None = None
     _controls: np.ndarray = field(init=False, repr=False, compare=False)
+    _wraps: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         keys = tuple(self.keyframes)
-        if not keys:
-            raise ValueError("CameraPath: a path needs at least one keyframe")
         for i, key in enumerate(keys):
             if not isinstance(key, Keyframe):
                 raise ValueError(f"CameraPath: keyframe {i} must be a Keyframe, got {type(key).__name__}")
@@ -145,22 +230,20 @@ class CameraPath:
         object.__setattr__(self, "smooth", bool(self.smooth))
         object.__setattr__(self, "loop", bool(self.loop))
         duration = float(self.duration)
-        if not (math.isfinite(duration) and duration > 0.0):
-            raise ValueError(f"CameraPath: duration must be positive seconds, got {self.duration!r}")
+        if not (math.isfinite(duration) and duration >= 0.0):
+            raise ValueError(f"CameraPath: duration must be finite seconds >= 0, got {self.duration!r}")
         object.__setattr__(self, "duration", duration)
-        object.__setattr__(self, "default_fov", _check_fov("CameraPath: default_fov", self.default_fov))
+        if self.near is not None:
+            near = float(self.near)
+            if not (math.isfinite(near) and near > 0.0):
+                raise ValueError(f"CameraPath: near must be a positive finite distance or None, got {self.near!r}")
+            object.__setattr__(self, "near", near)
         # Control points, one row per key: eye (3), center (3), up (3), fov (1).
-        controls = np.array(
-            [
-                [*k.eye, *k.center, *k.up, self.default_fov if k.fov is None else k.fov]
-                for k in keys
-            ],
-            dtype=np.float64,
-        )
-        if self.loop and len(controls) > 1 and np.array_equal(controls[-1], controls[0]):
-            controls = controls[:-1]  # the last key is the join of the loop
+        controls = np.array([[*k.eye, *k.center, *k.up, k.fov] for k in keys], dtype=np.float64).reshape(-1, 10)
         controls.setflags(write=False)
         object.__setattr__(self, "_controls", controls)
+        wraps = self.loop and len(keys) >= 3 and _keys_match(controls[0], controls[-1])
+        object.__setattr__(self, "_wraps", bool(wraps))
 
     # ---------------------------------------------------------------- shape
     @property
@@ -169,140 +252,169 @@ class CameraPath:
 
     @property
     def num_segments(self) -> int:
-        """Segments between keys that t in [0, 1] is spread over (0 for a still camera)."""
-        n = len(self._controls)
-        if n == 1:
-            return 0
-        return n if self.loop else n - 1
+        """Segments between consecutive keys, n - 1 (0 for an empty path or a still camera)."""
+        return max(len(self.keyframes) - 1, 0)
+
+    @property
+    def empty(self) -> bool:
+        """A path without keyframes (the sample's UI writes such paths); it plays nothing."""
+        return not self.keyframes
+
+    @property
+    def wraps(self) -> bool:
+        """Whether the spline's neighbours wrap across the join: loop on, at least 3 keys, and
+        the first and last keys match in eye, center and up (within 1e-4, relative)."""
+        return self._wraps
 
     def replace(self, **changes) -> "CameraPath":
         return dataclasses.replace(self, **changes)
 
     # ---------------------------------------------------------------- evaluation
-    def _evaluate(self, ts: np.ndarray) -> np.ndarray:
-        """Control-point rows (N, 10) at positions ts (N,), already wrapped or range-checked."""
+    def _evaluate(self, us: np.ndarray) -> np.ndarray:
+        """Control rows (N, 10): eye, center, up, fov at path positions us (N,)."""
         keys = self._controls
-        n, segments = len(keys), self.num_segments
-        if segments == 0:
-            return np.repeat(keys, len(ts), axis=0)
-        x = ts * segments
-        nearest = np.rint(x)
-        on_key = np.abs(x - nearest) <= _KEY_SNAP * segments
-        seg = np.clip(np.floor(x).astype(np.int64), 0, segments - 1)
-        u = np.where(on_key, 0.0, x - seg)[:, None]
-        seg = np.where(on_key, nearest.astype(np.int64) % n if self.loop else np.minimum(nearest, n - 1), seg)
-        seg = seg.astype(np.int64)
-
-        def key(i):
-            return keys[i % n] if self.loop else keys[np.clip(i, 0, n - 1)]
-
-        p1, p2 = key(seg), key(seg + 1)
-        if not self.smooth:
-            out = p1 + u * (p2 - p1)
+        n = len(keys)
+        if n == 0:
+            raise ValueError("CameraPath: the path has no keyframes (an empty path), so there is nothing to play")
+        if n == 1:
+            return np.repeat(keys, len(us), axis=0)
+        u = np.clip(us, 0.0, 1.0)
+        seg_f = u * float(n - 1)
+        i = np.minimum(seg_f.astype(np.int64), n - 2)
+        t = (seg_f - i)[:, None]
+        k1, k2 = keys[i], keys[i + 1]
+        out = np.empty((len(us), 10))
+        if self.smooth:
+            before = n - 2 if self._wraps else 0
+            after = 1 if self._wraps else n - 1
+            k0 = keys[np.where(i > 0, i - 1, before)]
+            k3 = keys[np.where(i + 2 < n, i + 2, after)]
+            out[:, 0:6] = _catmull_rom(k0[:, 0:6], k1[:, 0:6], k2[:, 0:6], k3[:, 0:6], t)
         else:
-            p0, p3 = key(seg - 1), key(seg + 2)
-            u2, u3 = u * u, u * u * u
-            out = 0.5 * (
-                2.0 * p1
-                + (p2 - p0) * u
-                + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * u2
-                + (3.0 * p1 - p0 - 3.0 * p2 + p3) * u3
-            )
-        # Exactly the key where t is a key position (u = 0 above gives p1 bit for bit already;
-        # this says it outright).
-        out[on_key] = p1[on_key]
-        # Catmull-Rom can overshoot the fov range between keys; keep it a valid angle.
-        out[:, 9] = np.clip(out[:, 9], 1e-3, 180.0 - 1e-3)
+            out[:, 0:6] = _mix(k1[:, 0:6], k2[:, 0:6], t)
+        up = _mix(k1[:, 6:9], k2[:, 6:9], t)
+        length = _length(up)[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, 6:9] = np.where(length > _UP_EPSILON, up / length, k1[:, 6:9])
+        out[:, 9] = _mix(k1[:, 9], k2[:, 9], t[:, 0])
         return out
 
-    def _positions(self, t) -> np.ndarray:
-        ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        if not np.all(np.isfinite(ts)):
-            raise ValueError(f"CameraPath: positions must be finite, got {ts.tolist()}")
-        if self.loop:
-            return np.mod(ts, 1.0)
-        if np.any((ts < 0.0) | (ts > 1.0)):
-            raise ValueError(f"CameraPath: positions must lie in [0, 1] for a path without loop, got {ts.tolist()}")
-        return ts
+    @staticmethod
+    def _as_positions(u) -> np.ndarray:
+        us = np.atleast_1d(np.asarray(u, dtype=np.float64))
+        if not np.all(np.isfinite(us)):
+            raise ValueError(f"CameraPath: positions must be finite, got {us.tolist()}")
+        return us
 
-    def camera_at(self, t: float, height: int = 1080, width: int = 1920, near: float = 0.01) -> Camera:
-        """The camera at path position t in [0, 1] (any t wraps when the path loops)."""
-        row = self._evaluate(self._positions(t))[0]
-        return self._camera(row, float(t), height, width, near)
+    def _near(self, near: float | None) -> float:
+        if near is not None:
+            return near
+        return self.near if self.near is not None else _CAMERA_NEAR
 
-    def camera_at_time(self, seconds: float, height: int = 1080, width: int = 1920, near: float = 0.01) -> Camera:
-        """Real-time playback: position seconds / duration, wrapped when looping, else clamped."""
-        t = float(seconds) / self.duration
-        return self.camera_at(t if self.loop else min(max(t, 0.0), 1.0), height, width, near)
+    def camera_at(self, u: float, height: int = 1080, width: int = 1920, near: float | None = None) -> Camera:
+        """The camera at path position u (clamped to [0, 1], as the sample does). `near`
+        None: the path's `near`, else the Camera default."""
+        row = self._evaluate(self._as_positions(u))[0]
+        return self._camera(row, float(u), height, width, self._near(near))
+
+    def camera_at_time(self, seconds: float, height: int = 1080, width: int = 1920, near: float | None = None) -> Camera:
+        """Real-time playback: position seconds / duration; past the end a looping path starts
+        over (the fraction of that position), any other stays at its end. A duration of 0
+        never advances (the sample's rule), so the camera stays at the start."""
+        seconds = float(seconds)
+        if not math.isfinite(seconds):
+            raise ValueError(f"CameraPath: seconds must be finite, got {seconds!r}")
+        u = seconds / self.duration if self.duration > 0.0 else 0.0
+        if u >= 1.0:
+            u = math.fmod(u, 1.0) if self.loop else 1.0
+        return self.camera_at(u, height, width, near)
 
     @staticmethod
     def positions(n_frames: int) -> np.ndarray:
-        """Fixed-frame playback: frame f of N is at position f / (N - 1); N = 1 gives [0]."""
+        """Fixed-frame playback: frame f of N plays at u = min(f, N - 1) / max(N - 1, 1)."""
         if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or n_frames < 1:
             raise ValueError(f"CameraPath: n_frames must be an int >= 1, got {n_frames!r}")
-        if n_frames == 1:
-            return np.zeros(1)
-        return np.arange(n_frames, dtype=np.float64) / (n_frames - 1)
+        denominator = max(int(n_frames) - 1, 1)
+        return np.minimum(np.arange(n_frames), denominator).astype(np.float64) / float(denominator)
 
     def sample(self, n_frames: int) -> dict[str, np.ndarray]:
         """Fixed-frame playback as arrays: eye, target, up (N, 3) and fov_y_degrees (N,), float64."""
-        rows = self._evaluate(self._positions(self.positions(n_frames)))
+        rows = self._evaluate(self.positions(n_frames))
         return {"eye": rows[:, 0:3], "target": rows[:, 3:6], "up": rows[:, 6:9], "fov_y_degrees": rows[:, 9]}
 
-    def cameras(self, n_frames: int, height: int = 1080, width: int = 1920, near: float = 0.01) -> list[Camera]:
-        """Fixed-frame playback: the camera of every frame f of n_frames, at t = f / (N - 1)."""
-        ts = self.positions(n_frames)
-        rows = self._evaluate(self._positions(ts))
-        return [self._camera(row, float(t), height, width, near) for row, t in zip(rows, ts)]
+    def cameras(self, n_frames: int, height: int = 1080, width: int = 1920, near: float | None = None) -> list[Camera]:
+        """Fixed-frame playback: the camera of every frame f of n_frames (see `positions`).
+        `near` None: the path's `near`, else the Camera default."""
+        us = self.positions(n_frames)
+        rows = self._evaluate(us)
+        near = self._near(near)
+        return [self._camera(row, float(u), height, width, near) for row, u in zip(rows, us)]
 
     @staticmethod
-    def _camera(row: np.ndarray, t: float, height: int, width: int, near: float) -> Camera:
+    def _camera(row: np.ndarray, u: float, height: int, width: int, near: float) -> Camera:
         try:
             return Camera(row[0:3], row[3:6], row[6:9], float(row[9]), height=height, width=width, near=near)
         except ValueError as error:
-            raise ValueError(f"CameraPath: the interpolated camera at position {t:g} is invalid: {error}") from error
+            raise ValueError(f"CameraPath: the interpolated camera at position {u:g} is invalid: {error}") from error
 
     # ---------------------------------------------------------------- text
     @classmethod
-    def parse(cls, text: str, index: int = 0, *, source: str | None = None, default_fov: float = 45.0) -> "CameraPath":
-        """The index-th path of `text` (every path in it is checked). Raises CameraPathError."""
-        paths = cls.parse_all(text, source=source, default_fov=default_fov)
-        if not -len(paths) <= index < len(paths):
-            raise CameraPathError(
-                f"path index {index} is out of range: the text holds {len(paths)} path(s)", source=source
-            )
-        return paths[index]
+    def parse(cls, text: str, index: int = 0, *, source: str | None = None) -> "CameraPath":
+        """The index-th path of `text` (every path in it is read). Raises CameraPathError;
+        warns (CameraPathWarning) where the sample skips something."""
+        paths = cls.parse_all(text, source=source)
+        return _pick(paths, index, source)
 
     @classmethod
-    def parse_all(cls, text: str, *, source: str | None = None, default_fov: float = 45.0) -> list["CameraPath"]:
-        """Every path of `text`, in order. Raises CameraPathError."""
-        return _Parser(text, source, default_fov).paths()
+    def parse_all(cls, text: str, *, source: str | None = None) -> list["CameraPath"]:
+        """Every path of `text`, in order (at least one). Raises CameraPathError when there is
+        none; warns (CameraPathWarning) where the sample skips something."""
+        return _Reader(text, source).paths()
 
     @classmethod
-    def load(cls, path: str | os.PathLike, index: int = 0, *, default_fov: float = 45.0) -> "CameraPath":
+    def load(cls, path: str | os.PathLike, index: int = 0) -> "CameraPath":
         """The index-th path of a camera path file."""
-        return cls.parse(_read(path), index, source=os.fspath(path), default_fov=default_fov)
+        return _pick(cls.load_all(path), index, os.fspath(path))
 
     @classmethod
-    def load_all(cls, path: str | os.PathLike, *, default_fov: float = 45.0) -> list["CameraPath"]:
-        return cls.parse_all(_read(path), source=os.fspath(path), default_fov=default_fov)
+    def load_all(cls, path: str | os.PathLike) -> list["CameraPath"]:
+        """Every path of a camera path file, in order (the sample selects one by this index)."""
+        return cls.parse_all(_read(path), source=os.fspath(path))
+
+    def header_text(self) -> str:
+        """`smooth <0/1> loop <0/1> dur <seconds>`."""
+        return f"smooth {int(self.smooth)} loop {int(self.loop)} dur {_fmt(self.duration)}"
 
     def to_text(self, multiline: bool = True) -> str:
-        """The sample's canonical form; `parse(to_text())` gives back an equal path."""
-        header = f"smooth {int(self.smooth)} loop {int(self.loop)} dur {_fmt(self.duration)}"
-        keys = [k.to_text() for k in self.keyframes]
+        """multiline: what the sample's Save writes for this one path (a comment header, the
+        path's header line, one keyframe per line, always with fov). Otherwise the one-line
+        form of its Copy button: `smooth 1 loop 0 dur 10 ; {eye}, {center}, {up}, {fov} ; ...`.
+        Numbers are written in their shortest round-trip form, so `parse(to_text())` gives back
+        an equal path (`near` is not written, as in the sample)."""
         if multiline:
-            return header + " ;\n" + " ;\n".join("  " + k for k in keys) + "\n"
-        return header + " ; " + " ; ".join(keys)
+            return self.format_all([self])
+        return self.header_text() + "".join(" ; " + k.to_text() for k in self.keyframes)
 
     @staticmethod
     def format_all(paths) -> str:
-        """Several paths as one file's text."""
-        return "".join(p.to_text(multiline=True) for p in paths)
+        """Several paths as one file's text, laid out as the sample's Save lays it out."""
+        body = []
+        for path in paths:
+            if not isinstance(path, CameraPath):
+                raise ValueError(f"CameraPath.format_all: expected CameraPath items, got {type(path).__name__}")
+            body.append("\n" + path.header_text() + "".join(" ;\n  " + k.to_text() for k in path.keyframes) + "\n")
+        return _SAVE_COMMENT + "".join(body)
 
     def save(self, path: str | os.PathLike) -> None:
+        """Write `to_text()` to a file."""
+        self.save_all([self], path)
+
+    @staticmethod
+    def save_all(paths, path: str | os.PathLike) -> None:
+        """Write several paths to one file (`format_all`)."""
+        text = CameraPath.format_all(paths)
         with open(path, "w", encoding="utf-8") as f:
-            f.write(self.to_text())
+            f.write(text)
 
     # ---------------------------------------------------------------- generators
     @classmethod
@@ -325,8 +437,9 @@ class CameraPath:
     ) -> "CameraPath":
         """Circle(s) around `center` in the xz plane at `height` above it, looking at it.
 
-        `keyframes` is the number of keys per turn. A whole number of turns makes a loop (so
-        t = 1 is the start again); otherwise the path ends at the last angle.
+        `keyframes` is the number of keys per turn. A whole number of turns makes a closed
+        loop: the first key is repeated at the end and loop is on, so the spline wraps across
+        the join and position 1 is the start again. Otherwise the path ends at the last angle.
         """
         center = np.asarray(_vec3("center", center))
         if not (math.isfinite(radius) and radius > 0):
@@ -342,6 +455,8 @@ class CameraPath:
             Keyframe(center + [radius * math.cos(a), height, radius * math.sin(a)], center, (0.0, 1.0, 0.0), fov)
             for a in angles
         )
+        if closed:
+            keys = keys + keys[:1]
         return cls(keys, smooth=smooth, loop=closed, duration=duration)
 
     @classmethod
@@ -372,6 +487,22 @@ class CameraPath:
         return cls(frames, smooth=True, loop=False, duration=duration)
 
 
+# The comment lines a saved file starts with (the reader ignores them).
+_SAVE_COMMENT = (
+    "# camera paths in the vk_lod_clusters text format\n"
+    "# smooth <0/1> loop <0/1> dur <seconds> ; {eye}, {center}, {up}, {fov degrees} ; ...\n"
+    "# each path runs over any number of lines, up to the next 'smooth'\n"
+)
+
+
+def _pick(paths: list[CameraPath], index: int, source: str | None) -> CameraPath:
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+        raise CameraPathError(f"path index must be an int, got {index!r}", source=source)
+    if not -len(paths) <= index < len(paths):
+        raise CameraPathError(f"path index {index} is out of range: the text holds {len(paths)} path(s)", source=source)
+    return paths[index]
+
+
 def _read(path) -> str:
     try:
         with open(path, encoding="utf-8") as f:
@@ -382,210 +513,242 @@ def _read(path) -> str:
         raise CameraPathError(f"cannot read camera path file: {error}", source=os.fspath(path)) from error
 
 
-# ============================================================================ parser
+# ============================================================================ reader
 
 
 @dataclass(frozen=True)
-class _Token:
-    kind: str  # one of "{", "}", ",", ";", "atom", "end"
-    text: str
-    line: int
-    column: int
-
-    def describe(self) -> str:
-        return "the end of the text" if self.kind == "end" else repr(self.text)
+class _Number:
+    value: float
+    start: int  # offsets into the text
+    end: int
 
 
-def _tokens(text: str) -> list[_Token]:
-    """Split into punctuation and atoms (runs of anything else), dropping spaces and comments."""
-    out: list[_Token] = []
-    line, column, i, n = 1, 1, 0, len(text)
-    while i < n:
-        ch = text[i]
-        if ch == "\n":
-            line, column, i = line + 1, 1, i + 1
-        elif ch.isspace():
-            column, i = column + 1, i + 1
-        elif ch == "#":
-            while i < n and text[i] != "\n":
-                i += 1
-                column += 1
-        elif ch in "{},;":
-            out.append(_Token(ch, ch, line, column))
-            column, i = column + 1, i + 1
-        else:
-            start = i
-            while i < n and not text[i].isspace() and text[i] not in "{},;#":
-                i += 1
-            out.append(_Token("atom", text[start:i], line, column))
-            column += i - start
-    out.append(_Token("end", "", line, column))
-    return out
+class _Reader:
+    """Reads a text the way the sample's file loader does, keeping offsets into the original
+    text so that every warning and error names a line and column.
 
-
-class _Parser:
-    """Recursive descent over the tokens; every error names the token where it was found.
-
-        text      := path*
-        path      := header? ';'* keyframe (';'+ keyframe)* ';'*
-        header    := (WORD NUMBER)+          WORD in smooth, loop, dur; each at most once
-        keyframe  := vector ',' vector ',' vector (',' (vector | NUMBER))?
-        vector    := '{' NUMBER (',' NUMBER)* '}'
-    A header word after a keyframe (with or without the ';') starts the next path.
+    Comments are blanked to spaces (so offsets stay those of the original text), then:
+        text    := path*            a path starts at every whitespace-separated 'smooth'
+        path    := part (';' part)*
+        part 0  := header           if it holds no '{'
+        header  := (word number?)*  smooth/loop/dur with a number; other words skipped
+        part    := keyframe         its first 9 or 10 numbers; fewer than 9: skipped
     """
 
-    def __init__(self, text: str, source: str | None, default_fov: float):
-        self.toks = _tokens(text)
-        self.i = 0
+    def __init__(self, text: str, source: str | None):
+        if not isinstance(text, str):
+            raise CameraPathError(f"a camera path text must be a str, got {type(text).__name__}", source=source)
+        self.text = text
         self.source = source
-        self.default_fov = default_fov
+        self.line_starts = [0] + [m.end() for m in re.finditer("\n", text)]
+        self.clean = re.sub(r"#[^\n]*", lambda m: " " * len(m.group()), text)
 
-    # -------------------------------------------------------------- helpers
-    @property
-    def tok(self) -> _Token:
-        return self.toks[self.i]
+    # -------------------------------------------------------------- positions
+    def where(self, offset: int) -> tuple[int, int]:
+        line = bisect.bisect_right(self.line_starts, offset)
+        return line, offset - self.line_starts[line - 1] + 1
 
-    def advance(self) -> _Token:
-        tok = self.toks[self.i]
-        self.i = min(self.i + 1, len(self.toks) - 1)
-        return tok
+    def warn(self, message: str, offset: int) -> None:
+        line, column = self.where(offset)
+        warnings.warn(CameraPathWarning(message, line, column, self.source), stacklevel=_caller_level())
 
-    def error(self, message: str, tok: _Token) -> CameraPathError:
-        return CameraPathError(message, tok.line, tok.column, self.source)
+    def error(self, message: str, offset: int) -> CameraPathError:
+        line, column = self.where(offset)
+        return CameraPathError(message, line, column, self.source)
 
-    def number(self, tok: _Token, what: str) -> float:
-        if tok.kind != "atom":
-            raise self.error(f"expected a number for {what}, got {tok.describe()}", tok)
-        if _NON_FINITE.fullmatch(tok.text):
-            raise self.error(f"non-finite value {tok.text!r} for {what}", tok)
-        if not _NUMBER.fullmatch(tok.text):
-            raise self.error(f"bad number {tok.text!r} for {what}", tok)
-        value = float(tok.text)
-        if not math.isfinite(value):
-            raise self.error(f"non-finite value {tok.text!r} for {what} (too large for a float)", tok)
-        return value
-
-    @staticmethod
-    def is_word(tok: _Token) -> bool:
-        starts_like_word = tok.kind == "atom" and (tok.text[0].isalpha() or tok.text[0] == "_")
-        return starts_like_word and not _NON_FINITE.fullmatch(tok.text)
-
-    # -------------------------------------------------------------- grammar
+    # -------------------------------------------------------------- the text
     def paths(self) -> list[CameraPath]:
+        words = [(m.start(), m.group()) for m in re.finditer(r"\S+", self.clean)]
+        starts = [offset for k, (offset, word) in enumerate(words) if k == 0 or word == "smooth"]
+        ends = starts[1:] + [len(self.clean)]
         paths = []
-        while True:
-            while self.tok.kind == ";":
-                self.advance()
-            if self.tok.kind == "end" and paths:
-                return paths
-            paths.append(self.path())
-
-    def path(self) -> CameraPath:
-        start = self.tok
-        header = self.header() if self.is_word(self.tok) else {}
-        keys: list[Keyframe] = []
-        while True:
-            while self.tok.kind == ";":
-                self.advance()
-            if self.tok.kind == "end" or self.is_word(self.tok):
-                break
-            keys.append(self.keyframe())
-            if self.tok.kind not in (";", "end") and not self.is_word(self.tok):  # a word: the next path
-                raise self.error(f"expected ';' after a keyframe, got {self.tok.describe()}", self.tok)
-        if not keys:
-            where = self.tok if self.tok.kind != "end" or start.kind == "end" else start
-            raise self.error("camera path has no keyframes", where)
-        try:
-            return CameraPath(tuple(keys), default_fov=self.default_fov, **header)
-        except ValueError as error:  # only the fov default can still be wrong here
-            raise self.error(str(error), start) from error
-
-    def header(self) -> dict:
-        values: dict = {}
-        names = {"smooth": "smooth", "loop": "loop", "dur": "duration"}
-        while self.is_word(self.tok):
-            word = self.advance()
-            if word.text not in _HEADER_WORDS:
-                raise self.error(f"unknown header word {word.text!r} (expected smooth, loop or dur)", word)
-            key = names[word.text]
-            if key in values:
-                raise self.error(f"header word {word.text!r} given twice", word)
-            value_tok = self.tok
-            if value_tok.kind != "atom":
-                raise self.error(f"missing value after {word.text!r}, got {value_tok.describe()}", value_tok)
-            self.advance()
-            if word.text == "dur":
-                seconds = self.number(value_tok, "dur")
-                if seconds <= 0.0:
-                    raise self.error(f"dur must be positive seconds, got {value_tok.text}", value_tok)
-                values[key] = seconds
-            else:
-                if value_tok.text not in ("0", "1"):
-                    raise self.error(f"{word.text} expects 0 or 1, got {value_tok.text!r}", value_tok)
-                values[key] = value_tok.text == "1"
-        return values
-
-    def keyframe(self) -> Keyframe:
-        start = self.tok
-        if start.kind != "{":
-            raise self.error(f"expected '{{' to start a keyframe's eye vector, got {start.describe()}", start)
-        eye = self.vector("eye", 3)
-        self.expect_comma("the eye vector")
-        center = self.vector("center", 3)
-        self.expect_comma("the center vector")
-        up = self.vector("up", 3)
-        fov = None
-        if self.tok.kind == ",":
-            self.advance()
-            if self.tok.kind == "{":
-                fov_tok = self.tok
-                (fov,) = self.vector("fov", 1)
-            else:
-                fov_tok = self.advance()
-                fov = self.number(fov_tok, "the fov")
-            if not 0.0 < fov < 180.0:
-                raise self.error(f"fov must lie in (0, 180) degrees, got {fov:g}", fov_tok)
-        try:
-            return Keyframe(tuple(eye), tuple(center), tuple(up), fov)
-        except ValueError as error:
-            message = str(error).removeprefix("Keyframe: ")
-            raise self.error(f"invalid keyframe: {message}", start) from error
-
-    def expect_comma(self, after: str) -> None:
-        if self.tok.kind != ",":
-            raise self.error(f"expected ',' after {after}, got {self.tok.describe()}", self.tok)
-        self.advance()
-
-    def vector(self, name: str, size: int) -> list[float]:
-        opening = self.tok
-        if opening.kind != "{":
-            raise self.error(f"expected '{{' to start the {name} vector, got {opening.describe()}", opening)
-        self.advance()
-        values: list[float] = []
-        what = f"the {name} vector"
-        while True:
-            tok = self.tok
-            if tok.kind in ("{", ";", "end"):
-                raise self.error(
-                    f"missing '}}' to close {what} opened at line {opening.line}, column {opening.column}; "
-                    f"got {tok.describe()}",
-                    tok,
-                )
-            values.append(self.number(self.advance(), what))
-            tok = self.tok
-            if tok.kind == "}":
-                self.advance()
-                break
-            if tok.kind == ",":
-                self.advance()
-                continue
-            if tok.kind == "atom":
-                raise self.error(f"expected ',' or '}}' in {what}, got {tok.describe()}", tok)
+        for start, end in zip(starts, ends):
+            path = self.path(start, end)
+            if path is not None:
+                paths.append(path)
+        if not paths:
             raise self.error(
-                f"missing '}}' to close {what} opened at line {opening.line}, column {opening.column}; "
-                f"got {tok.describe()}",
-                tok,
+                "no camera path found: no keyframe (9 numbers: eye, center, up) and no header "
+                "(smooth, loop or dur with a number)",
+                words[0][0] if words else len(self.text),
             )
-        if len(values) != size:
-            raise self.error(f"{what} has {len(values)} components, expected {size}", opening)
+        return paths
+
+    def path(self, start: int, end: int) -> CameraPath | None:
+        parts, a = [], start  # the ';'-separated parts, as (start, end) offsets
+        for m in re.finditer(";", self.clean[start:end]):
+            parts.append((a, start + m.start()))
+            a = start + m.end()
+        parts.append((a, end))
+        header: dict[str, float] = {}
+        first = 0
+        if "{" not in self.clean[parts[0][0] : parts[0][1]]:
+            header = self.header(*parts[0])
+            first = 1
+        keys: list[Keyframe] = []
+        near: tuple[float, int] | None = None  # value, offset of the key that gave it
+        for a, b in parts[first:]:
+            read = self.keyframe(a, b)
+            if read is None:
+                continue
+            key, key_near, key_offset = read
+            keys.append(key)
+            if key_near is None:
+                continue
+            if near is None:
+                near = (key_near, key_offset)
+            elif key_near != near[0]:
+                line, column = self.where(near[1])
+                self.warn(
+                    f"near {_fmt(key_near)} ignored: the path's near is {_fmt(near[0])}, from the keyframe at "
+                    f"line {line}, column {column}",
+                    key_offset,
+                )
+        if not keys and not header:
+            self.warn("nothing usable here (no keyframe, no header value); the sample drops this text", start)
+            return None
+        duration = header.get("dur", _DEFAULT_DURATION)
+        return CameraPath(
+            tuple(keys),
+            smooth=header.get("smooth", float(_DEFAULT_SMOOTH)) != 0.0,
+            loop=header.get("loop", float(_DEFAULT_LOOP)) != 0.0,
+            duration=duration,
+            near=None if near is None else near[0],
+        )
+
+    # -------------------------------------------------------------- header
+    def header(self, start: int, end: int) -> dict[str, float]:
+        """The values of `smooth`, `loop`, `dur` in the header part clean[start:end]."""
+        tokens = [(start + m.start(), m.group()) for m in re.finditer(r"\S+", self.clean[start:end])]
+        looks_like_key = len(self.numbers(start, end)[0]) >= 9
+        values: dict[str, float] = {}
+        ignored: list[tuple[int, str]] = []
+        k = 0
+        while k < len(tokens):
+            offset, word = tokens[k]
+            k += 1
+            if word not in _HEADER_WORDS:
+                ignored.append((offset, word))
+                continue
+            if k == len(tokens):
+                self.warn(f"header word {word!r} has no number after it; it is ignored", offset)
+                break
+            value_offset, value_text = tokens[k]
+            k += 1
+            # What a C++ stream reads as a double: the longest decimal prefix of the word; the
+            # rest of the word is read as the next header word.
+            match = _DECIMAL.match(value_text)
+            value = float(match.group()) if match else math.nan
+            if not math.isfinite(value):
+                rest = tokens[k:]
+                self.warn(
+                    f"header word {word!r} needs a number, got {value_text!r}; the sample reads the header no further"
+                    + (f" ({len(rest)} more word(s) ignored)" if rest else ""),
+                    value_offset,
+                )
+                break
+            if match.end() < len(value_text):
+                tokens.insert(k, (value_offset + match.end(), value_text[match.end() :]))
+            if word in values:
+                self.warn(f"header word {word!r} given again; the last value counts", offset)
+            if word == "dur" and value < 0.0:
+                self.warn(f"dur {match.group()} is negative: real-time playback never advances it; read as 0", value_offset)
+                value = 0.0
+            values[word] = value
+        if looks_like_key:
+            self.warn(
+                "this part has 9 or more numbers but no '{', and the first ';'-separated part of a path without "
+                "'{' is its header: these numbers are not a keyframe (write the keyframe with braces, or put a "
+                "header and a ';' before it)",
+                tokens[0][0],
+            )
+        elif ignored:
+            shown = ", ".join(repr(w) for _, w in ignored[:4]) + (", ..." if len(ignored) > 4 else "")
+            self.warn(f"header: ignored {shown} (only smooth, loop and dur, each with a number, are read)", ignored[0][0])
         return values
+
+    # -------------------------------------------------------------- keyframes
+    def numbers(self, start: int, end: int) -> tuple[list[_Number], list[tuple[int, int]]]:
+        """The numbers of clean[start:end] as the sample scans them (strtod at every digit,
+        sign or '.'), and the runs of other text that are not spaces, braces or commas."""
+        text = self.clean
+        numbers: list[_Number] = []
+        ignored: list[tuple[int, int]] = []
+        p = start
+        while p < end:
+            ch = text[p]
+            if ch in _NUMBER_START:
+                match = _HEX.match(text, p, end) or _SPECIAL.match(text, p, end) or _DECIMAL.match(text, p, end)
+                if match:
+                    literal = match.group()
+                    if match.re is _HEX:
+                        value = float.fromhex(literal)
+                    else:
+                        value = float(literal.split("(")[0])
+                    numbers.append(_Number(value, p, match.end()))
+                    p = match.end()
+                    continue
+            if not (ch.isspace() or ch in _LAYOUT):
+                if ignored and ignored[-1][1] == p:
+                    ignored[-1] = (ignored[-1][0], p + 1)
+                else:
+                    ignored.append((p, p + 1))
+            p += 1
+        return numbers, ignored
+
+    def keyframe(self, start: int, end: int) -> tuple[Keyframe, float | None, int] | None:
+        """The keyframe of the part clean[start:end], its near value (widget string) and its
+        offset; None (after a warning) where the sample skips the part."""
+        body = self.clean[start:end]
+        if not body.strip():
+            return None  # an empty part (a trailing ';'): the sample skips it too, quietly
+        offset = start + (len(body) - len(body.lstrip()))
+        numbers, ignored = self.numbers(start, end)
+        if ignored:
+            a, b = ignored[0]
+            word = self.clean[a:b]
+            hint = " (a header must come first, followed by ';')" if word in _HEADER_WORDS else ""
+            more = f"; {len(ignored) - 1} more such text(s) in this keyframe" if len(ignored) > 1 else ""
+            self.warn(f"ignored {word!r} in a keyframe: only its numbers are read{hint}{more}", a)
+        for left, right in zip(numbers, numbers[1:]):
+            if left.end == right.start:
+                self.warn(
+                    f"numbers run together: {self.clean[left.start:left.end]!r} then "
+                    f"{self.clean[right.start:right.end]!r} are read as two numbers",
+                    right.start,
+                )
+        if len(numbers) < 9:
+            self.warn(
+                f"skipped a keyframe with {len(numbers)} number(s): eye, center and up need 9", offset
+            )
+            return None
+        used = numbers[:10]
+        for number in used:
+            if not math.isfinite(number.value):
+                literal = self.clean[number.start : number.end]
+                what = "too large for a float" if not _SPECIAL.fullmatch(literal) else "not a finite number"
+                raise self.error(f"non-finite value {literal!r} in a keyframe ({what})", number.start)
+        values = [n.value for n in used]
+        fov = values[9] if len(values) == 10 else DEFAULT_FOV
+        if len(used) == 10 and not 0.0 < fov < 180.0:
+            raise self.error(f"fov must lie in (0, 180) degrees, got {_fmt(fov)}", used[9].start)
+        try:
+            key = Keyframe(tuple(values[0:3]), tuple(values[3:6]), tuple(values[6:9]), fov)
+        except ValueError as error:
+            raise self.error(f"invalid keyframe: {str(error).removeprefix('Keyframe: ')}", offset) from error
+        near = None
+        if len(numbers) >= 12:  # the camera widget's {near, far} follow the fov
+            value = numbers[10].value
+            if math.isfinite(value) and value > 0.0:
+                near = value
+            else:
+                self.warn(f"near {self.clean[numbers[10].start:numbers[10].end]!r} is not a positive distance; ignored", numbers[10].start)
+        return key, near, offset
+
+
+def _caller_level() -> int:
+    """The stacklevel that attributes a warning to the first caller outside this module."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_code.co_filename == __file__:
+        frame, level = frame.f_back, level + 1
+    return level

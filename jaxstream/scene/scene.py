@@ -428,9 +428,8 @@ def _write_demo_path(file: str | os.PathLike | None = None) -> str:
     text = (
         "# The camera path of jaxstream's demo scene (jaxstream.scene.demo_scene()): a flythrough\n"
         "# of its bounds that starts far away, skims low over the 4 x 4 grid of tori and leaves.\n"
-        "# Format: the vk_lod_clusters camera path format; keyframes are {eye}, {center}, {up}, {fov}.\n"
         "# Regenerate with: python -c 'from jaxstream.scene.scene import _write_demo_path as w; w()'\n"
-        + path.to_text()
+        + path.to_text()  # the sample's Save layout, with its own comment lines
     )
     target = file if file is not None else os.path.join(os.path.dirname(__file__), DEMO_PATH_FILE)
     with open(target, "w", encoding="utf-8") as f:
