@@ -105,7 +105,8 @@ def _chosen_path(args: argparse.Namespace):
     path = paths[index]
     if path.empty:
         raise ValueError(
-            f"--path-index {index}: that path of {args.path} has no keyframes (a header only), so there is nothing to play"
+            f"--path-index {index}: that path of {args.path} has no keyframes (a header only), "
+            "so there is nothing to play"
         )
     return path
 

@@ -218,6 +218,13 @@ def test_widget_string_is_a_one_key_path_whose_near_sets_the_cameras_near():
     assert older.keyframes[0].fov == 60.0 and older.near is None
     # Save does not write near (nor does the sample's); the rest survives.
     assert read(path.to_text())[0] == path.replace(near=None)
+    # A near that is no distance is ignored; a second key's different near too (the first counts).
+    zero, (warning,) = read(WIDGET.replace("{0.05, 4000}", "{0, 4000}"), expect_warnings=1)
+    assert zero.near is None and "near '0' is not a positive distance" in str(warning) and warning.column == 49
+    two, (warning,) = read(WIDGET + " ;\n" + WIDGET.replace("0.05", "0.5"), expect_warnings=1)
+    assert two.near == 0.05 and two.num_keyframes == 2
+    assert "near 0.5 ignored: the path's near is 0.05, from the keyframe at line 1, column 1" in str(warning)
+    assert warning.line == 2
 
 
 def test_keyframes_without_braces_or_commas_and_extra_numbers():

@@ -652,7 +652,8 @@ class _Reader:
             if word in values:
                 self.warn(f"header word {word!r} given again; the last value counts", offset)
             if word == "dur" and value < 0.0:
-                self.warn(f"dur {match.group()} is negative: real-time playback never advances it; read as 0", value_offset)
+                message = f"dur {match.group()} is negative: real-time playback never advances it; read as 0"
+                self.warn(message, value_offset)
                 value = 0.0
             values[word] = value
         if looks_like_key:
@@ -664,7 +665,8 @@ class _Reader:
             )
         elif ignored:
             shown = ", ".join(repr(w) for _, w in ignored[:4]) + (", ..." if len(ignored) > 4 else "")
-            self.warn(f"header: ignored {shown} (only smooth, loop and dur, each with a number, are read)", ignored[0][0])
+            message = f"header: ignored {shown} (only smooth, loop and dur, each with a number, are read)"
+            self.warn(message, ignored[0][0])
         return values
 
     # -------------------------------------------------------------- keyframes
@@ -738,11 +740,12 @@ class _Reader:
             raise self.error(f"invalid keyframe: {str(error).removeprefix('Keyframe: ')}", offset) from error
         near = None
         if len(numbers) >= 12:  # the camera widget's {near, far} follow the fov
-            value = numbers[10].value
-            if math.isfinite(value) and value > 0.0:
-                near = value
+            number = numbers[10]
+            if math.isfinite(number.value) and number.value > 0.0:
+                near = number.value
             else:
-                self.warn(f"near {self.clean[numbers[10].start:numbers[10].end]!r} is not a positive distance; ignored", numbers[10].start)
+                literal = self.clean[number.start : number.end]
+                self.warn(f"near {literal!r} is not a positive distance; ignored", number.start)
         return key, near, offset
 
 
