@@ -389,12 +389,64 @@ def test_remove_doubled_triangles():
     assert {tuple(sorted(t)) for t in out.tolist()} == {(0, 1, 2), (1, 2, 3), (7, 8, 9)}
 
 
-def test_open_mesh_keeps_its_border(open_mesh):
+def test_open_mesh_ends_in_one_root_cluster_by_the_sloppy_fallback(open_mesh):
+    """As the sample's builder: the groups of the open border ring are simplified by vertex
+    clustering, which lets the border move, so the mesh still ends in one cluster."""
     a = open_mesh
+    assert a.build_info["repairs"]["open_edges"] > 0
+    assert a.build_info["repairs"]["groups_by_sloppy_fallback"] > 0
+    top = a.group_lod_level == a.num_levels - 1
+    assert top.sum() == 1 and a.group_cluster_count[top][0] == 1 and a.group_terminal.sum() == 1
     check = EdgeChecker(a)
+    assert not check.strict
+    for level in range(a.num_levels):  # every level alone is a whole surface
+        assert not check.problems(np.flatnonzero(a.cluster_lod_level == level)), level
+    # The level rule still sees a hole: drop one cluster from a full level.
+    level0 = np.flatnonzero(a.cluster_lod_level == 0)
+    assert any("cracks" in p for p in check.problems(level0[1:]))
+
+
+def test_without_the_fallback_an_open_mesh_keeps_its_border():
+    a = build_lod(*P.terrain(60, detail=0.2), LodConfig(simplify_fallback=None))
+    check = EdgeChecker(a)
+    assert check.strict
     top = np.flatnonzero(a.group_terminal[a.cluster_group])
     assert not check.problems(top)  # the coarsest cut keeps the whole border ring
-    assert a.build_info["repairs"]["open_edges"] > 0
+    assert a.report().totals["single_root"] is False
+
+
+def test_sloppy_group_keeps_locked_vertices_and_meets_its_target():
+    from jaxstream.lod.mesh import edge_counts
+    from jaxstream.lod.simplify import sloppy_group
+
+    rng = np.random.default_rng(3)
+    v, f = P.terrain(30, detail=0.3)
+    v = np.asarray(v, np.float64)
+    f = np.asarray(f, np.int64)
+    n = len(v)
+    # Lock a band of vertices as if another group began there, and the band's border edges.
+    locked = v[:, 0] > np.quantile(v[:, 0], 0.8)
+    inside = ~locked[f].all(axis=1)
+    f = f[inside]  # this group: the triangles not wholly inside the band
+    target = len(f) // 2
+    r = sloppy_group(v + 1e-9 * rng.standard_normal(v.shape), f, locked, target, 0.85)
+    assert r.ok, r.reason
+    assert len(r.faces) <= target and len(r.faces) > 0
+    assert np.all(r.root[locked] == np.flatnonzero(locked))  # locked vertices stay themselves
+    assert np.all(r.root[r.root] == r.root)  # representatives represent themselves
+    assert np.isin(r.faces, np.flatnonzero(np.isin(np.arange(n), r.root))).all()
+    c = r.faces
+    assert np.all((c[:, 0] != c[:, 1]) & (c[:, 1] != c[:, 2]) & (c[:, 0] != c[:, 2]))  # no degenerate
+    assert np.unique(np.sort(c, axis=1), axis=0).shape[0] == len(c)  # no duplicate
+    # The border with the locked band survives edge for edge.
+    keys, counts = edge_counts(f, n)
+    a_, b_ = keys // n, keys % n
+    border = keys[(counts == 1) & locked[a_] & locked[b_]]
+    k_out, c_out = edge_counts(r.faces, n)
+    assert border.size > 0 and np.isin(border, k_out[c_out == 1]).all()
+    # A finer target needs a finer grid.
+    finer = sloppy_group(v, f, locked, int(len(f) * 0.8), 0.85)
+    assert finer.grid >= r.grid and len(finer.faces) >= len(r.faces)
 
 
 def test_stuck_policies_both_build_valid_assets():

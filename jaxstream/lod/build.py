@@ -19,7 +19,7 @@ from .group import group_clusters
 from .hierarchy import build_hierarchy
 from .mesh import unique_ints, edge_counts, mesh_digest, prepare_mesh
 from .select import FLT_MAX
-from .simplify import GroupResult, deviation_bound, edge_length_limit, simplify_group
+from .simplify import GroupResult, deviation_bound, edge_length_limit, simplify_group, sloppy_group
 
 __all__ = ["build_lod"]
 
@@ -140,6 +140,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
     notes: list[str] = []
     stuck_reasons: dict[str, int] = {}
     throwaway = 0
+    sloppy_groups = sloppy_triangles = sloppy_overused = 0
 
     for level in range(config.max_levels):
         pts = store.all()
@@ -200,6 +201,10 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
             ok = np.array([r.ok for r in results])
             for r in results:
                 throwaway += r.throwaway
+                if r.ok and r.sloppy is not None:
+                    sloppy_groups += 1
+                    sloppy_triangles += int(r.faces.shape[0])
+                    sloppy_overused += r.sloppy.overused_edges
                 if not r.ok:
                     stuck_reasons[r.reason] = stuck_reasons.get(r.reason, 0) + 1
             carried = int(g_tri[~ok].sum()) if config.stuck_policy == "carry" else 0
@@ -284,7 +289,13 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         repairs,
         notes,
         stuck_reasons,
-        {"vertices_nudged": store.nudged, "locked_by_throwaway_triangle": throwaway},
+        {
+            "vertices_nudged": store.nudged,
+            "locked_by_throwaway_triangle": throwaway,
+            "groups_by_sloppy_fallback": sloppy_groups,
+            "triangles_by_sloppy_fallback": sloppy_triangles,
+            "edges_overused_by_sloppy_fallback": sloppy_overused,
+        },
         time.perf_counter() - t_start,
     )
 
@@ -315,8 +326,16 @@ def _simplify_one(task) -> tuple[GroupResult, float]:
     "sample": the quadric estimate, capped by the edge-length limit. "bound": the deviation
     bound, measured with the new vertices rounded to float32, as the asset stores them; the
     caller re-measures the rare group whose vertices had to be nudged."""
-    p, local, locked, target, centre, scale, agg, stuck_ratio, metric, edge_limit = task
+    p, local, locked, shared, target, centre, scale, agg, stuck_ratio, metric, edge_limit, fallback, factor = task
     r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio)
+    if fallback == "sloppy" and (not r.ok or r.faces.shape[0] > target):
+        # As the sample's builder: a group above its target is simplified again from its input,
+        # by vertex clustering with only the vertices shared with other groups locked.
+        s = sloppy_group(p, local, shared, target, stuck_ratio)
+        if s.ok:
+            r = GroupResult(True, "", s.faces, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), s.root, 0, factor * s.error, s)
+        elif not r.ok:
+            r.reason = f"{r.reason}, then {s.reason}"
     if not r.ok:
         return r, 0.0
     if metric == "sample":
@@ -325,7 +344,8 @@ def _simplify_one(task) -> tuple[GroupResult, float]:
             error = min(error, edge_limit * edge_length_limit(p.astype(np.float32).astype(np.float64), local))
         return r, error
     out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
-    return r, deviation_bound(p, local, out, r.faces, r.root, r.new_source)
+    bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
+    return r, bound * (factor if r.sloppy is not None else 1.0)
 
 
 class _Workers:
@@ -362,7 +382,8 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
     # Locked vertices: used by two or more groups, or on an open / non-manifold edge of the level.
     pair = unique_ints(level_tris.reshape(-1).astype(np.int64) * n_gr + np.repeat(grp_of_tri, 3))
     groups_per_vertex = np.bincount(pair // n_gr, minlength=nv)
-    locked = groups_per_vertex > 1
+    shared = groups_per_vertex > 1  # the only locks of the sloppy fallback
+    locked = shared.copy()
     keys, counts = edge_counts(level_tris, nv)
     odd = keys[counts != 2]
     locked[odd // nv] = True
@@ -383,6 +404,7 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
                 p,
                 local,
                 locked[sub_v],
+                shared[sub_v],
                 target,
                 centre,
                 scale,
@@ -390,6 +412,8 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
                 config.stuck_ratio,
                 config.error_metric,
                 config.error_edge_limit,
+                config.simplify_fallback,
+                config.sloppy_error_factor,
             )
         )
     done = workers.map(_simplify_one, tasks)

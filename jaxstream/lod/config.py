@@ -35,6 +35,12 @@ class LodConfig:
     error_merge_previous: float = 1.5  # "sample": E = max(E_children * this, e) + e * additive
     error_merge_additive: float = 0.0  # "sample": see error_merge_previous
     error_edge_limit: float = 1.0  # "sample": e is capped by this times the edge-length limit; 0 turns it off
+    # A group the edge-collapse simplifier cannot bring to its target is simplified again by
+    # "sloppy" vertex clustering, as the sample's builder does (its error times
+    # sloppy_error_factor), so that every mesh, open ones too, ends in one root cluster; None
+    # keeps the group stuck instead.
+    simplify_fallback: str | None = "sloppy"
+    sloppy_error_factor: float = 2.0  # the sample's factor for errors of the sloppy fallback
     error_margin: float = 2.0**-16  # relative margin added to every group error, so float32 ties keep order
     # fast-simplification's `agg`: how fast its collapse threshold grows per pass. Lower collapses
     # closer to error order, as meshoptimizer does; 4.1 matched the sample's errors (docs/build.md).
@@ -65,6 +71,8 @@ class LodConfig:
         )
         need(_finite(self.error_merge_additive) and self.error_merge_additive >= 0.0, f"error_merge_additive must be a finite number >= 0, got {self.error_merge_additive!r}")
         need(_finite(self.error_edge_limit) and self.error_edge_limit >= 0.0, f"error_edge_limit must be a finite number >= 0, got {self.error_edge_limit!r}")
+        need(self.simplify_fallback in ("sloppy", None), f"simplify_fallback must be 'sloppy' or None, got {self.simplify_fallback!r}")
+        need(_finite(self.sloppy_error_factor) and self.sloppy_error_factor >= 1.0, f"sloppy_error_factor must be a finite number >= 1, got {self.sloppy_error_factor!r}")
         need(0.0 <= self.error_margin < 0.01, f"error_margin must lie in [0, 0.01), got {self.error_margin}")
         need(isinstance(self.processes, int) and self.processes >= 1, f"processes must be an int >= 1, got {self.processes!r}")
 

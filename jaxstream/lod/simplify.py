@@ -53,6 +53,7 @@ class GroupResult:
     root: np.ndarray  # (n_in,) the output vertex (same numbering as faces) each input vertex merged into
     throwaway: int = 0  # locked vertices that needed a throwaway triangle
     quadric_error: float = 0.0  # `quadric_error` of the collapses, object units (0 when not ok)
+    sloppy: "SloppyResult | None" = None  # set when the sloppy fallback made this result
 
 
 def remove_doubled_triangles(faces: np.ndarray) -> tuple[np.ndarray, int]:
@@ -378,3 +379,130 @@ def deviation_bound(
         rev = nearest(out_points[n:], new_source, in_faces, in_points, n)
         bound = max(bound, tightened_max(out_points[n:], rev, in_faces, in_points))
     return bound
+
+
+# The grid of the sloppy fallback: at most this many cells per axis (10 bits per coordinate).
+SLOPPY_MAX_GRID = 1024
+
+
+@dataclass
+class SloppyResult:
+    """What the sloppy fallback made of one group (local numbering, no new vertices)."""
+
+    ok: bool
+    reason: str
+    faces: np.ndarray  # (m, 3) input vertex ids
+    root: np.ndarray  # (n,) the input vertex each input vertex was merged into (its cell's representative)
+    grid: int  # cells per axis of the grid used
+    error: float  # the cell error, object units (before the caller's factor)
+    overused_edges: int  # edges of the result used by more than two triangles
+
+
+def _cell_ids(unit: np.ndarray, locked: np.ndarray, grid: int) -> np.ndarray:
+    q = np.floor(unit * (grid - 1) + 0.5).astype(np.int64)
+    ids = (q[:, 0] << 20) | (q[:, 1] << 10) | q[:, 2]
+    # A locked vertex is a cell of its own, so it is kept exactly where it is.
+    return np.where(locked, (1 << 30) + np.arange(unit.shape[0]), ids)
+
+
+def _surviving(cells: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    c = cells[faces]
+    return (c[:, 0] != c[:, 1]) & (c[:, 1] != c[:, 2]) & (c[:, 0] != c[:, 2])
+
+
+def sloppy_group(points: np.ndarray, faces: np.ndarray, locked: np.ndarray, target_triangles: int, stuck_ratio: float) -> SloppyResult:
+    """Vertex clustering on a grid, for groups the edge-collapse simplifier could not halve.
+
+    This is the idea of meshoptimizer's `simplifySloppy`, which the sample's builder falls back
+    to (clusterlod's `simplify_fallback_sloppy`): the group is scaled into the unit cube, every
+    unlocked vertex falls into a cell of a g x g x g grid, and each cell keeps one of its
+    vertices, the one its quadric places best (the cell's quadric sums the plane quadrics of
+    the triangles touching it: three times for a triangle inside one cell). Triangles whose
+    corners land in fewer than three cells vanish. Locked vertices are cells of their own, so
+    the group's border with other groups stays exactly as it was; open mesh borders do not,
+    which is how a mesh with open borders still ends in one cluster. The grid is the largest
+    whose surviving triangles are at most the target, found by bisection (the count grows
+    with g; meshoptimizer interpolates, so its g can differ by a little).
+
+    The error is sqrt of the largest cell error (the chosen vertex under its cell's quadric),
+    in object units; the sample doubles it for appearance (the caller applies the factor).
+    The result ignores topology: an edge may end up in more than two triangles (counted).
+    points (n, 3) float64; faces (f, 3) local ids; locked (n,) bool.
+    """
+    n, f_in = points.shape[0], faces.shape[0]
+    lo = points.min(axis=0)
+    extent = float((points.max(axis=0) - lo).max()) or 1.0
+    unit = (points - lo) / extent
+    empty = np.zeros((0, 3), dtype=np.int64)
+
+    def fail(reason: str, grid: int = 0) -> SloppyResult:
+        return SloppyResult(False, reason, empty, np.arange(n), grid, 0.0, 0)
+
+    def count(grid: int) -> int:
+        return int(_surviving(_cell_ids(unit, locked, grid), faces).sum())
+
+    low, high = 1, SLOPPY_MAX_GRID
+    if count(low) > target_triangles:
+        grid = low  # the coarsest grid is the best it can do; accepted below only if it reduced enough
+    else:
+        while high - low > 1:  # invariant: count(low) <= target < count(high), or high is the cap
+            mid = (low + high) // 2
+            if count(mid) <= target_triangles:
+                low = mid
+            else:
+                high = mid
+        grid = high if count(high) <= target_triangles else low
+    cells = _cell_ids(unit, locked, grid)
+    _, cell = np.unique(cells, return_inverse=True)
+    cell = cell.reshape(-1)
+    m = int(cell.max()) + 1
+    # Cell quadrics (in unit-cube coordinates), the same plane quadrics as `quadric_error`.
+    p0, p1, p2 = unit[faces[:, 0]], unit[faces[:, 1]], unit[faces[:, 2]]
+    normal = np.cross(p1 - p0, p2 - p0)
+    length = np.linalg.norm(normal, axis=1)
+    nrm = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0)
+    d = -np.einsum("ij,ij->i", nrm, p0)
+    coeff = np.einsum("ti,tj->tij", np.concatenate([nrm, d[:, None]], axis=1), np.concatenate([nrm, d[:, None]], axis=1))
+    coeff = coeff.reshape(-1, 16) * np.sqrt(length)[:, None]
+    weight = np.sqrt(length)
+    tc = cell[faces]
+    inside = (tc[:, 0] == tc[:, 1]) & (tc[:, 1] == tc[:, 2])
+    quadric = np.zeros((m, 16))
+    wsum = np.zeros(m)
+    for k in range(3):
+        scale = np.where(inside, 3.0 if k == 0 else 0.0, 1.0)
+        np.add.at(quadric, tc[:, k], coeff * scale[:, None])
+        np.add.at(wsum, tc[:, k], weight * scale)
+    h = np.concatenate([unit, np.ones((n, 1))], axis=1)
+    q = quadric[cell].reshape(n, 4, 4)
+    vertex_error = np.abs(np.einsum("vi,vij,vj->v", h, q, h)) / np.maximum(wsum[cell], 1e-300)
+    used = np.zeros(n, dtype=bool)
+    used[faces.reshape(-1)] = True
+    vertex_error = np.where(used, vertex_error, np.inf)
+    # Per cell the vertex of least error (ties: the lowest id).
+    order = np.lexsort((np.arange(n), vertex_error, cell))
+    first = np.ones(n, dtype=bool)
+    first[1:] = cell[order][1:] != cell[order][:-1]
+    rep_of_cell = np.empty(m, dtype=np.int64)
+    rep_of_cell[cell[order][first]] = order[first]
+    best = np.zeros(m)
+    best[cell[order][first]] = vertex_error[order][first]
+    root = rep_of_cell[cell]
+    out = root[faces]
+    out = out[_surviving(root, faces)]
+    out, _ = remove_doubled_triangles(out)
+    if out.shape[0] == 0:
+        return fail("sloppy: simplified to nothing", grid)
+    if out.shape[0] > stuck_ratio * f_in:
+        return fail("sloppy: did not reduce", grid)
+    # The border with other groups: every open edge between two locked vertices survives once.
+    keys, counts = edge_counts(faces, n)
+    k_out, c_out = edge_counts(out, n)
+    a, b = keys // n, keys % n
+    border = keys[(counts == 1) & locked[a] & locked[b]]
+    pos = np.searchsorted(k_out, border).clip(max=max(k_out.size - 1, 0))
+    if border.size and not (np.array_equal(k_out[pos], border) and np.all(c_out[pos] == 1)):
+        return fail("sloppy: a group border edge changed", grid)
+    finite = best[np.isfinite(best)]
+    error = float(np.sqrt(finite.max())) * extent if finite.size else 0.0
+    return SloppyResult(True, "", out, root, grid, error, int((c_out > 2).sum()))
