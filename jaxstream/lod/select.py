@@ -13,6 +13,16 @@ that an implementation that follows the same order (the JAX traversal does) reso
 The test is the SPEC's `e * s / distance >= threshold * error_scale` multiplied through by
 the distance (positive: at least `near`), which keeps infinities and NaN out of the decision:
 terminal groups have error FLT_MAX, and `e * s` is clamped there instead of overflowing.
+
+Frustum culling (optional) tests a sphere against the camera's six planes (a, b, c, d), unit
+normals pointing inwards (`Camera.frustum_planes()`, rounded to float32), with the same world
+centre as above:
+
+    side_k  = ((a_k * wx + b_k * wy) + c_k * wz) + d_k
+    inside  = side_k >= -(r * s) for every plane k
+
+so a sphere is culled only when it lies entirely outside one plane. An infinite far plane
+(d = inf) always passes.
 """
 
 from __future__ import annotations
@@ -21,7 +31,7 @@ import numpy as np
 
 from .asset import LodAsset
 
-__all__ = ["coarse_enough", "instance_scale", "select_clusters", "FLT_MAX"]
+__all__ = ["coarse_enough", "instance_scale", "select_clusters", "sphere_in_frustum", "FLT_MAX"]
 
 FLT_MAX = np.float32(np.finfo(np.float32).max)
 f32 = np.float32
@@ -62,6 +72,26 @@ def coarse_enough(
     return lhs >= rhs
 
 
+def sphere_in_frustum(sphere: np.ndarray, transform: np.ndarray, scale, planes: np.ndarray) -> np.ndarray:
+    """The culling test (module docstring): False only for spheres entirely outside one plane.
+
+    sphere (N, 4) object space; transform (3, 4) for all or (N, 3, 4) one per sphere; scale a
+    scalar or (N,); planes (P, 4) world space. Returns (N,) bool."""
+    s = np.asarray(sphere, dtype=f32)
+    w = np.asarray(transform, dtype=f32)
+    p = np.asarray(planes, dtype=f32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        cx, cy, cz, r = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
+        wx = ((w[..., 0, 0] * cx + w[..., 0, 1] * cy) + w[..., 0, 2] * cz) + w[..., 0, 3]
+        wy = ((w[..., 1, 0] * cx + w[..., 1, 1] * cy) + w[..., 1, 2] * cz) + w[..., 1, 3]
+        wz = ((w[..., 2, 0] * cx + w[..., 2, 1] * cy) + w[..., 2, 2] * cz) + w[..., 2, 3]
+        reach = -(r * np.asarray(scale, dtype=f32))
+        inside = np.ones(s.shape[0], dtype=bool)
+        for a, b, c, d in p:
+            inside &= ((a * wx + b * wy) + c * wz) + d >= reach
+    return inside
+
+
 def select_clusters(
     asset: LodAsset,
     eye,
@@ -69,6 +99,9 @@ def select_clusters(
     transform=None,
     near: float = 0.01,
     error_scale: float = 1.0,
+    frustum=None,
+    ray_tracing: bool = False,
+    culled_error_scale: float = 2.0,
 ) -> np.ndarray:
     """Cluster ids (sorted) of the cut for one instance with everything resident.
 
@@ -77,11 +110,29 @@ def select_clusters(
     rendered when it has no generating group or its generating group does not pass (the
     cluster is fine enough). `eye` is in world space; `transform` is the instance's 3x4
     object-to-world [R | t] (identity by default).
+
+    Culling, when `frustum` (the (6, 4) planes of `Camera.frustum_planes()`) is given: the
+    instance is in view when its root node's sphere is (`sphere_in_frustum`). Without ray
+    tracing, an instance out of view renders nothing, and a child node (inner or group leaf)
+    or a cluster whose own sphere is out of view is not visited or rendered. With
+    `ray_tracing`, nothing is culled; every test of an out-of-view instance uses
+    `culled_error_scale` in place of `error_scale`.
     """
     w = np.eye(3, 4, dtype=f32) if transform is None else np.asarray(transform, dtype=f32).reshape(3, 4)
     eye = np.asarray(eye, dtype=f32).reshape(3)
     s = instance_scale(w)
     t, nr, es = f32(threshold), f32(near), f32(error_scale)
+    cull = frustum is not None and not ray_tracing
+    if frustum is not None:
+        planes = np.asarray(frustum, dtype=f32).reshape(-1, 4)
+        in_view = bool(sphere_in_frustum(asset.node_sphere[:1], w, s, planes)[0])
+        if not in_view:
+            if cull:
+                return np.zeros(0, dtype=np.int64)
+            es = f32(culled_error_scale)
+
+    def visible(sphere):
+        return sphere_in_frustum(sphere, w, s, planes) if cull else np.ones(len(sphere), dtype=bool)
 
     def passes(sphere, error):
         return coarse_enough(sphere, error, eye, w, s, t, nr, es)
@@ -93,7 +144,7 @@ def select_clusters(
         kids = np.repeat(asset.node_child_offset[frontier].astype(np.int64) - np.cumsum(cnt) + cnt, cnt) + np.arange(
             cnt.sum()
         )
-        kids = kids[passes(asset.node_sphere[kids], asset.node_error[kids])]
+        kids = kids[passes(asset.node_sphere[kids], asset.node_error[kids]) & visible(asset.node_sphere[kids])]
         g = asset.node_group[kids]
         traversed.append(g[g >= 0])
         frontier = kids[g < 0]
@@ -108,4 +159,4 @@ def select_clusters(
     fine = np.ones(clusters.size, dtype=bool)
     has = gen >= 0
     fine[has] = ~passes(asset.group_sphere[gen[has]], asset.group_error[gen[has]])
-    return np.sort(clusters[fine])
+    return np.sort(clusters[fine & visible(asset.cluster_sphere[clusters])])

@@ -66,6 +66,15 @@ CLAS one. Ray tracing adds `CLAS_STATS_KEYS` to the stats (CLAS quantities in by
 the geometry) and bit `CLAS_ERROR_BIT` (a new CLAS found no place) to the error bits; a
 raster-only streamer has none of it, and its behaviour does not depend on the CLAS code.
 
+Culling (`culling=True`, docs/streaming_model.md "Culling"): each `step` is given its
+camera's frustum planes and culls with those of the previous step (the first step: its own).
+An instance is in view when its root node's sphere is (`jaxstream.lod.select.sphere_in_frustum`).
+Raster: an out-of-view instance's root is not put on the node list; a child node or group leaf
+whose sphere is out of view is skipped before anything else (not appended, not aged, not
+requested); a cluster whose sphere is out of view is not rendered (and so not forced).
+Ray tracing: nothing is culled; every test of an out-of-view instance takes
+`culled_error_scale` as its error scale, every other test 1.
+
 The scene's global tables come from `jaxstream.runtime.scene_arrays(scene, to_device=False)`
 (which imports JAX); this module's import itself does not.
 """
@@ -77,7 +86,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..lod.select import FLT_MAX, coarse_enough
+from ..lod.select import FLT_MAX, coarse_enough, sphere_in_frustum
 from .clas import CLAS_ERROR_BIT, CLAS_STATS_KEYS, ClasDevice, ClasHost, ClasStatus, clas_settings
 
 __all__ = [
@@ -230,6 +239,8 @@ class ReferenceStreamer:
         clas_max_bytes=1 << 30,
         clas_grow_bytes=128 << 20,
         clas_model=None,
+        culling=False,
+        culled_error_scale=2.0,
     ):
         from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
 
@@ -243,6 +254,11 @@ class ReferenceStreamer:
         self.max_render_clusters = _check_int("max_render_clusters", max_render_clusters, 1)
         self.async_transfer = bool(async_transfer)
         self.adaptive_error = bool(adaptive_error)
+        self.culling = bool(culling)
+        self.culled_error_scale = f32(culled_error_scale)
+        if not (np.isfinite(self.culled_error_scale) and self.culled_error_scale >= 1):
+            raise ValueError(f"ReferenceStreamer: culled_error_scale must be a finite number >= 1, got {culled_error_scale!r}")
+        self._cull_planes = None  # the frustum of the previous step (culling)
         # Dynamic budgets (may be changed between frames).
         self.loads_per_frame = _check_int("loads_per_frame", loads_per_frame, 0)
         self.unloads_per_frame = _check_int("unloads_per_frame", unloads_per_frame, 0)
@@ -256,6 +272,7 @@ class ReferenceStreamer:
         # ---- scene tables (global ids)
         self.scene = scene
         self.arrays = a = scene_arrays(scene, to_device=False)
+        self.cluster_sphere = np.concatenate([asset.cluster_sphere for asset in scene.assets]).astype(f32)
         self.num_groups = G = int(a.group_link.shape[0])
         self.num_instances = int(a.instance_geometry.shape[0])
         units, level, persistent = [], [], []
@@ -358,8 +375,16 @@ class ReferenceStreamer:
         return min(self.resident_clusters, self.CS)
 
     # ------------------------------------------------------------------ one frame
-    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01) -> dict:
+    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01, frustum=None) -> dict:
+        """One frame. `frustum`: this step's camera planes (6, 4), required with culling."""
         f = self.frame
+        planes = None
+        if self.culling:
+            if frustum is None:
+                raise ValueError("ReferenceStreamer.step: culling needs the camera's frustum planes (frustum=)")
+            this = np.asarray(frustum, dtype=f32).reshape(6, 4)
+            planes = this if self._cull_planes is None else self._cull_planes
+            self._cull_planes = this
         stats = {k: 0 for k in STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())}
 
         # 1. Host begin.
@@ -379,7 +404,7 @@ class ReferenceStreamer:
         # 3. Traversal with residency.
         pixel = f32(pixel_scale)
         threshold = f32(pixel * self.pixel_error)
-        bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats)
+        bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats, planes)
 
         # 4. agefilter_groups.
         unloads, unload_count = [], 0
@@ -581,16 +606,34 @@ class ReferenceStreamer:
             self.resident_active_pos[r] = self.active_count
             self.active_count += 1
 
-    def _traverse(self, f, eye, threshold, pixel, near, stats) -> int:
+    def _traverse(self, f, eye, threshold, pixel, near, stats, planes=None) -> int:
         a = self.arrays
         cap, rcap = self.max_traversal_items, self.max_render_clusters
         nm, nl = a.node_metric, a.node_link
         requested = -(f + 2)
         inv_pixel = f32(f32(1.0) / pixel)
+        drop = planes is not None and not self.ray_tracing  # raster culling drops what is out of view
+
+        def out_of_view(sphere, i):
+            """Per row of `sphere` (n, 4) of instance i: True where it lies outside the frustum."""
+            w, s = a.instance_transform[i], a.instance_scale[i]
+            return ~sphere_in_frustum(sphere, w, s, planes)
+
+        # Per instance: in view (its root's sphere), and the error scale of its tests.
+        inst_es = [f32(1.0)] * self.num_instances
+        inst_out = [False] * self.num_instances
+        if planes is not None:
+            for i in range(self.num_instances):
+                root = int(a.geometry_root[a.instance_geometry[i]])
+                inst_out[i] = bool(out_of_view(nm[root : root + 1, :4], i)[0])
+                if inst_out[i] and self.ray_tracing:
+                    inst_es[i] = self.culled_error_scale
 
         # Node items: a FIFO seeded with every instance's root, in instance order.
         node_items, n_write = [], 0
         for i in range(self.num_instances):
+            if drop and inst_out[i]:
+                continue
             if n_write < cap:
                 node_items.append((i, int(a.geometry_root[a.instance_geometry[i]])))
             n_write += 1
@@ -603,9 +646,10 @@ class ReferenceStreamer:
             first, count = int(nl[n, 0]), int(nl[n, 1])
             w, s = a.instance_transform[i], a.instance_scale[i]
             m = nm[first : first + count]
-            passes = coarse_enough(m[:, :4], m[:, 4], eye, w, s, threshold, near)
+            passes = coarse_enough(m[:, :4], m[:, 4], eye, w, s, threshold, near, inst_es[i])
+            culled = out_of_view(m[:, :4], i) if drop else np.zeros(count, dtype=bool)
             for j in range(count):
-                if not passes[j]:
+                if culled[j] or not passes[j]:
                     continue
                 child = first + j
                 g = int(nl[child, 2])
@@ -635,14 +679,17 @@ class ReferenceStreamer:
             has = gen >= 0
             w, s = a.instance_transform[i], a.instance_scale[i]
             metric = gm[np.where(has, gen, 0)]
-            gen_pass = coarse_enough(metric[:, :4], metric[:, 4], eye, w, s, threshold, near)
+            gen_pass = coarse_enough(metric[:, :4], metric[:, 4], eye, w, s, threshold, near, inst_es[i])
+            culled = out_of_view(self.cluster_sphere[first : first + count], i) if drop else np.zeros(count, bool)
             with np.errstate(over="ignore"):
                 err_world = np.minimum(metric[:, 4] * s, FLT_MAX)
             distance = _metric_distance(metric[:, :4], eye, w, s, near)
             for j in range(count):
                 c = first + j
                 k = int(gen[j])
-                if k < 0:
+                if culled[j]:
+                    render = False
+                elif k < 0:
                     render = True
                 elif not gen_pass[j]:
                     render = True

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..lod.select import FLT_MAX
+from ..lod.select import FLT_MAX, sphere_in_frustum
 
 __all__ = ["traverse_vectorized", "coarse_enough_many"]
 
@@ -39,24 +39,38 @@ def _ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return owner, index
 
 
-def traverse_vectorized(arrays, eye, threshold, near, error_scale=1.0):
+def traverse_vectorized(arrays, eye, threshold, near, error_scale=1.0, frustum=None, ray_tracing=False, culled_error_scale=2.0):
     """(instance ids, global cluster ids) rendered with everything resident.
 
     `arrays` is a `SceneArrays` whose leaves are NumPy arrays (`scene_arrays(scene,
-    to_device=False)`).
+    to_device=False)`; with `cluster_spheres=True` for frustum culling). Culling, when
+    `frustum` (6, 4) is given, follows `jaxstream.lod.select.select_clusters`: an instance is in
+    view when its root's sphere is; raster drops out-of-view instances, nodes and clusters;
+    `ray_tracing` keeps them and tests out-of-view instances with `culled_error_scale`.
     """
     eye = np.asarray(eye, dtype=f32)
-    t, nr, es = f32(threshold), f32(near), f32(error_scale)
+    t, nr = f32(threshold), f32(near)
     nm, nl = arrays.node_metric, arrays.node_link
     xf, sc = arrays.instance_transform, arrays.instance_scale
     inst = np.arange(arrays.instance_geometry.size)
     node = arrays.geometry_root[arrays.instance_geometry]
-    g_inst, g_grp = [], []
+    es = np.full(inst.size, f32(error_scale), dtype=f32)  # per instance
+    drop = frustum is not None and not ray_tracing
+    if frustum is not None:
+        planes = np.asarray(frustum, dtype=f32).reshape(-1, 4)
+        in_view = sphere_in_frustum(nm[node, :4], xf, sc, planes)
+        if drop:
+            inst, node = inst[in_view], node[in_view]
+        else:
+            es[~in_view] = f32(culled_error_scale)
+    g_inst, g_grp = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     while inst.size:
         owner, child = _ranges(nl[node, 0], nl[node, 1])
         ci = inst[owner]
         m = nm[child]
-        ok = coarse_enough_many(m[:, :4], m[:, 4], eye, xf[ci], sc[ci], t, nr, es)
+        ok = coarse_enough_many(m[:, :4], m[:, 4], eye, xf[ci], sc[ci], t, nr, es[ci])
+        if drop:
+            ok &= sphere_in_frustum(m[:, :4], xf[ci], sc[ci], planes)
         ci, child = ci[ok], child[ok]
         grp = nl[child, 2]
         leaf = grp >= 0
@@ -71,5 +85,7 @@ def traverse_vectorized(arrays, eye, threshold, near, error_scale=1.0):
     fine = gen < 0
     has = ~fine
     gm = arrays.group_metric[gen[has]]
-    fine[has] = ~coarse_enough_many(gm[:, :4], gm[:, 4], eye, xf[ci[has]], sc[ci[has]], t, nr, es)
+    fine[has] = ~coarse_enough_many(gm[:, :4], gm[:, 4], eye, xf[ci[has]], sc[ci[has]], t, nr, es[ci[has]])
+    if drop:
+        fine &= sphere_in_frustum(arrays.cluster_sphere[cluster], xf[ci], sc[ci], planes)
     return ci[fine], cluster[fine]
