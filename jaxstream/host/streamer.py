@@ -30,10 +30,15 @@ from ..runtime.streaming import (
 )
 from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
+from ..scene.camera import Camera
 from .plan import FAIL_CAUSES, HostState, host_begin, init_host
 from .sharding import batch_call
 
 __all__ = ["Streamer", "replay", "replay_chunked", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
+
+
+# Any camera: an empty replay takes the shapes and dtypes of its inputs from it.
+_PROBE_CAMERA = Camera(eye=(0.0, 0.0, 1.0), target=(0.0, 0.0, 0.0))
 
 
 class StreamingError(RuntimeError):
@@ -45,36 +50,47 @@ class FrameInputs:
     """Per-frame inputs (batched over frames for a replay): eye (3,), pixel_scale
     (tan(fov/2) / height), near, the configured pixel error, and `zero`, an int32 0 that
     arrives at run time so that the compiler cannot fold the XOR of `exact_product` away
-    (a constant 0 would let it fuse multiply-adds the oracle does not make)."""
+    (a constant 0 would let it fuse multiply-adds the oracle does not make).
+
+    With culling on (else None): `frustum` (6, 4), the planes to cull against, those of the
+    previous frame's camera (the first frame: its own), as the sample culls with last frame's
+    view-projection; and, when ray tracing, `culled_error_scale` (), the error scale of
+    out-of-view instances."""
 
     eye: jax.Array
     pixel_scale: jax.Array
     near: jax.Array
     pixel_error: jax.Array
     zero: jax.Array
+    frustum: "jax.Array | None" = None
+    culled_error_scale: "jax.Array | None" = None
 
 
-def camera_inputs(camera, pixel_error=1.0) -> FrameInputs:
+def camera_inputs(camera, pixel_error=1.0, config: StreamingConfig | None = None, cull_camera=None) -> FrameInputs:
     """One camera's FrameInputs with NumPy leaves (a jitted call takes them without extra
-    dispatches)."""
+    dispatches). With a culling `config`, the frustum of `cull_camera` (default `camera`)."""
+    mode = "off" if config is None else config.culling_mode
     return FrameInputs(
         eye=np.asarray(camera.position, np.float32),
         pixel_scale=np.float32(camera.threshold(1.0)),
         near=np.float32(camera.near),
         pixel_error=np.float32(pixel_error),
         zero=np.int32(0),
+        frustum=None if mode == "off" else (cull_camera or camera).frustum_planes().astype(np.float32),
+        culled_error_scale=np.float32(config.culled_error_scale) if mode == "error_scale" else None,
     )
 
 
-def frame_inputs(cameras, pixel_error=1.0) -> FrameInputs:
+def frame_inputs(cameras, pixel_error=1.0, config: StreamingConfig | None = None) -> FrameInputs:
     """Stack cameras (a list, or one camera) into FrameInputs with a leading frame axis;
-    `pixel_error` is one value or one per camera."""
+    `pixel_error` is one value or one per camera. With a culling `config`, frame f culls
+    against the frustum of camera f - 1 (frame 0: its own)."""
     cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
     pe = np.broadcast_to(np.asarray(pixel_error, np.float32), (len(cams),))
     if not cams:  # an empty replay: empty leaves of the right shapes
-        z = np.zeros(0, np.float32)
-        return FrameInputs(jnp.zeros((0, 3)), jnp.asarray(z), jnp.asarray(z), jnp.asarray(z), jnp.zeros(0, jnp.int32))
-    rows = [camera_inputs(c, p) for c, p in zip(cams, pe)]
+        probe = camera_inputs(_PROBE_CAMERA, 1.0, config)
+        return jax.tree_util.tree_map(lambda x: jnp.zeros((0,) + np.shape(x), np.asarray(x).dtype), probe)
+    rows = [camera_inputs(c, p, config, cams[max(f - 1, 0)]) for f, (c, p) in enumerate(zip(cams, pe))]
     return jax.tree_util.tree_map(lambda *x: jnp.asarray(np.stack(x)), *rows)
 
 
@@ -99,6 +115,8 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         pixel_scale=inp.pixel_scale,
         error_scale=jnp.float32(1.0),
         zero=zero,
+        frustum=inp.frustum,
+        culled_error_scale=inp.culled_error_scale,
     )
     state, work, request, result, clas_stats = device_frame(
         scene, tables, carry.state, carry.work, task, view, budgets, static, shape
@@ -213,6 +231,7 @@ class Streamer:
         self._host = _host_jit
         self._device = _device_jit
         self._rows: list[dict] = []
+        self._last_camera = None  # culling uses the previous frame's frustum, as the sample does
 
     @property
     def state(self) -> StreamingState:
@@ -223,7 +242,8 @@ class Streamer:
         return self.carry.host
 
     def step(self, camera, pixel_error: float = 1.0) -> dict:
-        inp = camera_inputs(camera, pixel_error)
+        inp = camera_inputs(camera, pixel_error, self.config, self._last_camera or camera)
+        self._last_camera = camera
         carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
         self.carry, ints, floats = self._device(
             self.arrays, self.tables, carry, task, inp, self.budgets, hstats, static=self.static, shape=self.shape
@@ -297,7 +317,7 @@ def _setup(scene, config=None, budgets=None, check_budgets=True) -> _Setup:
     budgets = budgets if budgets is not None else config.budgets()
     if check_budgets:
         _check_budgets(budgets, static)
-    arrays, tables = scene_arrays(scene), device_tables(tables_np)
+    arrays, tables = scene_arrays(scene, cluster_spheres=static.culling == "frustum"), device_tables(tables_np)
     return _Setup(config, tables_np, static, budgets, arrays, tables, scene_shape(scene),
                   initial_carry(arrays, tables, static))  # fmt: skip
 
@@ -324,7 +344,7 @@ def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error
     """N frames of streaming in one compiled call (`lax.scan`); the per-frame stats as a
     dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras."""
     s = _setup(scene, config, budgets)
-    _, raw = _replay(s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error), s.budgets, s.static, s.shape)
+    _, raw = _replay(s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error, s.config), s.budgets, s.static, s.shape)
     return finish_stats(jax.device_get(raw))
 
 
@@ -334,7 +354,7 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
     cameras = list(cameras)
     s = _setup(scene, config, budgets)
     arrays, tables, shape, carry, budgets, static = s.arrays, s.tables, s.shape, s.carry, s.budgets, s.static
-    inputs = frame_inputs(cameras, pixel_error)
+    inputs = frame_inputs(cameras, pixel_error, s.config)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -399,7 +419,7 @@ def sweep(
     call = batch_call(
         _sweep_batch,
         _sweep,
-        (s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error)),
+        (s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error, config)),
         stacked,
         devices=devices,
         static=static,

@@ -13,27 +13,39 @@ from ..scene.camera import Camera
 from ..scene.scene import Scene
 from .scene_arrays import geometry_offsets, scene_arrays, scene_shape
 from .traversal import SceneShape, Workspace, make_workspace, traversal_run
-from .types import ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View
+from .types import ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View, check_culled_error_scale, culling_mode
 
 __all__ = ["preloaded_frame", "PreloadedRenderer", "RenderList", "render_preloaded", "view_of", "readback"]
 
 
-@partial(jax.jit, static_argnames=("config", "shape"), donate_argnames=("work",))
+@partial(jax.jit, static_argnames=("config", "shape", "culling"), donate_argnames=("work",))
 def preloaded_frame(
-    scene: SceneArrays, view: View, work: Workspace, config: RuntimeConfig, shape: SceneShape
+    scene: SceneArrays, view: View, work: Workspace, config: RuntimeConfig, shape: SceneShape, culling: str = "off"
 ) -> tuple[TraversalResult, Workspace]:
-    """One preloaded frame: the traversal with every group resident. Pure; `work` is donated."""
-    return traversal_run(scene, view, work, config, shape)
+    """One preloaded frame: the traversal with every group resident. Pure; `work` is donated.
+    `culling` is a `types.CULLING_MODES` entry (the view must then carry its frustum)."""
+    return traversal_run(scene, view, work, config, shape, culling=culling)
 
 
-def view_of(camera: Camera, pixel_error: float = 1.0, error_scale: float = 1.0) -> View:
-    """The per-frame traversal inputs of a camera (SPEC section 4's threshold)."""
+def view_of(
+    camera: Camera,
+    pixel_error: float = 1.0,
+    error_scale: float = 1.0,
+    culling: str = "off",
+    culled_error_scale: float = 2.0,
+    cull_camera: Camera | None = None,
+) -> View:
+    """The per-frame traversal inputs of a camera (SPEC section 4's threshold). With `culling`
+    on, the frustum planes of `cull_camera` (default: `camera`) and, for "error_scale", the
+    error scale of out-of-view instances."""
     return View.make(
         eye=camera.position,
         threshold=camera.threshold(pixel_error),
         near=camera.near,
         pixel_scale=camera.threshold(1.0),
         error_scale=error_scale,
+        frustum=None if culling == "off" else (cull_camera or camera).frustum_planes(),
+        culled_error_scale=culled_error_scale if culling == "error_scale" else None,
     )
 
 
@@ -82,12 +94,26 @@ class RenderList:
 
 
 class PreloadedRenderer:
-    """Holds a scene's device arrays and work lists; renders cameras without recompiling."""
+    """Holds a scene's device arrays and work lists; renders cameras without recompiling.
 
-    def __init__(self, scene: Scene, config: RuntimeConfig | None = None):
+    `culling=True` culls against each camera's frustum: without `ray_tracing` what is
+    out of view is not rendered; with it, out-of-view instances are kept and traversed with
+    `culled_error_scale` (the sample's 2). `run(view)` then needs a view with the frustum
+    (`view_of(camera, culling=renderer.culling)`)."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        config: RuntimeConfig | None = None,
+        culling: bool = False,
+        ray_tracing: bool = False,
+        culled_error_scale: float = 2.0,
+    ):
         self.scene = scene
         self.config = config or RuntimeConfig()
-        self.arrays = scene_arrays(scene)
+        self.culling = culling_mode(bool(culling), bool(ray_tracing))
+        self.culled_error_scale = check_culled_error_scale("PreloadedRenderer", culled_error_scale)
+        self.arrays = scene_arrays(scene, cluster_spheres=self.culling == "frustum")
         self.shape = scene_shape(scene)
         self.work = make_workspace(self.arrays, self.config)
         self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
@@ -105,11 +131,15 @@ class PreloadedRenderer:
         )
 
     def run(self, view: View) -> TraversalResult:
-        result, self.work = preloaded_frame(self.arrays, view, self.work, self.config, self.shape)
+        result, self.work = preloaded_frame(self.arrays, view, self.work, self.config, self.shape, self.culling)
         return result
 
+    def view(self, camera: Camera, pixel_error: float = 1.0) -> View:
+        """The view this renderer needs for a camera (with its frustum when culling)."""
+        return view_of(camera, pixel_error, culling=self.culling, culled_error_scale=self.culled_error_scale)
+
     def render(self, camera: Camera, pixel_error: float = 1.0) -> RenderList:
-        result = self.run(view_of(camera, pixel_error))
+        result = self.run(self.view(camera, pixel_error))
         stats = readback(result)
         n = min(stats["rendered_clusters"], self.config.max_render_clusters)
         inst = np.asarray(self.work.render_instance)[:n]
@@ -122,12 +152,22 @@ _renderers: "weakref.WeakKeyDictionary[Scene, dict]" = weakref.WeakKeyDictionary
 
 
 def render_preloaded(
-    scene: Scene, camera: Camera, pixel_error: float = 1.0, config: RuntimeConfig | None = None
+    scene: Scene,
+    camera: Camera,
+    pixel_error: float = 1.0,
+    config: RuntimeConfig | None = None,
+    culling: bool = False,
+    ray_tracing: bool = False,
+    culled_error_scale: float = 2.0,
 ) -> RenderList:
     """Render one camera with everything resident. Device arrays and work lists are cached per
-    scene (and config), so repeated calls neither re-upload nor recompile."""
+    scene (and settings), so repeated calls neither re-upload nor recompile. `culling`,
+    `ray_tracing`, `culled_error_scale`: as `PreloadedRenderer`."""
     config = config or RuntimeConfig()
+    key = (config, culling_mode(bool(culling), bool(ray_tracing)))
     per_scene = _renderers.setdefault(scene, {})
-    if config not in per_scene:
-        per_scene[config] = PreloadedRenderer(scene, config)
-    return per_scene[config].render(camera, pixel_error)
+    if key not in per_scene:
+        per_scene[key] = PreloadedRenderer(scene, config, culling, ray_tracing)
+    renderer = per_scene[key]
+    renderer.culled_error_scale = check_culled_error_scale("render_preloaded", culled_error_scale)
+    return renderer.render(camera, pixel_error)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["coarse_enough", "exact_product", "metric_distance", "projected_error", "FLT_MAX"]
+__all__ = ["coarse_enough", "exact_product", "metric_distance", "projected_error", "sphere_visible", "FLT_MAX"]
 
 FLT_MAX = jnp.float32(3.4028234663852886e38)
 
@@ -26,19 +26,43 @@ def exact_product(a: jax.Array, b: jax.Array, zero: jax.Array) -> jax.Array:
     return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(p, jnp.int32) ^ zero, jnp.float32)
 
 
+def _world_centre(sphere: jax.Array, transform: jax.Array, zero: jax.Array):
+    """W(c) of spheres (..., 4) under transforms (..., 3, 4), in the oracle's float32 order."""
+    m = lambda a, b: exact_product(a, b, zero)  # noqa: E731
+    cx, cy, cz = sphere[..., 0], sphere[..., 1], sphere[..., 2]
+    w = transform
+    wx = ((m(w[..., 0, 0], cx) + m(w[..., 0, 1], cy)) + m(w[..., 0, 2], cz)) + w[..., 0, 3]
+    wy = ((m(w[..., 1, 0], cx) + m(w[..., 1, 1], cy)) + m(w[..., 1, 2], cz)) + w[..., 1, 3]
+    wz = ((m(w[..., 2, 0], cx) + m(w[..., 2, 1], cy)) + m(w[..., 2, 2], cz)) + w[..., 2, 3]
+    return wx, wy, wz
+
+
 def metric_distance(
     sphere: jax.Array, eye: jax.Array, transform: jax.Array, scale: jax.Array, near: jax.Array, zero: jax.Array
 ) -> jax.Array:
     """max(near, |eye - W(c)| - r * s), in the oracle's float32 order."""
     m = lambda a, b: exact_product(a, b, zero)  # noqa: E731
-    cx, cy, cz, r = sphere[..., 0], sphere[..., 1], sphere[..., 2], sphere[..., 3]
-    w = transform
-    wx = ((m(w[..., 0, 0], cx) + m(w[..., 0, 1], cy)) + m(w[..., 0, 2], cz)) + w[..., 0, 3]
-    wy = ((m(w[..., 1, 0], cx) + m(w[..., 1, 1], cy)) + m(w[..., 1, 2], cz)) + w[..., 1, 3]
-    wz = ((m(w[..., 2, 0], cx) + m(w[..., 2, 1], cy)) + m(w[..., 2, 2], cz)) + w[..., 2, 3]
+    wx, wy, wz = _world_centre(sphere, transform, zero)
     dx, dy, dz = eye[0] - wx, eye[1] - wy, eye[2] - wz
     dist_centre = jnp.sqrt((m(dx, dx) + m(dy, dy)) + m(dz, dz))
-    return jnp.maximum(near, dist_centre - m(r, scale))
+    return jnp.maximum(near, dist_centre - m(sphere[..., 3], scale))
+
+
+def sphere_visible(
+    sphere: jax.Array, transform: jax.Array, scale: jax.Array, planes: jax.Array, zero: jax.Array
+) -> jax.Array:
+    """Frustum culling's test, bit for bit `jaxstream.lod.select.sphere_in_frustum`: False only
+    for a sphere (W(c), r * s) entirely outside one of the planes (P, 4) (inward unit normals;
+    a plane's d may be inf). sphere (..., 4), transform (..., 3, 4), scale (...)."""
+    m = lambda a, b: exact_product(a, b, zero)  # noqa: E731
+    wx, wy, wz = _world_centre(sphere, transform, zero)
+    reach = -m(sphere[..., 3], scale)
+    inside = None
+    for k in range(planes.shape[0]):
+        a, b, c, d = planes[k, 0], planes[k, 1], planes[k, 2], planes[k, 3]
+        ok = ((m(a, wx) + m(b, wy)) + m(c, wz)) + d >= reach
+        inside = ok if inside is None else inside & ok
+    return inside
 
 
 def coarse_enough(

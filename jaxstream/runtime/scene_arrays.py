@@ -29,8 +29,11 @@ def scene_shape(scene: Scene) -> SceneShape:
     )
 
 
-def scene_arrays(scene: Scene, to_device: bool = True) -> SceneArrays:
-    """Concatenate every geometry's metrics and links with global ids. No vertex data."""
+def scene_arrays(scene: Scene, to_device: bool = True, cluster_spheres: bool = False) -> SceneArrays:
+    """Concatenate every geometry's metrics and links with global ids. No vertex data.
+
+    `cluster_spheres`: also the clusters' bounding spheres (frustum culling needs them; off,
+    `SceneArrays.cluster_sphere` is None and costs nothing)."""
     off = geometry_offsets(scene)
     node_metric, node_link, group_metric, group_link, cluster_link = [], [], [], [], []
     # Unique copies share one LodAsset object; convert each object once and offset per entry.
@@ -76,6 +79,8 @@ def scene_arrays(scene: Scene, to_device: bool = True) -> SceneArrays:
         instance_transform=transforms,
         instance_scale=np.array([instance_scale(t) for t in transforms], dtype=np.float32).reshape(-1),
     )
+    if cluster_spheres:
+        arrays["cluster_sphere"] = np.concatenate([a.cluster_sphere for a in scene.assets]).astype(np.float32)
     if to_device:
         import jax.numpy as jnp
 

@@ -30,7 +30,7 @@ from .clas import (
     init_clas,
 )
 from .traversal import Residency, SceneShape, Workspace, _append, traversal_run
-from .types import ERROR_BITS, RuntimeConfig, SceneArrays, View, pytree_dataclass
+from .types import ERROR_BITS, RuntimeConfig, SceneArrays, View, check_culled_error_scale, culling_mode, pytree_dataclass
 
 __all__ = [
     "StreamingConfig",
@@ -91,6 +91,10 @@ class StreamingConfig:
     clas_max_bytes: int = 1 << 30  # the CLAS buffer never grows past this
     clas_grow_bytes: int = 128 << 20  # growth step when the host needs more room
     clas_model: ClasSizeModel = ClasSizeModel()  # CLAS bytes from cluster triangle/vertex counts
+    # Frustum culling: raster drops what is out of view; ray tracing keeps out-of-view
+    # instances, traversed with `culled_error_scale` (the default of a frame's inputs; traced).
+    culling: bool = False
+    culled_error_scale: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks"):
@@ -106,6 +110,9 @@ class StreamingConfig:
         if self.transfer_bandwidth == 0 and self.async_transfer:
             raise ValueError("StreamingConfig: async_transfer needs transfer_bandwidth > 0")
         Effects(self.ray_tracing, self.clas_scheme)  # validates the scheme
+        if not isinstance(self.culling, bool):
+            raise ValueError(f"StreamingConfig: culling must be True or False, got {self.culling!r}")
+        check_culled_error_scale("StreamingConfig", self.culled_error_scale)
         for name, top in (("clas_unit_shift", 8), ("clas_sector_shift", 16)):
             v = getattr(self, name)
             if not isinstance(v, int) or not 0 <= v <= top:
@@ -141,7 +148,13 @@ class StreamingConfig:
             max_tasks=self.max_tasks,
             runtime=self.runtime.resolved(),
             clas=clas,
+            culling=self.culling_mode,
         )
+
+    @property
+    def culling_mode(self) -> str:
+        """The traversal's culling mode (`types.CULLING_MODES`)."""
+        return culling_mode(self.culling, self.ray_tracing)
 
     def budgets(self, **changes) -> "StreamingBudgets":
         values = dict(
@@ -172,6 +185,7 @@ class StreamingStatic:
     max_tasks: int
     runtime: RuntimeConfig
     clas: ClasStatic | None = None  # ray tracing only
+    culling: str = "off"  # the traversal's culling mode (types.CULLING_MODES)
 
 
 @pytree_dataclass
@@ -434,7 +448,7 @@ def device_frame(
         load_count=jnp.int32(0),
         frame=state.frame,
     )
-    result, work, residency = traversal_run(scene, view, work, static.runtime, shape, residency)
+    result, work, residency = traversal_run(scene, view, work, static.runtime, shape, residency, static.culling)
     state = dataclasses.replace(
         state, address=residency.address, resident_age=residency.age, request_scratch=residency.scratch
     )

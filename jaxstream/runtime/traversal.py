@@ -16,6 +16,13 @@ which a breadth-first traversal meets the clusters.
 
 Capacities: items beyond a list's capacity are dropped (scatter with `mode="drop"` to an index
 past the end), counters keep counting, and `error_bits` records the overflow.
+
+Culling (static `culling`, `types.CULLING_MODES`; "off" traces none of it). An instance is in
+view when its root node's sphere is (`metric.sphere_visible` against `View.frustum`).
+"frustum" (raster): roots of out-of-view instances are not seeded, and a child node (inner or
+group leaf) or a cluster whose own sphere is out of view is neither visited, requested nor
+rendered. "error_scale" (ray tracing): nothing is dropped; every test of an out-of-view
+instance uses `View.culled_error_scale` in place of `View.error_scale`.
 """
 
 from __future__ import annotations
@@ -26,8 +33,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from .metric import FLT_MAX, coarse_enough, metric_distance
-from .types import ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View
+from .metric import FLT_MAX, coarse_enough, metric_distance, sphere_visible
+from .types import CULLING_MODES, ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View
 
 __all__ = ["Residency", "SceneShape", "Workspace", "traversal_run", "make_workspace"]
 
@@ -141,10 +148,12 @@ def traversal_run(
     config: RuntimeConfig,
     shape: SceneShape,
     residency: "Residency | None" = None,
+    culling: str = "off",
 ) -> TraversalResult:
     """One traversal. With `residency` None everything is resident (preloaded); otherwise
     groups are resident where `residency.address >= 0`, traversed resident groups get their
-    age reset, and missing groups are requested (docs/streaming_model.md, step 3).
+    age reset, and missing groups are requested (docs/streaming_model.md, step 3). `culling`
+    (static) is one of `CULLING_MODES` (module docstring).
 
     Returns (result, workspace), or (result, workspace, residency) when streaming."""
     config = config.resolved()
@@ -154,12 +163,39 @@ def traversal_run(
     n_inst = scene.instance_geometry.shape[0]
     eye, thr, near, es, zero = view.eye, view.threshold, view.near, view.error_scale, view.zero
 
-    # Seed: every instance's root.
+    if culling not in CULLING_MODES:
+        raise ValueError(f"traversal_run: culling must be one of {CULLING_MODES}, got {culling!r}")
+    cull = culling == "frustum"  # drop what is out of view (raster)
+    scale_out = culling == "error_scale"  # keep it, coarser (ray tracing)
+    if culling != "off" and view.frustum is None:
+        raise ValueError(f"traversal_run: culling {culling!r} needs View.frustum (the camera's frustum planes)")
+    if scale_out and view.culled_error_scale is None:
+        raise ValueError("traversal_run: culling when ray tracing needs View.culled_error_scale")
+    if cull and scene.cluster_sphere is None:
+        raise ValueError("traversal_run: frustum culling needs the clusters' spheres (scene_arrays(..., cluster_spheres=True))")
+
+    # Seed: every instance's root (frustum culling: only those in view).
     inst0 = jnp.arange(n_inst, dtype=i32)
     root0 = scene.geometry_root[scene.instance_geometry]
+    seed = jnp.ones(n_inst, bool)
+    if culling != "off":
+        in_view = sphere_visible(
+            scene.node_metric[root0, :4], scene.instance_transform, scene.instance_scale, view.frustum, zero
+        )
+        if cull:
+            seed = in_view
+        else:
+            inst_es = jnp.where(in_view, es, view.culled_error_scale)
     (node_inst, node_node), n_write = _append(
-        (work.node_instance, work.node_node), (inst0, root0), jnp.ones(n_inst, bool), i32(0), cap
+        (work.node_instance, work.node_node), (inst0, root0), seed, i32(0), cap
     )
+
+    def visible(sphere, transform, scale):
+        return sphere_visible(sphere, transform, scale, view.frustum, zero)
+
+    def error_scale(items):
+        """The error scale of each item's tests, shaped to broadcast against its children."""
+        return inst_es[items][:, None] if scale_out else es
 
     streaming = residency is not None
     if streaming:
@@ -186,8 +222,10 @@ def traversal_run(
             metric = scene.node_metric[child]
             transform = scene.instance_transform[it_inst][:, None]
             scale = scene.instance_scale[it_inst][:, None]
-            ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, es, zero)
+            ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, error_scale(it_inst), zero)
             passes = live & ok
+            if cull:
+                passes = passes & visible(metric[..., :4], transform, scale)
             group = scene.node_link[child, 2]
             leaf = group >= 0
             inst = jnp.broadcast_to(it_inst[:, None], (K, W))
@@ -250,13 +288,16 @@ def traversal_run(
             scale = scene.instance_scale[gi][:, None]
             distance = metric_distance(gm[..., :4], eye, transform, scale, near, zero)
             err_world = jnp.minimum(gm[..., 4] * scale, FLT_MAX)
-            gen_pass = err_world >= (thr * es) * distance  # coarse_enough, sharing `distance`
+            gen_pass = err_world >= (thr * error_scale(gi)) * distance  # coarse_enough, sharing `distance`
             fine = ~has_gen | ~gen_pass
+            shown = live
+            if cull:
+                shown = live & visible(scene.cluster_sphere[cluster], transform, scale)
             if streaming:
                 missing = ~resident[gen_safe]
-                forced = forced + jnp.sum(live & has_gen & gen_pass & missing, dtype=i32)
+                forced = forced + jnp.sum(shown & has_gen & gen_pass & missing, dtype=i32)
                 fine = fine | missing
-            render = live & fine
+            render = shown & fine
             inst = jnp.broadcast_to(gi[:, None], (Kg, C))
             (r_inst, r_cl), r_count = _append((r_inst, r_cl), (inst, cluster), render, r_count, rcap)
             tris = tris + jnp.sum(jnp.where(render, clink[..., 1], 0), dtype=i32)

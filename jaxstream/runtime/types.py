@@ -15,7 +15,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["RuntimeConfig", "SceneArrays", "View", "TraversalResult", "ERROR_BITS", "pytree_dataclass"]
+__all__ = [
+    "RuntimeConfig",
+    "SceneArrays",
+    "View",
+    "TraversalResult",
+    "ERROR_BITS",
+    "CULLING_MODES",
+    "culling_mode",
+    "check_culled_error_scale",
+    "pytree_dataclass",
+]
 
 
 def pytree_dataclass(cls):
@@ -32,6 +42,31 @@ ERROR_BITS = {
     "render_overflow": 1 << 2,  # more rendered clusters than max_render_clusters
     "clas_alloc_failed": 1 << 5,  # ray tracing: a new CLAS found no place (the host's guarantee broke)
 }
+
+
+# Culling, a static switch of the traversal, as the sample compiles it:
+#   "off"          nothing is culled, every test uses the view's error scale;
+#   "frustum"      (raster) instances, nodes and clusters whose sphere is out of view are dropped;
+#   "error_scale"  (ray tracing) nothing is dropped; out-of-view instances use the culled error scale.
+CULLING_MODES = ("off", "frustum", "error_scale")
+
+
+def culling_mode(culling: bool, ray_tracing: bool) -> str:
+    """The traversal's culling mode for a culling switch and a ray-tracing switch."""
+    if not culling:
+        return "off"
+    return "error_scale" if ray_tracing else "frustum"
+
+
+def check_culled_error_scale(owner: str, value) -> float:
+    """The error scale of out-of-view instances (the sample's `culledErrorScale`): finite, >= 1."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}: culled_error_scale must be a number >= 1, got {value!r}") from None
+    if isinstance(value, bool) or not np.isfinite(v) or v < 1.0:
+        raise ValueError(f"{owner}: culled_error_scale must be a finite number >= 1, got {value!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -101,6 +136,9 @@ class SceneArrays:
       instance_geometry    (I,)   int32
       instance_transform   (I, 3, 4) float32  object to world, row-major [R | t]
       instance_scale       (I,)   float32  largest column length of R (float32, fixed order)
+      cluster_sphere       (C, 4) float32  bounding sphere of each cluster, only for frustum
+                                           culling (`scene_arrays(..., cluster_spheres=True)`),
+                                           else None
     """
 
     node_metric: jax.Array
@@ -114,6 +152,7 @@ class SceneArrays:
     instance_geometry: jax.Array
     instance_transform: jax.Array
     instance_scale: jax.Array
+    cluster_sphere: "jax.Array | None" = None
 
     @property
     def num_instances(self) -> int:
@@ -136,8 +175,12 @@ class View:
       threshold    ()   float32  LoD threshold: tan(fov_y / 2) * pixel_error / height
       near         ()   float32  distance clamp of the traversal metric
       pixel_scale  ()   float32  tan(fov_y / 2) / height: one pixel of error, for readbacks
-      error_scale  ()   float32  1 (2 for instances outside the view when ray tracing)
+      error_scale  ()   float32  1: the error scale of every test (of in-view instances when culling)
       zero         ()   int32    always 0; see `runtime.metric` (keeps float32 rounding exact)
+      frustum      (6, 4) float32  culling only (else None): the planes to cull against,
+                                 `Camera.frustum_planes()` (inward unit normals, d may be inf)
+      culled_error_scale () float32  culling when ray tracing only (else None): the error
+                                 scale of instances out of view (the sample's 2)
     """
 
     eye: jax.Array
@@ -146,9 +189,11 @@ class View:
     pixel_scale: jax.Array
     error_scale: jax.Array
     zero: jax.Array
+    frustum: "jax.Array | None" = None
+    culled_error_scale: "jax.Array | None" = None
 
     @staticmethod
-    def make(eye, threshold, near, pixel_scale, error_scale=1.0) -> "View":
+    def make(eye, threshold, near, pixel_scale, error_scale=1.0, frustum=None, culled_error_scale=None) -> "View":
         f = np.float32
         return View(
             eye=jnp.asarray(np.asarray(eye, dtype=f).reshape(3)),
@@ -157,6 +202,8 @@ class View:
             pixel_scale=jnp.asarray(f(pixel_scale)),
             error_scale=jnp.asarray(f(error_scale)),
             zero=jnp.asarray(np.int32(0)),
+            frustum=None if frustum is None else jnp.asarray(np.asarray(frustum, dtype=f).reshape(6, 4)),
+            culled_error_scale=None if culled_error_scale is None else jnp.asarray(f(culled_error_scale)),
         )
 
 
