@@ -1,0 +1,318 @@
+"""Culling as an effect: frustum culling (raster) and the error scale of out-of-view instances
+(ray tracing), in the preloaded and the streaming traversal, against the NumPy oracles, exactly;
+off, none of it is compiled."""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import jax
+import numpy as np
+import pytest
+
+import jaxstream as js
+from jaxstream.lod import LodConfig, build_lod, select_clusters
+from jaxstream.lod import procedural as P
+from jaxstream.lod.select import sphere_in_frustum
+from jaxstream.reference import traverse_vectorized
+from jaxstream.reference.streaming import ReferenceStreamer
+from jaxstream.runtime import PreloadedRenderer, RuntimeConfig, readback, scene_arrays
+from jaxstream.runtime.streaming import StreamingConfig
+
+SMALL = RuntimeConfig(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
+CAPS = dict(max_groups=1024, max_clusters=1 << 14)
+RT = dict(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
+# Ray tracing with a small CLAS buffer of 128 KiB sectors (a small bitmap: fast frames).
+_SECTOR = (32 << 5) * 128
+CLAS = dict(ray_tracing=True, clas_sector_shift=5, clas_initial_bytes=4 * _SECTOR, clas_grow_bytes=4 * _SECTOR,
+            clas_max_bytes=64 * _SECTOR)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def assets():
+    return [
+        build_lod(*P.demo_mesh(3000), LodConfig(cluster_triangles=16, group_clusters=8)),
+        build_lod(*P.terrain(16, detail=0.3), LodConfig(cluster_triangles=32, group_clusters=8)),
+    ]
+
+
+def _rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    return q * np.sign(np.diag(r))
+
+
+def random_scene(assets, rng, n=10):
+    inst = []
+    for _ in range(n):
+        r = _rotation(rng) * 10 ** rng.uniform(-0.5, 0.5)
+        t = rng.normal(size=3) * 6
+        inst.append((int(rng.integers(len(assets))), np.concatenate([r, t[:, None]], axis=1)))
+    return js.Scene.from_assets(assets, inst)
+
+
+def random_cameras(rng, n, fovs=(30.0, 60.0, 90.0)):
+    """Eyes among the instances looking every way (instances in view, cut by a plane, behind)."""
+    out = []
+    for k in range(n):
+        eye = rng.normal(size=3) * 4
+        target = eye + rng.normal(size=3)
+        far = math.inf if k % 2 == 0 else float(rng.uniform(5.0, 15.0))
+        cam = js.Camera(tuple(eye), tuple(target), fov_y_degrees=fovs[k % len(fovs)], width=int(rng.integers(200, 2000)),
+                        height=int(rng.integers(200, 1200)), near=float(rng.uniform(0.01, 0.5)), far=far)  # fmt: skip
+        out.append(cam)
+    return out
+
+
+def test_sphere_rule_agrees_with_the_camera_away_from_the_planes():
+    """The float32 rule says what `Camera.spheres_visible` (float64) says, where the margin is
+    larger than float32 rounding."""
+    rng = np.random.default_rng(0)
+    for cam in random_cameras(rng, 6):
+        c = rng.normal(size=(2000, 3)) * 6
+        r = rng.uniform(0.0, 2.0, size=2000)
+        planes = cam.frustum_planes()
+        with np.errstate(invalid="ignore"):
+            margin = np.min(np.abs(c @ planes[:, :3].T + planes[:, 3] + r[:, None]), axis=1)
+        keep = margin > 1e-3
+        sphere = np.concatenate([c, r[:, None]], axis=1)[keep]
+        got = sphere_in_frustum(sphere, np.eye(3, 4), np.float32(1.0), planes)
+        want = cam.spheres_visible(c[keep], r[keep])
+        assert np.array_equal(got, want)
+        assert 0 < got.sum() < got.size
+
+
+def _per_instance(scene, cam, thr, **cull):
+    return [
+        select_clusters(scene.assets[g], cam.position, thr, scene.instance_transforms[i], cam.near, **cull)
+        for i, g in enumerate(scene.instance_geometry)
+    ]
+
+
+def _rendered(renderer, view):
+    stats = readback(renderer.run(view))
+    assert stats["error_bits"] == 0
+    n = stats["rendered_clusters"]
+    return np.asarray(renderer.work.render_instance)[:n], np.asarray(renderer.work.render_cluster)[:n], stats
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_preloaded_culling_matches_both_oracles(assets, seed):
+    rng = np.random.default_rng(seed)
+    scene = random_scene(assets, rng)
+    offsets = np.concatenate([[0], np.cumsum([a.num_clusters for a in scene.assets])])
+    arrays_np = scene_arrays(scene, to_device=False, cluster_spheres=True)
+    roots = arrays_np.node_metric[arrays_np.geometry_root[arrays_np.instance_geometry], :4]
+    renderers = {rt: PreloadedRenderer(scene, SMALL, culling=True, ray_tracing=rt) for rt in (False, True)}
+    plain = PreloadedRenderer(scene, SMALL)
+    seen = {"out": 0, "cut": 0, "in": 0, "dropped": 0, "coarser": 0}
+    for cam in random_cameras(rng, 6):
+        planes = cam.frustum_planes()
+        in_view = sphere_in_frustum(roots, arrays_np.instance_transform, arrays_np.instance_scale, planes)
+        for px in (0.5, 4.0):
+            thr = cam.threshold(px)
+            pi, pc, _ = _rendered(plain, plain.view(cam, px))
+            for rt, r in renderers.items():
+                inst, cl, stats = _rendered(r, r.view(cam, px))
+                want = _per_instance(scene, cam, thr, frustum=planes, ray_tracing=rt)
+                for i, w in enumerate(want):
+                    got = np.sort(cl[inst == i] - offsets[scene.instance_geometry[i]])
+                    assert np.array_equal(got, w), (rt, i)
+                    full = np.sort(pc[pi == i] - offsets[scene.instance_geometry[i]])
+                    if rt:
+                        # Out of view: the test with threshold * 2 and no culling; in view: unchanged.
+                        scaled = _per_instance(scene, cam, thr, error_scale=1.0 if in_view[i] else 2.0)[i]
+                        assert np.array_equal(w, scaled if not in_view[i] else full)
+                        seen["coarser"] += int(not in_view[i] and w.size < full.size)
+                    else:
+                        assert np.isin(w, full).all()  # culling only removes clusters
+                        seen["out"] += int(not in_view[i])
+                        seen["in"] += int(in_view[i] and w.size == full.size)
+                        seen["cut"] += int(in_view[i] and 0 < w.size < full.size)
+                        seen["dropped"] += full.size - w.size
+                        if not in_view[i]:
+                            assert w.size == 0
+                vi, vc = traverse_vectorized(arrays_np, cam.position, thr, cam.near, frustum=planes, ray_tracing=rt)
+                key = lambda a, b: np.sort(a.astype(np.int64) * 10**9 + b)  # noqa: E731
+                assert np.array_equal(key(vi, vc), key(inst, cl)), rt
+                assert stats["rendered_triangles"] == int(arrays_np.cluster_link[cl, 1].sum())
+    # The views really exercised every case: instances out of view, cut by a plane, whole.
+    assert seen["out"] > 0 and seen["cut"] > 0 and seen["in"] > 0 and seen["coarser"] > 0
+
+
+def test_render_preloaded_culling_api(assets):
+    # A row of 10 copies along x (the random scenes' shapes, so nothing recompiles), seen from
+    # its middle looking along +x: half of it ahead, half behind.
+    row = [(0, np.concatenate([np.eye(3), [[3.0 * i - 13.5], [0.0], [0.0]]], axis=1)) for i in range(10)]
+    scene = js.Scene.from_assets(assets, row)
+    cam = js.Camera(eye=(0.0, 1.0, 0.0), target=(1.0, 1.0, 0.2), fov_y_degrees=40.0)
+    px = 4.0
+    full = js.render_preloaded(scene, cam, px, SMALL)
+    culled = js.render_preloaded(scene, cam, px, SMALL, culling=True)
+    rt = js.render_preloaded(scene, cam, px, SMALL, culling=True, ray_tracing=True)
+    assert 0 < len(culled) < len(rt) < len(full)  # ray tracing keeps out-of-view instances, coarser
+    planes = cam.frustum_planes()
+    for i in range(scene.num_instances):
+        t = scene.instance_transforms[i]
+        for got, rt_on in ((culled, False), (rt, True)):
+            want = select_clusters(scene.assets[0], cam.position, cam.threshold(px), t, cam.near, frustum=planes, ray_tracing=rt_on)
+            assert np.array_equal(got.for_instance(i), want), (i, rt_on)
+    with pytest.raises(ValueError, match="culled_error_scale"):
+        js.render_preloaded(scene, cam, px, SMALL, culling=True, ray_tracing=True, culled_error_scale=0.5)
+
+
+def turning_cameras(n, radius=6.0):
+    """Beside the 2 x 2 grid, turning while drifting round it: the grid leaves and enters the
+    view, now whole, now cut by a plane, now behind the eye."""
+    out = []
+    for f in range(n):
+        a = 2.0 * math.pi * 1.5 * f / n
+        eye = (radius * math.cos(0.3 * a), 1.0, radius * math.sin(0.3 * a))
+        target = (eye[0] + math.cos(a), 0.8, eye[2] + math.sin(a))
+        out.append(js.Camera(eye, target, fov_y_degrees=50.0, width=1600, height=900))
+    return out
+
+
+def run_both(scene, cams, static: dict, budgets: dict, px=1.0):
+    """The JAX Streamer and the oracle, compared every frame (as test_streaming_oracle.py)."""
+    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), culling=True, **static)
+    jx = js.Streamer(scene, config, config.budgets(**budgets))
+    kw = dict(CAPS, **RT, **static, **budgets, culling=True)
+    kw.setdefault("loads_per_frame", config.max_loads)
+    kw.setdefault("unloads_per_frame", config.max_unloads)
+    ref = ReferenceStreamer(scene, **kw)
+    for f, cam in enumerate(cams):
+        got = jx.step(cam, px)
+        want = ref.step(cam.position, cam.threshold(1.0), px, cam.near, frustum=cam.frustum_planes())
+        jx.check()
+        ref.check()
+        for k, v in want.items():
+            if k.startswith("delivered_error"):  # float readbacks (see test_streaming_oracle.py)
+                assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-9), (f, k)
+            else:
+                assert got[k] == v, (f, k, got[k], v)
+        st = jx.state
+        for name in ("address", "resident_group", "resident_age", "resident_active_pos"):
+            assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (f, name)
+        assert np.array_equal(np.asarray(jx.host.in_table), ref.in_table), f
+        rl = jx.rendered()
+        assert np.array_equal(rl.instance_ids, ref.render_instance), f
+        offsets = np.concatenate([[0], np.cumsum([a.num_clusters for a in scene.assets])])
+        assert np.array_equal(rl.cluster_ids + offsets[scene.instance_geometry[rl.instance_ids]], ref.render_cluster), f
+    return jx, ref
+
+
+@pytest.fixture(scope="module")
+def grid(assets):
+    return js.Scene.grid(assets[0], 4, unique=True)
+
+
+def oracle_history(scene, cams, px=1.0, **kw):
+    ref = ReferenceStreamer(scene, **CAPS, **RT, **kw)
+    rows = [ref.step(c.position, c.threshold(1.0), px, c.near, frustum=c.frustum_planes()) for c in cams]
+    return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+def test_streaming_culling_matches_the_oracle(grid):
+    cams = turning_cameras(40)
+    jx, _ = run_both(grid, cams, {}, dict(age_threshold=4))
+    h = jx.history
+    assert h["loads_served"].sum() > 20 and h["unloads_served"].sum() > 5
+    # Culled groups are never requested: against the same path without culling, fewer loads.
+    off = oracle_history(grid, cams, age_threshold=4)
+    assert h["loads_requested"].sum() < off["loads_requested"].sum()
+    assert h["rendered_clusters"].sum() < off["rendered_clusters"].sum()
+    # replay's inputs (frame_inputs) cull with the same one-frame-old frustum as stepping.
+    from jaxstream.host.streamer import frame_inputs
+
+    inputs = frame_inputs(cams, 1.0, jx.config)
+    assert inputs.culled_error_scale is None
+    for f in range(len(cams)):
+        want = cams[max(f - 1, 0)].frustum_planes().astype(np.float32)
+        assert np.array_equal(np.asarray(inputs.frustum[f]), want), f
+
+
+def test_streaming_culling_ray_tracing_matches_the_oracle(grid):
+    cams = turning_cameras(24)
+    jx, _ = run_both(grid, cams, CLAS, {}, px=8.0)
+    h = jx.history
+    off = oracle_history(grid, cams, px=8.0, **CLAS)
+    # Nothing is dropped, only coarser: fewer clusters rendered, but never none.
+    assert h["rendered_clusters"].min() > 0
+    assert h["rendered_clusters"].sum() < off["rendered_clusters"].sum()
+
+
+def test_requests_stay_in_view(grid):
+    """A still camera: every group ever requested has its leaf's sphere in view (one instance
+    per geometry here), so nothing outside the frustum is loaded."""
+    cam = turning_cameras(48)[20]  # the grid partly in view
+    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), culling=True)
+    st = js.Streamer(grid, config)
+    arrays = scene_arrays(grid, to_device=False)
+    requested = set()
+    for _ in range(8):
+        st.step(cam)
+        req = jax.device_get(st.host.requests)
+        for lst, n in zip(req.load_list, req.load_count):
+            requested.update(int(g) for g in lst[: min(int(n), lst.size)])
+    assert requested
+    groups = np.array(sorted(requested))
+    geometry = arrays.group_link[groups, 2]
+    inst = np.array([int(np.flatnonzero(grid.instance_geometry == g)[0]) for g in geometry])
+    visible = sphere_in_frustum(
+        arrays.group_metric[groups, :4], arrays.instance_transform[inst], arrays.instance_scale[inst], cam.frustum_planes()
+    )
+    assert visible.all()
+
+
+def test_culling_off_compiles_to_nothing(assets):
+    """Off, no frustum input, no cluster spheres and none of the plane tests exist in the
+    traversal's program; each mode has only its own part. (The lowered program: what is absent
+    there cannot appear after compiling.)"""
+    from jaxstream.runtime.frame import preloaded_frame
+
+    scene = js.Scene.grid(assets[0], 4)
+    cam = js.Camera(eye=(0.0, 1.0, 6.0), target=(0.0, 0.0, 0.0))
+
+    def program(culling, rt):
+        r = PreloadedRenderer(scene, SMALL, culling=culling, ray_tracing=rt)
+        return preloaded_frame.lower(r.arrays, r.view(cam), r.work, r.config, r.shape, r.culling).as_text(), r
+
+    off, r_off = program(False, False)
+    frustum, r_fr = program(True, False)
+    scaled, r_rt = program(True, True)
+    assert r_off.arrays.cluster_sphere is None and r_rt.arrays.cluster_sphere is None
+    assert r_fr.arrays.cluster_sphere is not None
+    assert "6x4xf32" not in off and "6x4xf32" in frustum and "6x4xf32" in scaled
+    spheres = f"{r_fr.arrays.num_clusters}x4xf32"
+    assert spheres in frustum and spheres not in off + scaled
+    assert off.count("compare") < scaled.count("compare") < frustum.count("compare")
+    # The streaming device step: the same switch.
+    from jaxstream.host.streamer import _setup, device_step, frame_inputs, host_step
+
+    def device_program(config):
+        s = _setup(scene, config)
+        inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([cam], 1.0, s.config))
+        carry, task, hstats = jax.eval_shape(partial(host_step, static=s.static), s.carry, s.tables, s.budgets, inp)
+        fn = jax.jit(device_step, static_argnames=("static", "shape"))
+        return fn.lower(s.arrays, s.tables, carry, task, inp, s.budgets, hstats, static=s.static, shape=s.shape).as_text()
+
+    base = dict(CAPS, runtime=SMALL)
+    assert "6x4xf32" not in device_program(StreamingConfig(**base))
+    assert "6x4xf32" in device_program(StreamingConfig(**base, culling=True))
+
+
+def test_bad_culling_settings_are_refused(grid):
+    with pytest.raises(ValueError, match="culling must be True or False"):
+        StreamingConfig(culling="yes")
+    with pytest.raises(ValueError, match="culled_error_scale"):
+        StreamingConfig(culling=True, ray_tracing=True, culled_error_scale=0.5)
+    with pytest.raises(ValueError, match="culled_error_scale"):
+        StreamingConfig(culled_error_scale=float("nan"))
+    ref = ReferenceStreamer(grid, **CAPS, culling=True)
+    with pytest.raises(ValueError, match="frustum"):
+        ref.step((0.0, 0.0, 5.0), 1e-3)
+    r = PreloadedRenderer(grid, SMALL, culling=True)
+    cam = js.Camera(eye=(0.0, 1.0, 6.0), target=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="View.frustum"):
+        r.run(js.runtime.view_of(cam))
