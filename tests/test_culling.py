@@ -58,8 +58,9 @@ def random_cameras(rng, n, fovs=(30.0, 60.0, 90.0)):
         eye = rng.normal(size=3) * 4
         target = eye + rng.normal(size=3)
         far = math.inf if k % 2 == 0 else float(rng.uniform(5.0, 15.0))
-        cam = js.Camera(tuple(eye), tuple(target), fov_y_degrees=fovs[k % len(fovs)], width=int(rng.integers(200, 2000)),
-                        height=int(rng.integers(200, 1200)), near=float(rng.uniform(0.01, 0.5)), far=far)  # fmt: skip
+        size = dict(width=int(rng.integers(200, 2000)), height=int(rng.integers(200, 1200)))
+        near = float(rng.uniform(0.01, 0.5))
+        cam = js.Camera(tuple(eye), tuple(target), fov_y_degrees=fovs[k % len(fovs)], near=near, far=far, **size)
         out.append(cam)
     return out
 
@@ -155,7 +156,8 @@ def test_render_preloaded_culling_api(assets):
     for i in range(scene.num_instances):
         t = scene.instance_transforms[i]
         for got, rt_on in ((culled, False), (rt, True)):
-            want = select_clusters(scene.assets[0], cam.position, cam.threshold(px), t, cam.near, frustum=planes, ray_tracing=rt_on)
+            cull = dict(frustum=planes, ray_tracing=rt_on)
+            want = select_clusters(scene.assets[0], cam.position, cam.threshold(px), t, cam.near, **cull)
             assert np.array_equal(got.for_instance(i), want), (i, rt_on)
     with pytest.raises(ValueError, match="culled_error_scale"):
         js.render_preloaded(scene, cam, px, SMALL, culling=True, ray_tracing=True, culled_error_scale=0.5)
@@ -259,9 +261,8 @@ def test_requests_stay_in_view(grid):
     groups = np.array(sorted(requested))
     geometry = arrays.group_link[groups, 2]
     inst = np.array([int(np.flatnonzero(grid.instance_geometry == g)[0]) for g in geometry])
-    visible = sphere_in_frustum(
-        arrays.group_metric[groups, :4], arrays.instance_transform[inst], arrays.instance_scale[inst], cam.frustum_planes()
-    )
+    xf, sc = arrays.instance_transform[inst], arrays.instance_scale[inst]
+    visible = sphere_in_frustum(arrays.group_metric[groups, :4], xf, sc, cam.frustum_planes())
     assert visible.all()
 
 
@@ -294,8 +295,8 @@ def test_culling_off_compiles_to_nothing(assets):
         s = _setup(scene, config)
         inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([cam], 1.0, s.config))
         carry, task, hstats = jax.eval_shape(partial(host_step, static=s.static), s.carry, s.tables, s.budgets, inp)
-        fn = jax.jit(device_step, static_argnames=("static", "shape"))
-        return fn.lower(s.arrays, s.tables, carry, task, inp, s.budgets, hstats, static=s.static, shape=s.shape).as_text()
+        fn = jax.jit(partial(device_step, static=s.static, shape=s.shape))
+        return fn.lower(s.arrays, s.tables, carry, task, inp, s.budgets, hstats).as_text()
 
     base = dict(CAPS, runtime=SMALL)
     assert "6x4xf32" not in device_program(StreamingConfig(**base))

@@ -344,7 +344,8 @@ def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error
     """N frames of streaming in one compiled call (`lax.scan`); the per-frame stats as a
     dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras."""
     s = _setup(scene, config, budgets)
-    _, raw = _replay(s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error, s.config), s.budgets, s.static, s.shape)
+    inputs = frame_inputs(list(cameras), pixel_error, s.config)
+    _, raw = _replay(s.arrays, s.tables, s.carry, inputs, s.budgets, s.static, s.shape)
     return finish_stats(jax.device_get(raw))
 
 

@@ -257,7 +257,9 @@ class ReferenceStreamer:
         self.culling = bool(culling)
         self.culled_error_scale = f32(culled_error_scale)
         if not (np.isfinite(self.culled_error_scale) and self.culled_error_scale >= 1):
-            raise ValueError(f"ReferenceStreamer: culled_error_scale must be a finite number >= 1, got {culled_error_scale!r}")
+            raise ValueError(
+                f"ReferenceStreamer: culled_error_scale must be a finite number >= 1, got {culled_error_scale!r}"
+            )
         self._cull_planes = None  # the frustum of the previous step (culling)
         # Dynamic budgets (may be changed between frames).
         self.loads_per_frame = _check_int("loads_per_frame", loads_per_frame, 0)

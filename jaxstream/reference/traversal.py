@@ -39,7 +39,9 @@ def _ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return owner, index
 
 
-def traverse_vectorized(arrays, eye, threshold, near, error_scale=1.0, frustum=None, ray_tracing=False, culled_error_scale=2.0):
+def traverse_vectorized(
+    arrays, eye, threshold, near, error_scale=1.0, frustum=None, ray_tracing=False, culled_error_scale=2.0
+):
     """(instance ids, global cluster ids) rendered with everything resident.
 
     `arrays` is a `SceneArrays` whose leaves are NumPy arrays (`scene_arrays(scene,

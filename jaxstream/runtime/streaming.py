@@ -30,7 +30,15 @@ from .clas import (
     init_clas,
 )
 from .traversal import Residency, SceneShape, Workspace, _append, traversal_run
-from .types import ERROR_BITS, RuntimeConfig, SceneArrays, View, check_culled_error_scale, culling_mode, pytree_dataclass
+from .types import (
+    ERROR_BITS,
+    RuntimeConfig,
+    SceneArrays,
+    View,
+    check_culled_error_scale,
+    culling_mode,
+    pytree_dataclass,
+)
 
 __all__ = [
     "StreamingConfig",

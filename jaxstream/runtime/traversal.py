@@ -172,7 +172,9 @@ def traversal_run(
     if scale_out and view.culled_error_scale is None:
         raise ValueError("traversal_run: culling when ray tracing needs View.culled_error_scale")
     if cull and scene.cluster_sphere is None:
-        raise ValueError("traversal_run: frustum culling needs the clusters' spheres (scene_arrays(..., cluster_spheres=True))")
+        raise ValueError(
+            "traversal_run: frustum culling needs the clusters' spheres (scene_arrays(..., cluster_spheres=True))"
+        )
 
     # Seed: every instance's root (frustum culling: only those in view).
     inst0 = jnp.arange(n_inst, dtype=i32)
@@ -222,7 +224,8 @@ def traversal_run(
             metric = scene.node_metric[child]
             transform = scene.instance_transform[it_inst][:, None]
             scale = scene.instance_scale[it_inst][:, None]
-            ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, error_scale(it_inst), zero)
+            es_item = error_scale(it_inst)
+            ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, es_item, zero)
             passes = live & ok
             if cull:
                 passes = passes & visible(metric[..., :4], transform, scale)
