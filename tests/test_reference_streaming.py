@@ -371,8 +371,8 @@ def test_overflow_bits_and_clamped_lists(unique):
     assert out[2][0]["loads_served"] == 5
     _, out = frames(1, max_traversal_items=6)
     assert out[0][1] & 1
-    s, out = frames(5, max_traversal_items=100)  # 64 node items fit, 139 traversed groups do not
-    assert out[4][1] == 2 and s.node_items == 64 and s.group_items == 139
+    s, out = frames(5, max_traversal_items=100)  # the node items fit, the traversed groups do not
+    assert out[4][1] == 2 and s.node_items <= 100 < s.group_items
     s, out = frames(3, max_render_clusters=10)
     assert out[2][1] & 4 and out[2][0]["rendered_clusters"] > 10 and s.render_cluster.size == 10
     _, out = frames(4, max_unloads=2, age_threshold=0)

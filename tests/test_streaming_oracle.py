@@ -62,7 +62,8 @@ def run_both(scene, cams, static: dict, budgets: dict):
 
 
 def test_oracle_loose_budgets(scenes):
-    h = run_both(scenes["unique"], moving_cameras(80), {}, dict(age_threshold=6))
+    # Out to 200 units: the sample metric's errors let the finest levels go only that far out.
+    h = run_both(scenes["unique"], moving_cameras(80, far=200.0), {}, dict(age_threshold=6))
     assert h["loads_served"].sum() > 20 and h["unloads_served"].sum() > 5
 
 
