@@ -425,8 +425,9 @@ def test_effects_switch_and_raster_unchanged(scene):
 
 @pytest.mark.parametrize("scheme", ["allocator", "compaction"])
 def test_tight_clas_buffer_never_fails_and_replay_matches(scene, scheme):
-    """A CLAS buffer that must grow and then limits loads: every invariant holds every frame,
-    the host never schedules a load the CLAS memory cannot take, and replay == stepping."""
+    """A small CLAS buffer (the allocator grows it ahead of need, compaction reserves it all)
+    that then limits loads: every invariant holds every frame, the host never schedules a load
+    the CLAS memory cannot take, and replay == stepping."""
     cfg = small_rt(scheme)
     cams = cams_for(scene, 45)
     s = js.Streamer(scene, cfg)
@@ -435,7 +436,10 @@ def test_tight_clas_buffer_never_fails_and_replay_matches(scene, scheme):
         s.check()
     h = s.history
     assert h["clas_alloc_failures"].sum() == 0
-    assert h["clas_grow_events"].sum() > 0  # it had to grow
+    if scheme == "allocator":  # it grows ahead of need, one step a frame at most
+        assert h["clas_grow_events"].sum() > 0 and h["clas_grow_events"].max() == 1
+    else:  # compaction reserves the whole maximum from the start
+        assert h["clas_grow_events"].sum() == 0 and np.all(h["clas_reserved_bytes"] == cfg.clas_max_bytes)
     assert h["clas_reserved_bytes"].max() <= cfg.clas_max_bytes
     if scheme == "compaction":
         assert h["clas_moved_bytes"].sum() > 0 and h["clas_wasted_bytes"].max() == 0

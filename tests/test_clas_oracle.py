@@ -112,22 +112,30 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
     return h, ref
 
 
-def assert_buffer_events(h):
-    """Growth in steps, loads refused for CLAS memory, loads and unloads."""
-    assert h["clas_grow_events"].sum() >= 3
+def assert_buffer_events(h, grows=True):
+    """Growth in steps (one a frame at most; none where the maximum is reserved from the
+    start), loads refused for CLAS memory, loads and unloads."""
+    if grows:
+        assert h["clas_grow_events"].sum() >= 3 and h["clas_grow_events"].max() == 1
+    else:
+        assert h["clas_grow_events"].sum() == 0 and np.all(h["clas_reserved_bytes"] == h["clas_reserved_bytes"][-1])
     assert h["load_fail_clas"].sum() > 10
     assert h["loads_served"].sum() > 100 and h["unloads_served"].sum() > 30
 
 
 def test_allocator_matches_oracle(scene):
     """Latency 3 and asynchronous transfer: the tasks a request does not see (queued, and
-    applied since) count against the maximum-size pieces."""
+    applied since) count against the maximum-size pieces. 3 pieces a sector, 39 at most, a
+    growth headroom of 3 x 12: the buffer grows ahead, pauses while the pieces left reach the
+    headroom, grows again, and at its maximum loads fail for CLAS memory."""
     h, ref = run_both(
-        scene, 120, "allocator", sector_shift=5, sectors=(1, 1, 10),
-        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True),
+        scene, 120, "allocator", sector_shift=5, sectors=(1, 1, 13),
+        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True, max_loads=12),
         budgets=dict(transfer_bandwidth=8192, loads_per_frame=12),
     )  # fmt: skip
     assert_buffer_events(h)
+    grows = np.flatnonzero(h["clas_grow_events"])
+    assert np.any(np.diff(grows) > 1)  # a pause: enough pieces left before the maximum was reached
     assert h["pending_loads"].max() > 0
     e = ref.clas.events  # the JAX state equals the oracle's every frame: it went through these too
     assert e["stage1"] > 10 and e["batches"] > 30 and e["batch_groups"] > e["batches"]  # batches of several
@@ -143,7 +151,7 @@ def test_compaction_matches_oracle(scene):
         static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True),
         budgets=dict(transfer_bandwidth=8192, loads_per_frame=12),
     )  # fmt: skip
-    assert_buffer_events(h)
+    assert_buffer_events(h, grows=False)  # compaction reserves the whole maximum at the start
     assert h["clas_moved_bytes"].sum() > 0 and ref.clas.events["packs"] > 5  # packing moved CLAS
     assert h["clas_wasted_bytes"].max() == 0
     assert h["pixel_error"].max() > 1.0  # the CLAS load factor raised the pixel error
@@ -153,9 +161,11 @@ def test_compaction_matches_oracle(scene):
 
 
 @partial(jax.jit, static_argnames=("static",))
-def _jax_clas_frame(clas, task, ct, resident_group_before, static):
+def _jax_clas_frame(clas, task, ct, resident_group_before, active, active_count, active_pos, static):
     tables = SimpleNamespace(clas=ct)  # the CLAS passes read only `tables.clas`
-    clas, carry, before = clas_before_traversal(clas, task, tables, resident_group_before, static)
+    clas, carry, before = clas_before_traversal(
+        clas, task, tables, resident_group_before, static, active, active_count, active_pos
+    )
     clas, after = clas_after_traversal(clas, carry, task, tables, static)
     return clas, after["built"], after["failed"], before["moved"]
 
@@ -166,12 +176,15 @@ def _pad(xs, size):
     return jnp.asarray(a)
 
 
-@pytest.mark.parametrize("scheme", ["allocator", "compaction"])
-def test_passes_match_oracle_on_random_tasks(scheme):
+@pytest.mark.parametrize(
+    "scheme, order", [("allocator", "race"), ("compaction", "race"), ("compaction", "thread"), ("compaction", "address")]
+)
+def test_passes_match_oracle_on_random_tasks(scheme, order):
     """The CLAS passes alone (no traversal, no host) on random tasks over 64 groups: sectors of
     512 units, allocations of at most 256 (so a lone 32-unit group finds the maximum piece at
     its 8th try), many groups at the 32-unit minimum, the buffer growing now and then. Loads
-    are capped as the host caps them (maximum-size pieces / free blocks of the last frame)."""
+    are capped as the host caps them (maximum-size pieces / free blocks of the last frame).
+    The active list is kept as `update_scene` keeps it (compaction packs in its order)."""
     G, K = 64, 8
     rng = np.random.default_rng(1 if scheme == "allocator" else 2)
     blocks = np.where(rng.random(G) < 0.4, rng.integers(1, 33, G), rng.integers(33, 257, G))
@@ -179,11 +192,11 @@ def test_passes_match_oracle_on_random_tasks(scheme):
     s = ClasSettings(
         scheme=scheme, unit_blocks=1, sector_units=512, max_allocation=256, max_blocks=2048, grow_blocks=512,
         initial_blocks=1024, worst_cluster_blocks=32, group_blocks=tuple(int(b) for b in blocks),
-        group_units=tuple(int(u) for u in units), group_worst=tuple(256 for _ in range(G)),
+        group_units=tuple(int(u) for u in units), group_worst=tuple(256 for _ in range(G)), compaction_order=order,
     )  # fmt: skip
     static = ClasStatic(
         scheme=scheme, unit_blocks=1, sector_units=512, max_allocation=256, max_blocks=2048, grow_blocks=512,
-        initial_blocks=1024, worst_blocks=32,
+        initial_blocks=1024, worst_blocks=32, compaction_order=order,
     )  # fmt: skip
     ct = ClasTables(blocks=jnp.asarray(blocks, jnp.int32), units=jnp.asarray(units, jnp.int32),
                     worst_blocks=jnp.full(G, 256, jnp.int32))  # fmt: skip
@@ -196,6 +209,7 @@ def test_passes_match_oracle_on_random_tasks(scheme):
         max_sized_left=j(np.int32(dev.max_sized_left)) if scheme == "allocator" else None,
     )  # fmt: skip
     resident = np.full(G, -1)
+    active, pos = [], np.full(G, -1, np.int32)
     reserved = 1024
     counts = dict(loads=0, unloads=0, grown=0)
     for f in range(300):
@@ -219,11 +233,20 @@ def test_passes_match_oracle_on_random_tasks(scheme):
         resident_before = resident.copy()
         resident[list(out)] = -1
         resident[loads] = loads
+        for g in out:  # update_scene's swap-remove, then the loads appended
+            p, last = pos[g], active[-1]
+            active[p] = last
+            pos[last] = p
+            active.pop()
+            pos[g] = -1
+        for g in loads:
+            pos[g] = len(active)
+            active.append(int(g))
         counts["loads"] += len(loads)
         counts["unloads"] += len(out)
         task = Task(made=f, apply=f, unloads=[(int(g), int(g)) for g in out], loads=[(int(g), int(g)) for g in loads],
                     clas_reserved=reserved)  # fmt: skip
-        dev.before_traversal(task)
+        dev.before_traversal(task, active=list(active))
         dev.after_traversal(task)
         dev.check(resident, need)
         pad = partial(_pad, size=K)
@@ -232,7 +255,10 @@ def test_passes_match_oracle_on_random_tasks(scheme):
             load_group=pad(loads), load_rid=pad(loads), load_count=j(np.int32(len(loads))),
             clas_reserved_blocks=j(np.int32(reserved)),
         )  # fmt: skip
-        state, built, failed, moved = _jax_clas_frame(state, jt, ct, j(resident_before.astype(np.int32)), static=static)
+        state, built, failed, moved = _jax_clas_frame(
+            state, jt, ct, j(resident_before.astype(np.int32)), _pad(active, G), j(np.int32(len(active))), j(pos),
+            static=static,
+        )
         assert (int(built), int(failed), int(moved)) == (dev.built, dev.failed, dev.moved), f
         assert dev.failed == 0, f
         assert np.array_equal(np.asarray(state.offset), dev.offset), f
@@ -253,12 +279,12 @@ def test_passes_match_oracle_on_random_tasks(scheme):
 # ----------------------------------------------------------------------------- the oracle by hand
 
 
-def small(scheme, blocks, initial_sectors=2):
+def small(scheme, blocks, initial_sectors=2, order="address"):
     """Sectors of 256 units of 128 B, 4 of them; allocations of at most 96 units."""
     return ClasSettings(
         scheme=scheme, unit_blocks=1, sector_units=256, max_allocation=96, max_blocks=1024, grow_blocks=256,
         initial_blocks=256 * initial_sectors, worst_cluster_blocks=12, group_blocks=tuple(blocks),
-        group_units=tuple(max(32, b) for b in blocks), group_worst=tuple(96 for _ in blocks),
+        group_units=tuple(max(32, b) for b in blocks), group_worst=tuple(96 for _ in blocks), compaction_order=order,
     )  # fmt: skip
 
 

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..runtime.clas import ClasRequest
+from ..runtime.clas import CLAS_HEADROOM_TASKS, ClasRequest
 from ..runtime.metric import exact_product
 from ..runtime.streaming import (
     Request,
@@ -41,7 +41,8 @@ class HostState:
       q_* (Q, ...)                              the FIFO of update tasks with apply frames
       free_frame, free_units (L + 1,)           storage freed when an applied task completes
       requests                                  the L requests in flight (Request, batched)
-      ema, pixel_error ()  float32              adaptive error (constant when off)
+      ema, pixel_error ()  float32              adaptive error (constant when off; the
+                                                pixel error starts at 0, as the sample's)
     """
 
     in_table: jax.Array
@@ -77,6 +78,10 @@ class HostClas:
       q_worst, q_reserved (Q,)  per queued task: worst-case blocks of its loads, buffer size
       applied_frame, applied_loads, applied_worst (L + 1,)  tasks applied in the last frames
       seen_alloc ()  the latest completed request's allocated blocks (the load factor's CLAS use)
+      seen_max_sized_left ()  the latest completed request's maximum-size pieces left (raw)
+      grow_delta, grow_frame ()  "ahead" growth: pieces added since the requests the host reads
+                     were made (the sample's delta; reset by a request made at or after
+                     grow_frame, the frame of the last step)
     """
 
     reserved_blocks: jax.Array
@@ -86,6 +91,9 @@ class HostClas:
     applied_loads: jax.Array
     applied_worst: jax.Array
     seen_alloc: jax.Array
+    seen_max_sized_left: jax.Array
+    grow_delta: jax.Array
+    grow_frame: jax.Array
 
 
 def empty_request(static: StreamingStatic) -> Request:
@@ -104,7 +112,7 @@ def empty_request(static: StreamingStatic) -> Request:
     )
 
 
-def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float = 1.0) -> HostState:
+def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float = 0.0) -> HostState:
     persistent = np.asarray(tables.group_persistent)
     clusters = np.asarray(tables.group_clusters)
     G = persistent.size
@@ -154,31 +162,94 @@ def init_host_clas(static: StreamingStatic) -> HostClas:
         applied_loads=jnp.zeros(L + 1, jnp.int32),
         applied_worst=jnp.zeros(L + 1, jnp.int32),
         seen_alloc=jnp.int32(0),
+        seen_max_sized_left=jnp.int32(0),
+        grow_delta=jnp.int32(0),
+        grow_frame=jnp.int32(0),
     )
 
 
-def _clas_room(host: HostState, req: Request, static: StreamingStatic):
-    """What the CLAS buffer can still take, as the latest completed request left it, minus
-    what tasks it does not see yet will take (queued ones, and those applied after it).
-
-    Allocator: maximum-size pieces (each new group takes at most one), growth since that
-    request included (a new sector is empty: `pieces_per_sector` pieces).
-    Compaction: blocks, against which worst-case sizes are charged."""
-    c, cs = host.clas, static.clas
+def _clas_unseen(host: HostState, req: Request, static: StreamingStatic):
+    """Loads and worst-case blocks of the tasks the request `req` does not see: those still
+    queued, and those applied after its frame (the sample's "future new")."""
+    c = host.clas
     Q = static.max_tasks
     idx = (host.q_head + jnp.arange(Q)) % Q
     queued = jnp.arange(Q) < host.q_size
     late = (c.applied_frame > req.frame) & (c.applied_frame >= 0)
-    pending_loads = jnp.sum(jnp.where(queued, host.q_load_count[idx], 0), dtype=jnp.int32) + jnp.sum(
+    loads = jnp.sum(jnp.where(queued, host.q_load_count[idx], 0), dtype=jnp.int32) + jnp.sum(
         jnp.where(late, c.applied_loads, 0), dtype=jnp.int32
     )
-    pending_worst = jnp.sum(jnp.where(queued, c.q_worst[idx], 0), dtype=jnp.int32) + jnp.sum(
+    worst = jnp.sum(jnp.where(queued, c.q_worst[idx], 0), dtype=jnp.int32) + jnp.sum(
         jnp.where(late, c.applied_worst, 0), dtype=jnp.int32
     )
+    return loads, worst
+
+
+def _clas_grow_ahead(c, req: Request, valid, pending_loads, frame, static: StreamingStatic):
+    """The sample's growth of the allocator's buffer, once a frame, before the request's
+    loads (and whether or not it is then dropped): one step when the maximum-size pieces
+    left (the request's, plus the delta, minus the unseen loads) are fewer than
+    CLAS_HEADROOM_TASKS x max_loads and the buffer is below its maximum. Returns (HostClas,
+    grew as int32)."""
+    cs = static.clas
+    delta = jnp.where(valid & (req.frame >= c.grow_frame), 0, c.grow_delta)
+    seen = req.clas.max_sized_left + delta
+    left = seen - jnp.minimum(seen, pending_loads)
+    new = jnp.minimum(c.reserved_blocks + cs.grow_blocks, cs.max_blocks)
+    grow = valid & (left < CLAS_HEADROOM_TASKS * static.max_loads) & (new > c.reserved_blocks)
+    gained = cs.pieces_of(new) - cs.pieces_of(c.reserved_blocks)
+    c = dataclasses.replace(
+        c,
+        reserved_blocks=jnp.where(grow, new, c.reserved_blocks),
+        grow_delta=delta + jnp.where(grow, gained, 0),
+        grow_frame=jnp.where(grow & (gained > 0), frame, c.grow_frame),
+    )
+    return c, grow.astype(jnp.int32)
+
+
+def _clas_room(c, req: Request, pending_loads, pending_worst, static: StreamingStatic):
+    """What the CLAS buffer can still take, as the latest completed request left it, minus
+    what tasks it does not see yet will take.
+
+    Allocator: maximum-size pieces (each new group takes at most one), growth since that
+    request included: "ahead", the sample's delta; "on_demand", the sectors grown since the
+    buffer size the request ran with (a new sector is empty: `pieces_per_sector` pieces).
+    Compaction: blocks, against which worst-case sizes are charged."""
+    cs = static.clas
     if cs.scheme == "allocator":
+        if cs.growth == "ahead":
+            return req.clas.max_sized_left + c.grow_delta - pending_loads
         grown = (c.reserved_blocks - req.clas.reserved_blocks) // cs.sector_blocks
         return req.clas.max_sized_left + grown * cs.pieces_per_sector - pending_loads
     return c.reserved_blocks - req.clas.alloc_blocks - pending_worst
+
+
+def _load_factor(storage, c, budgets: StreamingBudgets, static: StreamingStatic):
+    """The adaptive error's load factor: storage over the geometry budget, and with ray
+    tracing the larger of that and the CLAS use (allocator "pieces": consumed maximum-size
+    pieces over those of the largest buffer; otherwise the allocated or packed blocks over
+    the largest buffer). Float32, each quotient rounded once."""
+    f32 = jnp.float32
+    load = storage.astype(f32) / jnp.maximum(budgets.geometry_units, 1).astype(f32)
+    cs = static.clas
+    if cs is not None:
+        if cs.scheme == "allocator" and cs.load == "pieces":
+            used = cs.pieces_of(c.reserved_blocks) - c.seen_max_sized_left
+            clas = used.astype(f32) / f32(cs.pieces_of(cs.max_blocks))
+        else:
+            clas = c.seen_alloc.astype(f32) / f32(cs.max_blocks)
+        load = jnp.maximum(load, clas)
+    return load
+
+
+def _adaptive(load, ema, previous, configured, zero):
+    """One step of the adaptive error from the load factor and the previous pixel error."""
+    zero = jnp.int32(0) if zero is None else zero  # a run-time 0 keeps the products unfused
+    ema = exact_product(jnp.float32(0.95), ema, zero) + exact_product(jnp.float32(0.05), load, zero)
+    up = exact_product(previous, jnp.float32(1.02), zero)
+    down = exact_product(previous, jnp.float32(0.995), zero)
+    pixel_error = jnp.where(ema > 0.85, up, jnp.where(ema < 0.70, down, previous))
+    return ema, jnp.maximum(pixel_error, configured)
 
 
 def host_begin(
@@ -198,6 +269,15 @@ def host_begin(
     L, Q = static.latency_frames, static.max_tasks
     R = host.id_free.shape[0]
     f = frame
+    cs = static.clas
+
+    # 0. Adaptive error at the sample's time (traced only when on): from the state the host
+    # steps of the previous frames left, the configured error applied first.
+    ema, pixel_error = host.ema, host.pixel_error
+    if static.adaptive_error and static.adaptive_timing == "before_host":
+        previous = jnp.maximum(jnp.asarray(configured_pixel_error, jnp.float32), host.pixel_error)
+        load = _load_factor(host.storage_units, host.clas, budgets, static)
+        ema, pixel_error = _adaptive(load, host.ema, previous, configured_pixel_error, zero)
 
     # a. Completed updates free the storage of the groups they unloaded.
     done = (host.free_frame >= 0) & (host.free_frame <= f)
@@ -212,6 +292,14 @@ def host_begin(
     room = host.q_size < Q
     handle = valid & room
     dropped = valid & ~room
+
+    # The CLAS buffer: the unseen tasks' loads; the allocator's growth ahead of need.
+    pending_loads = pending_worst = grew_ahead = i32(0)
+    if cs is not None:
+        pending_loads, pending_worst = _clas_unseen(host, req, static)
+        if cs.growth == "ahead" and cs.scheme == "allocator":
+            hclas, grew_ahead = _clas_grow_ahead(host.clas, req, valid, pending_loads, f, static)
+            host = dataclasses.replace(host, clas=hclas)
 
     # Unloads first (vectorised: the unload list holds each group once).
     nu = jnp.where(handle, jnp.minimum(req.unload_count, static.max_unloads), 0)
@@ -231,19 +319,21 @@ def host_begin(
     cluster_budget = jnp.where(budgets.resident_clusters < 0, jnp.iinfo(jnp.int32).max, budgets.resident_clusters)
     cluster_budget = jnp.minimum(cluster_budget, static.max_clusters)
 
-    cs = static.clas
-    room0 = _clas_room(host, req, static) if cs is not None else i32(0)
+    room0 = _clas_room(host.clas, req, pending_loads, pending_worst, static) if cs is not None else i32(0)
     reserved0 = host.clas.reserved_blocks if cs is not None else i32(0)
 
     def clas_check(g, n, worst, room, reserved, other_ok, active):
-        """The CLAS guarantee for one more load; grows the buffer by one step when that is
-        what it takes (and the load fits everything else). Returns (ok, room, reserved, grew)."""
+        """The CLAS guarantee for one more load; with "on_demand" growth, grows the buffer by
+        one step when that is what it takes (and the load fits everything else). Returns
+        (ok, room, reserved, grew)."""
         if cs is None:
             return jnp.bool_(True), room, reserved, i32(0)
 
         def fits(room):  # allocator: pieces left for this load; compaction: blocks for its worst case
             return n < room if cs.scheme == "allocator" else worst + tables.clas.worst_blocks[g] <= room
 
+        if cs.growth == "ahead":
+            return fits(room), room, reserved, i32(0)
         gain = (cs.grow_blocks // cs.sector_blocks) * cs.pieces_per_sector if cs.scheme == "allocator" else cs.grow_blocks
         ok = fits(room)
         grow = active & other_ok & ~ok & (reserved + cs.grow_blocks <= cs.max_blocks)
@@ -351,7 +441,7 @@ def host_begin(
         load_group=host.q_load_group[h],
         load_rid=host.q_load_rid[h],
         load_count=jnp.where(apply, host.q_load_count[h], 0),
-        clas_reserved_blocks=None if cs is None else jnp.where(apply, host.clas.q_reserved[h], 0),
+        clas_reserved_blocks=None if cs is None else _task_reserved(host.clas, apply, h, cs),
     )
     if cs is not None:
         aslot = f % (L + 1)
@@ -364,6 +454,7 @@ def host_begin(
                 applied_loads=c_.applied_loads.at[aslot].set(jnp.where(apply, host.q_load_count[h], 0)),
                 applied_worst=c_.applied_worst.at[aslot].set(jnp.where(apply, c_.q_worst[h], 0)),
                 seen_alloc=jnp.where(valid, req.clas.alloc_blocks, c_.seen_alloc),
+                seen_max_sized_left=jnp.where(valid, req.clas.max_sized_left, c_.seen_max_sized_left),
             ),
         )
     fslot = f % (L + 1)
@@ -374,19 +465,12 @@ def host_begin(
     idx = (q_head + jnp.arange(Q)) % Q
     pending = jnp.sum(jnp.where(jnp.arange(Q) < q_size, host.q_load_count[idx], 0), dtype=i32)
 
-    # d. Adaptive error (traced only when on).
-    ema, pixel_error = host.ema, host.pixel_error
-    if static.adaptive_error:
-        load = storage.astype(jnp.float32) / jnp.maximum(budgets.geometry_units, 1).astype(jnp.float32)
-        if cs is not None:  # SPEC 6.4: CLAS use counts too (allocated over the largest buffer)
-            load = jnp.maximum(load, host.clas.seen_alloc.astype(jnp.float32) / jnp.float32(cs.max_blocks))
-        zero = jnp.int32(0) if zero is None else zero  # a run-time 0 keeps the products unfused
-        ema = exact_product(jnp.float32(0.95), ema, zero) + exact_product(jnp.float32(0.05), load, zero)
-        up = exact_product(pixel_error, jnp.float32(1.02), zero)
-        down = exact_product(pixel_error, jnp.float32(0.995), zero)
-        pixel_error = jnp.where(ema > 0.85, up, jnp.where(ema < 0.70, down, pixel_error))
-        pixel_error = jnp.maximum(pixel_error, configured_pixel_error)
-    else:
+    # d. Adaptive error at the "after_host" time (traced only when on): from this frame's
+    # host state, the factor applied to the previous value.
+    if static.adaptive_error and static.adaptive_timing == "after_host":
+        load = _load_factor(storage, host.clas, budgets, static)
+        ema, pixel_error = _adaptive(load, host.ema, host.pixel_error, configured_pixel_error, zero)
+    elif not static.adaptive_error:
         pixel_error = jnp.asarray(configured_pixel_error, jnp.float32)
 
     host = dataclasses.replace(
@@ -420,8 +504,17 @@ def host_begin(
     }
     if cs is not None:
         stats["load_fail_clas"] = fails[4]
-        stats["clas_grow_events"] = grew
+        stats["clas_grow_events"] = grew + grew_ahead
     return host, task, stats
+
+
+def _task_reserved(c, apply, h, cs):
+    """The buffer size the device takes this frame (as a floor): with "ahead" growth the
+    host's, every frame (a step is effective on the device the frame it is made); with
+    "on_demand" growth the size decided with the applied task (0 without one)."""
+    if cs.growth == "ahead":
+        return c.reserved_blocks
+    return jnp.where(apply, c.q_reserved[h], 0)
 
 
 def in_table_size(host: HostState) -> int:

@@ -122,6 +122,10 @@ CLAS_STATS_KEYS = (
 )
 
 SCHEMES = ("allocator", "compaction")
+GROWTH = ("ahead", "on_demand")
+ORDERS = ("race", "thread", "address")
+LOADS = ("pieces", "allocated")
+HEADROOM_TASKS = 3  # the sample's task slots per kind
 
 
 @dataclass(frozen=True)
@@ -139,6 +143,9 @@ class ClasSettings:
     group_blocks: tuple  # (G,) actual CLAS blocks of each group
     group_units: tuple  # (G,) the allocator's request, units
     group_worst: tuple  # (G,) the host's worst case, blocks
+    growth: str = "ahead"  # "ahead" (the sample's) or "on_demand"
+    compaction_order: str = "race"  # "race" (the sample's count), "thread" or "address"
+    load: str = "pieces"  # the adaptive load factor's CLAS part with the allocator: "pieces" or "allocated"
 
     @property
     def sector_blocks(self) -> int:
@@ -156,6 +163,10 @@ class ClasSettings:
     @property
     def max_allocation_blocks(self) -> int:
         return self.max_allocation * self.unit_blocks
+
+    def pieces(self, blocks: int) -> int:
+        """Maximum-size pieces of the empty whole sectors of a buffer of `blocks`."""
+        return blocks // self.sector_blocks * self.pieces_per_sector
 
 
 @dataclass
@@ -190,12 +201,17 @@ def _persistent_layout(s: ClasSettings, persistent_groups) -> list:
 
 
 def clas_settings(scene, persistent_groups, group_clusters, *, scheme, unit_shift, sector_shift, initial_bytes,
-                  max_bytes, grow_bytes, model) -> ClasSettings:  # fmt: skip
+                  max_bytes, grow_bytes, model, growth="ahead", compaction_order="race",
+                  load="pieces") -> ClasSettings:  # fmt: skip
     """Validate the CLAS settings and derive the fixed numbers (see the module doc)."""
     from ..runtime.clas import clas_tables  # the size model summed per group (NumPy)
 
     if scheme not in SCHEMES:
         raise ValueError(f"ReferenceStreamer: clas_scheme must be one of {SCHEMES}, got {scheme!r}")
+    for name, value, allowed in (("clas_growth", growth, GROWTH), ("compaction_order", compaction_order, ORDERS),
+                                 ("clas_load", load, LOADS)):  # fmt: skip
+        if value not in allowed:
+            raise ValueError(f"ReferenceStreamer: {name} must be one of {allowed}, got {value!r}")
     unit_blocks = 1 << unit_shift
     sector_units = 32 << sector_shift
     sector_bytes = sector_units * unit_blocks * BLOCK_BYTES
@@ -226,12 +242,17 @@ def clas_settings(scene, persistent_groups, group_clusters, *, scheme, unit_shif
         group_blocks=blocks,
         group_units=units,
         group_worst=group_worst,
+        growth=growth,
+        compaction_order=compaction_order,
+        load=load,
     )
     layout = _persistent_layout(s, persistent_groups)
     end = max((o + b for o, b in layout), default=0)
     if end > s.max_blocks:
         raise ValueError("ReferenceStreamer: the persistent CLAS do not fit clas_max_bytes")
     initial = s.initial_blocks
+    if scheme == "compaction" and growth == "ahead":  # the whole maximum from the start
+        initial = s.max_blocks
     while initial < end:
         initial = min(s.max_blocks, initial + s.grow_blocks)
     return dataclasses.replace(s, initial_blocks=initial)
@@ -267,6 +288,7 @@ class ClasDevice:
         )  # fmt: skip
         self._units = bytearray(s.max_units) if s.scheme == "allocator" else None
         self._bins = None
+        self.num_persistent = len(persistent_groups)  # resident ids 0..P-1
         for r, (g, (o, b)) in enumerate(zip(persistent_groups, _persistent_layout(s, persistent_groups))):
             self.offset[r], self.alloc[r] = o, b
             self.used_blocks += s.group_blocks[g]
@@ -318,13 +340,17 @@ class ClasDevice:
         self._units[start : start + n] = b"\x00" * n
 
     # ------------------------------------------------------------------ SPEC 6.3 step 3
-    def before_traversal(self, task) -> None:
-        """The buffer size of the applied task; unloads; compaction's packing or the
-        allocator's scan (the bins for this frame's loads, and the status)."""
+    def before_traversal(self, task, reserved=None, active=()) -> None:
+        """The buffer size (`reserved`, the host's this frame, with "ahead" growth; else the
+        applied task's); unloads; compaction's packing (in the order of `active`, the active
+        list after the update, for "race" and "thread") or the allocator's scan (the bins
+        for this frame's loads, and the status)."""
         self.moved = self.built = self.failed = 0
         unloads = task.unloads if task is not None else []
         loads = task.loads if task is not None else []
-        if task is not None:
+        if reserved is not None:
+            self.reserved_blocks = max(self.reserved_blocks, reserved)
+        elif task is not None:
             self.reserved_blocks = max(self.reserved_blocks, task.clas_reserved)
         s = self.s
         for g, r in unloads:
@@ -337,7 +363,10 @@ class ClasDevice:
             self.alloc[r] = 0
         if s.scheme == "compaction":
             if unloads:
-                self._compaction_pack()
+                if s.compaction_order == "address":
+                    self._compaction_pack()
+                else:
+                    self._compaction_pack_active(active, count_all=s.compaction_order == "race")
             return
         self._bins = None
         if unloads or loads:
@@ -354,6 +383,24 @@ class ClasDevice:
                 self.moved += int(self.alloc[r])
                 self.events["moves"] += 1
                 self.offset[r] = pos
+            pos += int(self.alloc[r])
+        self.alloc_blocks = pos
+
+    def _compaction_pack_active(self, active, count_all: bool) -> None:
+        """The surviving active CLAS packed one after another in the order of the active
+        list, after the persistent ones (ids 0..P-1, from block 0, never moved); the list's
+        new groups have no CLAS yet and are skipped. A CLAS counts as moved when its offset
+        changed, or, with `count_all` (the sample's atomic race), always."""
+        self.events["packs"] += 1
+        pos = sum(int(self.alloc[r]) for r in range(self.num_persistent))
+        for r in active:
+            r = int(r)
+            if self.offset[r] < 0:
+                continue
+            if count_all or self.offset[r] != pos:
+                self.moved += int(self.alloc[r])
+                self.events["moves"] += 1
+            self.offset[r] = pos
             pos += int(self.alloc[r])
         self.alloc_blocks = pos
 
@@ -508,29 +555,62 @@ class ClasDevice:
 
 class ClasHost:
     """The host's CLAS bookkeeping: its decided buffer size, the tasks applied in the last
-    frames (frame, loads, worst case), and the allocated blocks of the latest request."""
+    frames (frame, loads, worst case), what the latest request said (`seen_alloc`,
+    `seen_max_sized_left`), the "ahead" growth's `delta` and `grow_frame`, and `grew`, the
+    steps taken this frame (the streamer zeroes it at each host step)."""
 
     def __init__(self, s: ClasSettings):
         self.s = s
         self.reserved_blocks = s.initial_blocks
         self.applied: list[tuple[int, int, int]] = []
         self.seen_alloc = 0
+        self.seen_max_sized_left = 0
+        self.delta = 0
+        self.grow_frame = 0
         self._room = 0
         self.grew = 0
+
+    def _unseen(self, request, queue) -> tuple[int, int]:
+        """Loads and worst-case blocks of the tasks `request` does not see: queued ones and
+        those applied after its frame."""
+        self.applied = [a for a in self.applied if a[0] > request.frame]  # the request saw the others
+        loads = sum(len(t.loads) for t in queue) + sum(n for _, n, _ in self.applied)
+        worst = sum(t.clas_worst for t in queue) + sum(w for _, _, w in self.applied)
+        return loads, worst
+
+    def grow_ahead(self, request, queue, f: int, max_loads: int) -> None:
+        """The sample's growth (allocator, "ahead"), for the request read in frame `f`, before
+        its loads and whether or not it is served: one step when the pieces left fall below
+        HEADROOM_TASKS x max_loads."""
+        s = self.s
+        if request.frame >= self.grow_frame:  # this request already ran with the last step
+            self.delta = 0
+        loads, _ = self._unseen(request, queue)
+        left = request.clas.max_sized_left + self.delta
+        left -= min(left, loads)
+        if left >= HEADROOM_TASKS * max_loads or self.reserved_blocks >= s.max_blocks:
+            return
+        new = min(self.reserved_blocks + s.grow_blocks, s.max_blocks)
+        gained = s.pieces(new) - s.pieces(self.reserved_blocks)
+        self.reserved_blocks = new
+        self.grew += 1
+        if gained:
+            self.grow_frame = f
+        self.delta += gained
 
     def begin_loads(self, request, queue) -> None:
         """Before the loads of `request`: what the buffer can still take (see the module doc)."""
         s = self.s
-        self.applied = [a for a in self.applied if a[0] > request.frame]  # the request saw the others
-        pending_loads = sum(len(t.loads) for t in queue) + sum(n for _, n, _ in self.applied)
-        pending_worst = sum(t.clas_worst for t in queue) + sum(w for _, _, w in self.applied)
+        pending_loads, pending_worst = self._unseen(request, queue)
         c = request.clas
         if s.scheme == "allocator":
-            grown_sectors = (self.reserved_blocks - c.reserved_blocks) // s.sector_blocks
-            self._room = c.max_sized_left + grown_sectors * s.pieces_per_sector - pending_loads
+            if s.growth == "ahead":
+                self._room = c.max_sized_left + self.delta - pending_loads
+            else:
+                grown_sectors = (self.reserved_blocks - c.reserved_blocks) // s.sector_blocks
+                self._room = c.max_sized_left + grown_sectors * s.pieces_per_sector - pending_loads
         else:
             self._room = self.reserved_blocks - c.alloc_blocks - pending_worst
-        self.grew = 0
 
     def _holds(self, g, served, served_worst) -> bool:
         if self.s.scheme == "allocator":
@@ -538,12 +618,12 @@ class ClasHost:
         return served_worst + self.s.group_worst[g] <= self._room
 
     def admit(self, g, served, served_worst) -> bool:
-        """The guarantee for one more load (that fits everything else); grows the buffer by
-        one step when that is what it takes."""
+        """The guarantee for one more load (that fits everything else); with "on_demand"
+        growth, grows the buffer by one step when that is what it takes."""
         if self._holds(g, served, served_worst):
             return True
         s = self.s
-        if self.reserved_blocks + s.grow_blocks > s.max_blocks:
+        if s.growth == "ahead" or self.reserved_blocks + s.grow_blocks > s.max_blocks:
             return False
         self.reserved_blocks += s.grow_blocks
         self.grew += 1
@@ -552,3 +632,14 @@ class ClasHost:
         else:
             self._room += s.grow_blocks
         return self._holds(g, served, served_worst)
+
+    def load_factor(self) -> np.float32:
+        """The CLAS part of the adaptive load factor (float32): allocator "pieces": the
+        consumed maximum-size pieces (those of the host's buffer minus the latest request's
+        left) over those of the largest buffer; otherwise the latest request's allocated
+        (compaction: packed) blocks over the largest buffer."""
+        s, f32 = self.s, np.float32
+        if s.scheme == "allocator" and s.load == "pieces":
+            used = s.pieces(self.reserved_blocks) - self.seen_max_sized_left
+            return f32(f32(used) / f32(s.pieces(s.max_blocks)))
+        return f32(f32(self.seen_alloc) / f32(s.max_blocks))

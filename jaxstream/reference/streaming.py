@@ -220,6 +220,7 @@ class ReferenceStreamer:
         latency_frames=2,
         async_transfer=False,
         adaptive_error=False,
+        adaptive_timing="before_host",
         max_tasks=8,
         max_traversal_items=1 << 20,
         max_render_clusters=1 << 20,
@@ -236,8 +237,11 @@ class ReferenceStreamer:
         clas_unit_shift=0,
         clas_sector_shift=10,
         clas_initial_bytes=128 << 20,
-        clas_max_bytes=1 << 30,
+        clas_max_bytes=2 << 30,
         clas_grow_bytes=128 << 20,
+        clas_growth="ahead",
+        compaction_order="race",
+        clas_load="pieces",
         clas_model=None,
         culling=False,
         culled_error_scale=2.0,
@@ -261,6 +265,9 @@ class ReferenceStreamer:
                 f"ReferenceStreamer: culled_error_scale must be a finite number >= 1, got {culled_error_scale!r}"
             )
         self._cull_planes = None  # the frustum of the previous step (culling)
+        if adaptive_timing not in ("before_host", "after_host"):
+            raise ValueError(f"ReferenceStreamer: adaptive_timing must be 'before_host' or 'after_host', got {adaptive_timing!r}")
+        self.adaptive_timing = adaptive_timing
         # Dynamic budgets (may be changed between frames).
         self.loads_per_frame = _check_int("loads_per_frame", loads_per_frame, 0)
         self.unloads_per_frame = _check_int("unloads_per_frame", unloads_per_frame, 0)
@@ -313,6 +320,9 @@ class ReferenceStreamer:
                 max_bytes=_check_int("clas_max_bytes", clas_max_bytes, 1),
                 grow_bytes=_check_int("clas_grow_bytes", clas_grow_bytes, 1),
                 model=ClasSizeModel() if clas_model is None else clas_model,
+                growth=clas_growth,
+                compaction_order=compaction_order,
+                load=clas_load,
             )
 
         # ---- device state
@@ -345,7 +355,7 @@ class ReferenceStreamer:
         self._last_apply = None  # apply frame of the last task queued
         self._requests: dict[int, Request] = {}
         self.load_factor_ema = f32(0.0)
-        self.pixel_error = None  # the current pixel error, set by the first step
+        self.pixel_error = f32(0.0)  # the current pixel error (0 at first, as the sample's)
         # ---- this frame's outputs
         self.render_instance = np.zeros(0, dtype=np.int32)
         self.render_cluster = np.zeros(0, dtype=np.int32)
@@ -401,7 +411,9 @@ class ReferenceStreamer:
 
         # CLAS work before the traversal (unloads; compaction's packing / the allocator's scan).
         if self.clas is not None:
-            self.clas.before_traversal(self.applied_task)
+            ahead = self.clas_settings.growth == "ahead"
+            reserved = self.clas_host.reserved_blocks if ahead else None  # a step is effective at once
+            self.clas.before_traversal(self.applied_task, reserved=reserved, active=self.active)
 
         # 3. Traversal with residency.
         pixel = f32(pixel_scale)
@@ -445,6 +457,9 @@ class ReferenceStreamer:
     # ------------------------------------------------------------------ host
     def _host_begin(self, f: int, configured: np.float32, stats: dict) -> Task | None:
         L = self.latency_frames
+        # 0. Adaptive error at the sample's time: from the state the previous host steps left.
+        if self.adaptive_error and self.adaptive_timing == "before_host":
+            self._adapt(configured, max(configured, self.pixel_error))
         # a. Completed updates free their unloaded storage.
         still = []
         for complete, units in self.pending_frees:
@@ -456,11 +471,17 @@ class ReferenceStreamer:
 
         # b. The request of frame f - L.
         self.last_task = None
+        clas = self.clas_host
+        if clas is not None:
+            clas.grew = 0
         if f >= L:
             request = self._requests.pop(f - L)
             stats["error_bits"] = request.error_bits
-            if self.clas_host is not None:
-                self.clas_host.seen_alloc = request.clas.alloc_blocks
+            if clas is not None:
+                clas.seen_alloc = request.clas.alloc_blocks
+                clas.seen_max_sized_left = request.clas.max_sized_left
+                if clas.s.growth == "ahead" and clas.s.scheme == "allocator":
+                    clas.grow_ahead(request, self.task_queue, f, self.max_loads)
             if len(self.task_queue) >= self.max_tasks:
                 stats["requests_dropped"] = 1
             else:
@@ -482,6 +503,8 @@ class ReferenceStreamer:
                         self.pending_frees.append((task.apply + L, task.free_units))
                     self.last_task = task
         stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
+        if clas is not None:
+            stats["clas_grow_events"] = clas.grew
 
         # c. Apply the head of the queue when due.
         applied = None
@@ -491,24 +514,26 @@ class ReferenceStreamer:
                 self.clas_host.applied.append((f, len(applied.loads), applied.clas_worst))
         stats["pending_loads"] = sum(len(t.loads) for t in self.task_queue)
 
-        # d. Adaptive error.
-        if self.pixel_error is None:
-            self.pixel_error = configured
-        if self.adaptive_error:
-            load = f32(f32(self.storage_units) / f32(max(_units_floor(self.geometry_bytes), 1)))
-            if self.clas_host is not None:  # CLAS use counts too: allocated over the largest buffer
-                load = max(load, f32(f32(self.clas_host.seen_alloc) / f32(self.clas_settings.max_blocks)))
-            self.load_factor_ema = f32(f32(f32(0.95) * self.load_factor_ema) + f32(f32(0.05) * load))
-            current = self.pixel_error
-            if self.load_factor_ema > f32(0.85):
-                current = f32(current * f32(1.02))
-            elif self.load_factor_ema < f32(0.70):
-                current = f32(current * f32(0.995))
-            self.pixel_error = max(configured, current)
-        else:
+        # d. Adaptive error at the "after_host" time: from this frame's host state.
+        if self.adaptive_error and self.adaptive_timing == "after_host":
+            self._adapt(configured, self.pixel_error)
+        elif not self.adaptive_error:
             self.pixel_error = configured
         stats["pixel_error"] = float(self.pixel_error)
         return applied
+
+    def _adapt(self, configured: np.float32, current: np.float32) -> None:
+        """One step of the adaptive error from the host state as it is now, `current` the
+        value the factor applies to."""
+        load = f32(f32(self.storage_units) / f32(max(_units_floor(self.geometry_bytes), 1)))
+        if self.clas_host is not None:  # CLAS use counts too
+            load = max(load, self.clas_host.load_factor())
+        self.load_factor_ema = f32(f32(f32(0.95) * self.load_factor_ema) + f32(f32(0.05) * load))
+        if self.load_factor_ema > f32(0.85):
+            current = f32(current * f32(1.02))
+        elif self.load_factor_ema < f32(0.70):
+            current = f32(current * f32(0.995))
+        self.pixel_error = max(configured, current)
 
     def plan(self, request: Request, f: int) -> tuple[Task, dict]:
         """Step b for one request (the task queue aside): serve its unloads and loads, update the
@@ -585,7 +610,6 @@ class ReferenceStreamer:
         counts["loads_served"] = len(task.loads)
         if clas is not None:
             task.clas_reserved = clas.reserved_blocks
-            counts["clas_grow_events"] = clas.grew
         return task, counts
 
     # ------------------------------------------------------------------ device passes

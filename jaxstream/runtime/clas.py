@@ -37,6 +37,10 @@ __all__ = [
     "CLAS_BLOCK_BYTES",
     "MIN_ALLOCATION",
     "CLAS_SCHEMES",
+    "CLAS_GROWTH",
+    "COMPACTION_ORDERS",
+    "CLAS_LOADS",
+    "CLAS_HEADROOM_TASKS",
     "ClasSizeModel",
     "Effects",
     "ClasStatic",
@@ -53,6 +57,7 @@ __all__ = [
     "allocator_load_groups",
     "compaction_unload_groups",
     "compaction_pack",
+    "compaction_pack_active",
     "compaction_append",
     "clas_before_traversal",
     "clas_after_traversal",
@@ -63,6 +68,22 @@ __all__ = [
 CLAS_BLOCK_BYTES = 128  # CLAS alignment, and the allocator's finest unit
 MIN_ALLOCATION = 32  # allocations, and free pieces worth keeping, are at least 32 units
 CLAS_SCHEMES = ("allocator", "compaction")
+# How the CLAS buffer grows. "ahead" (the sample's): the allocator grows by one step a frame,
+# before the request's loads, whenever the maximum-size pieces left fall below
+# CLAS_HEADROOM_TASKS x max_loads; compaction reserves clas_max_bytes from the start.
+# "on_demand": both grow only when a load would otherwise fail.
+CLAS_GROWTH = ("ahead", "on_demand")
+# The order compaction packs the surviving CLAS in. "race" (the sample's count): active-list
+# order, and every surviving active CLAS counts as moved (the sample's threads win an atomic
+# counter in no fixed order, so nearly every CLAS gets a new address); "thread": active-list
+# order, counting only those whose offset changed; "address": address order (every move goes
+# down, only what lies above a hole moves).
+COMPACTION_ORDERS = ("race", "thread", "address")
+# The CLAS part of the adaptive error's load factor with the allocator. "pieces" (the
+# sample's): consumed maximum-size pieces, (reserved - left) / maximum; "allocated": the
+# allocated blocks over the largest buffer. Compaction uses its packed size either way.
+CLAS_LOADS = ("pieces", "allocated")
+CLAS_HEADROOM_TASKS = 3  # the sample's task slots per kind: the growth headroom is 3 x max_loads
 STAGE1_TRIES, STAGE1_GROWTH = 16, 1  # a group alone: its size, then up to 15 more, +1 each
 BATCH_TRIES, BATCH_GROWTH = 8, 32  # a batch of groups: its size, then 7 more, +32 each
 
@@ -142,8 +163,12 @@ class ClasStatic:
       max_allocation  units of the largest group allocation (worst cluster x clusters per group)
       max_blocks      the CLAS buffer's largest size (its capacity), in blocks
       grow_blocks     a growth step, in blocks
-      initial_blocks  the reserved size at the start (grown to hold the persistent groups)
+      initial_blocks  the reserved size at the start (grown to hold the persistent groups;
+                      compaction with "ahead" growth: max_blocks)
       worst_blocks    the worst-case size of one cluster's CLAS, in blocks
+      growth          "ahead" or "on_demand" (CLAS_GROWTH)
+      compaction_order  "race", "thread" or "address" (COMPACTION_ORDERS)
+      load            the adaptive load factor's CLAS part: "pieces" or "allocated" (CLAS_LOADS)
     """
 
     scheme: str
@@ -154,6 +179,14 @@ class ClasStatic:
     grow_blocks: int
     initial_blocks: int
     worst_blocks: int
+    growth: str = "ahead"
+    compaction_order: str = "race"
+    load: str = "pieces"
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("growth", CLAS_GROWTH), ("compaction_order", COMPACTION_ORDERS), ("load", CLAS_LOADS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"ClasStatic: {name} must be one of {allowed}, got {getattr(self, name)!r}")
 
     @property
     def max_units(self) -> int:
@@ -175,6 +208,11 @@ class ClasStatic:
     def pieces_per_sector(self) -> int:
         """Maximum-size pieces an empty sector yields."""
         return self.sector_units // self.max_allocation
+
+    def pieces_of(self, blocks):
+        """Maximum-size pieces of the whole sectors of a buffer of `blocks` (the sample's
+        "max-sized" slots of an effective layout)."""
+        return (blocks // self.sector_blocks) * self.pieces_per_sector
 
 
 @pytree_dataclass
@@ -255,6 +293,8 @@ def clas_static(config, tables_np) -> ClasStatic | None:
     initial = config.clas_initial_bytes // CLAS_BLOCK_BYTES
     persistent_need = _persistent_extent(tables_np, config.clas_scheme, unit_blocks, sector_units)
     step = config.clas_grow_bytes // CLAS_BLOCK_BYTES
+    if config.clas_scheme == "compaction" and config.clas_growth == "ahead":
+        initial = max_blocks  # the sample reserves the whole maximum for compaction
     while initial < persistent_need and initial < max_blocks:
         initial = min(max_blocks, initial + step)
     if persistent_need > max_blocks:
@@ -271,6 +311,9 @@ def clas_static(config, tables_np) -> ClasStatic | None:
         grow_blocks=step,
         initial_blocks=initial,
         worst_blocks=worst_blocks,
+        growth=config.clas_growth,
+        compaction_order=config.compaction_order,
+        load=config.clas_load,
     )
 
 
@@ -722,6 +765,32 @@ def compaction_pack(clas: ClasState):
     return dataclasses.replace(clas, offset=new, alloc_blocks=end), moved
 
 
+def compaction_pack_active(clas: ClasState, active, active_count, active_pos, race: bool):
+    """Pack the surviving active CLAS in active-list order (the order of the sample's
+    threads, one per old active group), after the persistent ones, which stay where they are
+    (from block 0). Entries of the list without a CLAS (this task's new groups, placed after
+    the traversal) are skipped.
+
+    Moved: `race` counts every surviving active CLAS (the sample's threads take new
+    addresses from an atomic counter in no fixed order, so an address hardly ever stays the
+    same); otherwise only those whose offset changed. Returns (clas, blocks moved)."""
+    R = clas.offset.shape[0]
+    live = jnp.arange(R) < active_count
+    rid = jnp.where(live, active, 0)
+    take = live & (clas.offset[rid] >= 0)
+    sizes = jnp.where(take, clas.alloc[rid], 0)
+    kept = (clas.offset >= 0) & (active_pos < 0)  # persistent: resident outside the active list
+    base = jnp.sum(jnp.where(kept, clas.alloc, 0), dtype=jnp.int32)
+    new_k = base + jnp.cumsum(sizes, dtype=jnp.int32) - sizes
+    offset = clas.offset.at[jnp.where(take, rid, R)].set(new_k, mode="drop")
+    if race:
+        moved = jnp.sum(sizes, dtype=jnp.int32)
+    else:
+        moved = jnp.sum(jnp.where(take & (new_k != clas.offset[rid]), sizes, 0), dtype=jnp.int32)
+    end = base + jnp.sum(sizes, dtype=jnp.int32)
+    return dataclasses.replace(clas, offset=offset, alloc_blocks=end), moved
+
+
 def compaction_append(clas: ClasState, rids, groups, count, tables):
     """New CLAS appended after the packed ones, in load order."""
     n = rids.shape[0]
@@ -746,10 +815,16 @@ def compaction_append(clas: ClasState, rids, groups, count, tables):
 # ----------------------------------------------------------------------------- the frame's CLAS work
 
 
-def clas_before_traversal(clas: ClasState, task, tables, resident_group_before, static: ClasStatic):
+def clas_before_traversal(
+    clas: ClasState, task, tables, resident_group_before, static: ClasStatic, active=None, active_count=None,
+    active_pos=None,
+):
     """SPEC 6.3 step 3 for the configured scheme. `resident_group_before` is the resident
-    table's group column before the update (the unloaded ids' groups). Returns (clas, carry
-    for `clas_after_traversal`, stats)."""
+    table's group column before the update (the unloaded ids' groups); `active`,
+    `active_count`, `active_pos` the active list after it (compaction in "race" or "thread"
+    order packs in its order). The buffer size becomes the task's `clas_reserved_blocks` if
+    larger (with "ahead" growth the host sets it every frame, applied task or not). Returns
+    (clas, carry for `clas_after_traversal`, stats)."""
     ct = tables.clas
     urid = task.unload_rid
     nu = task.unload_count
@@ -758,9 +833,15 @@ def clas_before_traversal(clas: ClasState, task, tables, resident_group_before, 
     clas = dataclasses.replace(clas, reserved_blocks=jnp.maximum(clas.reserved_blocks, task.clas_reserved_blocks))
     if static.scheme == "compaction":
         clas = compaction_unload_groups(clas, urid, nu, ublocks)
-        clas, moved = jax.lax.cond(
-            nu > 0, compaction_pack, lambda c: (c, jnp.int32(0)), clas
-        )
+        if static.compaction_order == "address":
+            pack = compaction_pack
+        else:
+            race = static.compaction_order == "race"
+
+            def pack(c):
+                return compaction_pack_active(c, active, active_count, active_pos, race)
+
+        clas, moved = jax.lax.cond(nu > 0, pack, lambda c: (c, jnp.int32(0)), clas)
         return clas, None, {"moved": moved}
     clas = jax.lax.cond(
         nu > 0,

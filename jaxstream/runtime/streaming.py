@@ -18,6 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .clas import (
+    CLAS_GROWTH,
+    CLAS_LOADS,
+    COMPACTION_ORDERS,
     ClasRequest,
     ClasSizeModel,
     ClasStatic,
@@ -57,9 +60,15 @@ __all__ = [
     "AGE_MAX",
     "UNIT_BYTES",
     "REQUEST_BITS",
+    "ADAPTIVE_TIMINGS",
 ]
 
 AGE_MAX = 65535  # 16-bit saturating age
+# When the adaptive error reads its load factor. "before_host" (the sample's): at the start of
+# the frame, from the state the previous frames' host steps left; the configured error is
+# applied first (max(configured, previous)), then the factor, then max(configured, .) again.
+# "after_host": after this frame's host step, the factor applied to the previous value.
+ADAPTIVE_TIMINGS = ("before_host", "after_host")
 UNIT_BYTES = 16  # byte quantities are int32 counts of 16-byte units (2 GiB = 2^27 units)
 # Request lists past their capacity are not errors (the unclamped counters tell the host the
 # true demand); these bits only say it happened. `Request.error_bits` holds the traversal's
@@ -89,6 +98,7 @@ class StreamingConfig:
     async_transfer: bool = False  # upload on a transfer queue: updates wait for their bytes
     transfer_bandwidth: int = 64 << 20  # bytes per frame of the asynchronous transfer queue
     adaptive_error: bool = False  # raise the pixel error under memory pressure (SPEC 6.4)
+    adaptive_timing: str = "before_host"  # when its load factor is read (ADAPTIVE_TIMINGS)
     max_tasks: int = 8  # update tasks waiting to be applied (asynchronous transfer)
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
     ray_tracing: bool = False  # simulate CLAS memory (SPEC 7); off: no CLAS state or pass exists
@@ -96,8 +106,11 @@ class StreamingConfig:
     clas_unit_shift: int = 0  # allocator unit = 128 bytes << shift
     clas_sector_shift: int = 10  # allocator sector = 32 << shift units (allocations never cross one)
     clas_initial_bytes: int = 128 << 20  # CLAS buffer at the start (grown to hold the persistent CLAS)
-    clas_max_bytes: int = 1 << 30  # the CLAS buffer never grows past this
-    clas_grow_bytes: int = 128 << 20  # growth step when the host needs more room
+    clas_max_bytes: int = 2 << 30  # the CLAS buffer never grows past this (the sample's, >= 8 GiB devices)
+    clas_grow_bytes: int = 128 << 20  # growth step
+    clas_growth: str = "ahead"  # "ahead" (the sample's) or "on_demand" (runtime.clas.CLAS_GROWTH)
+    compaction_order: str = "race"  # "race" (the sample's), "thread" or "address" (COMPACTION_ORDERS)
+    clas_load: str = "pieces"  # the adaptive load factor's CLAS part: "pieces" or "allocated" (CLAS_LOADS)
     clas_model: ClasSizeModel = ClasSizeModel()  # CLAS bytes from cluster triangle/vertex counts
     # Frustum culling: raster drops what is out of view; ray tracing keeps out-of-view
     # instances, traversed with `culled_error_scale` (the default of a frame's inputs; traced).
@@ -121,6 +134,10 @@ class StreamingConfig:
         if not isinstance(self.culling, bool):
             raise ValueError(f"StreamingConfig: culling must be True or False, got {self.culling!r}")
         check_culled_error_scale("StreamingConfig", self.culled_error_scale)
+        for name, allowed in (("adaptive_timing", ADAPTIVE_TIMINGS), ("clas_growth", CLAS_GROWTH),
+                              ("compaction_order", COMPACTION_ORDERS), ("clas_load", CLAS_LOADS)):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"StreamingConfig: {name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name, top in (("clas_unit_shift", 8), ("clas_sector_shift", 16)):
             v = getattr(self, name)
             if not isinstance(v, int) or not 0 <= v <= top:
@@ -157,6 +174,7 @@ class StreamingConfig:
             runtime=self.runtime.resolved(),
             clas=clas,
             culling=self.culling_mode,
+            adaptive_timing=self.adaptive_timing,
         )
 
     @property
@@ -194,6 +212,7 @@ class StreamingStatic:
     runtime: RuntimeConfig
     clas: ClasStatic | None = None  # ray tracing only
     culling: str = "off"  # the traversal's culling mode (types.CULLING_MODES)
+    adaptive_timing: str = "before_host"  # ADAPTIVE_TIMINGS
 
 
 @pytree_dataclass
@@ -335,7 +354,7 @@ class UpdateTask:
     load_group: jax.Array  # (max_loads,)
     load_rid: jax.Array
     load_count: jax.Array
-    clas_reserved_blocks: object = None  # ray tracing: the CLAS buffer size from this task on
+    clas_reserved_blocks: object = None  # ray tracing: the CLAS buffer size from this frame on (a floor)
 
 
 def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
@@ -446,7 +465,10 @@ def device_frame(
     state = update_scene(state, task, tables)
     clas_carry = clas_stats = None
     if static.clas is not None:
-        clas, clas_carry, clas_stats = clas_before_traversal(state.clas, task, tables, resident_group_before, static.clas)
+        clas, clas_carry, clas_stats = clas_before_traversal(
+            state.clas, task, tables, resident_group_before, static.clas, state.active, state.active_count,
+            state.resident_active_pos,
+        )  # fmt: skip
         state = dataclasses.replace(state, clas=clas)
     residency = Residency(
         address=state.address,
