@@ -184,9 +184,16 @@ def machine() -> dict:
     }
 
 
+def clas_rules() -> dict:
+    """The CLAS rules the default StreamingConfig runs (recorded with each run)."""
+    c = StreamingConfig()
+    return {"growth": c.clas_growth, "compaction_order": c.compaction_order, "max_bytes": c.clas_max_bytes,
+            "grow_bytes": c.clas_grow_bytes, "initial_bytes": c.clas_initial_bytes}  # fmt: skip
+
+
 def run(args) -> dict:
     info = machine()
-    info.update(frames=args.frames, repeat=args.repeat)
+    info.update(frames=args.frames, repeat=args.repeat, clas_rules=clas_rules())
     print(info, flush=True)
     big = bt.asset("demo100k", 100_000)
     rows = []
@@ -254,6 +261,16 @@ def _verdict(ok) -> str:
     return "pass" if ok else "**FAIL**"
 
 
+def _rules_text(rules) -> str:
+    if not rules:  # runs recorded before the rules were (the earlier defaults)
+        return ("CLAS rules: the earlier ones (growth only when a load needs it, up to 1 GiB, for both schemes; "
+                "compaction packing in address order, counting only the CLAS above a hole): not yet rerun on the "
+                "sample's rules.")  # fmt: skip
+    return (f"CLAS rules: growth {rules['growth']!r} ({rules['initial_bytes'] >> 20} MiB at the start, "
+            f"{rules['grow_bytes'] >> 20} MiB steps, at most {rules['max_bytes'] >> 20} MiB), compaction order "
+            f"{rules['compaction_order']!r}.")  # fmt: skip
+
+
 def render(docs: Path) -> str:
     runs = [json.loads(p.read_text()) for p in sorted(docs.glob("clas_*.json"))]
     runs.sort(key=lambda r: r["machine"]["backend"] != "cpu")
@@ -263,11 +280,11 @@ def render(docs: Path) -> str:
         "Written by `scripts/bench_clas.py` (`--report` re-renders it from the `docs/clas_*.json` present). "
         "Scenes from the streaming benchmark (the cached 100k-triangle demo asset), flown through with "
         "`CameraPath.flythrough` of their bounds, which loads and unloads a lot. Three compiled replays per scene, "
-        "default `StreamingConfig()` (CLAS buffer 128 MiB at the start, growing in 128 MiB steps up to 1 GiB, "
-        "128-byte units, sectors of 32 << 10 units) and budgets: raster only, ray tracing with the persistent "
+        "default `StreamingConfig()` and budgets: raster only, ray tracing with the persistent "
         "allocator, ray tracing with compaction; the three alternated `repeat` times, medians. CLAS sizes come from "
-        "`ClasSizeModel` (docs/clas.md of the design explains it). Moved bytes: existing CLAS moved by compaction's "
-        "packing; both schemes also copy each new CLAS once from its build scratch (built bytes).",
+        "`ClasSizeModel` (docs/design.md explains it). Moved bytes: existing CLAS moved by compaction's "
+        "packing; both schemes also copy each new CLAS once from its build scratch (built bytes). Each run below "
+        "says which CLAS rules it ran (docs/streaming_model.md, last section).",
         "",
     ]
     tgt = ["## Targets", "", "| target | machine | scene | measured | limit | verdict |", "|---|---|---|---|---|---|"]
@@ -278,7 +295,7 @@ def render(docs: Path) -> str:
         body += [
             f"## {m['backend'].upper()}: {m['device_kind']}, {m['cpu']} ({m['cores']} cores), jax {m['jax']}, {m['date']}",
             "",
-            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds.",
+            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds. {_rules_text(m.get('clas_rules'))}",
             "",
             "| scene | variant | compile s | replay s | fps | x raster | loads | unloads | peak allocated | peak reserved "
             "| waste at peak | worst waste | moved total | moved / frame (mean, max) | frames moving | built total "

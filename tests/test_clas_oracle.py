@@ -66,7 +66,8 @@ def assert_same_clas(jx, ref, f):
     assert int(h.seen_alloc) == ref.clas_host.seen_alloc, (f, "host seen_alloc")
 
 
-def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WIDE, static=None, budgets=None):
+def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WIDE, static=None, budgets=None,
+             to_max=True):  # fmt: skip
     """Step the JAX Streamer and the oracle through `n` frames; compare everything every frame.
     `sectors` = (initial, growth step, maximum) in sectors. Returns (JAX history, oracle)."""
     static, budgets = dict(static or {}), dict(budgets or {})
@@ -108,7 +109,8 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
         assert_same_clas(jx, ref, f)
     h = jx.history
     assert h["clas_alloc_failures"].sum() == 0  # the host's guarantee held
-    assert h["clas_reserved_bytes"][-1] == top * sector_bytes  # grown to the maximum
+    if to_max:
+        assert h["clas_reserved_bytes"][-1] == top * sector_bytes  # grown to the maximum
     return h, ref
 
 
@@ -155,6 +157,22 @@ def test_compaction_matches_oracle(scene):
     assert h["clas_moved_bytes"].sum() > 0 and ref.clas.events["packs"] > 5  # packing moved CLAS
     assert h["clas_wasted_bytes"].max() == 0
     assert h["pixel_error"].max() > 1.0  # the CLAS load factor raised the pixel error
+
+
+@pytest.mark.parametrize("scheme", ["allocator", "compaction"])
+def test_earlier_rules_match_oracle(scene, scheme):
+    """The named options that keep the earlier rules: growth only when a load needs it,
+    compaction in address order, the adaptive load read after the host step (allocated
+    blocks for the allocator)."""
+    h, _ = run_both(
+        scene, 50, scheme, sector_shift=5, sectors=(1, 1, 13), to_max=False,
+        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True,
+                    clas_growth="on_demand", compaction_order="address", adaptive_timing="after_host",
+                    clas_load="allocated"),
+        budgets=dict(transfer_bandwidth=8192, loads_per_frame=12),
+    )  # fmt: skip
+    assert h["clas_grow_events"].sum() >= 2 and h["loads_served"].sum() > 50
+    assert h["clas_reserved_bytes"][0] < h["clas_reserved_bytes"][-1]  # compaction too grows on demand
 
 
 # ----------------------------------------------------------------------------- the passes alone

@@ -249,32 +249,43 @@ def test_unloaded_storage_freed_after_latency(unique):
 
 
 def test_adaptive_error(unique):
-    """Under memory pressure the pixel error rises by 1.02 per frame, with room to spare it falls
-    by 0.995 per frame, never below the configured value; the rule holds frame by frame."""
+    """The sample's rule, frame by frame: the load factor is read before the frame's host
+    step (the storage the previous frames left); the configured error is applied first, then
+    under pressure x1.02, with room to spare x0.995, then never below the configured value.
+    Raised mid-run above the adaptive value while overloaded, the configured error comes out
+    x1.02 that very frame."""
     s0 = ReferenceStreamer(unique, **SMALL)
     quarter = int(s0.group_units[~s0.group_persistent].sum()) * 16 // 4
     cam = camera((50.0, 20.0, 40.0))
     eye, ps = cam.position, cam.threshold(1.0)
+    f32 = np.float32
 
     s = ReferenceStreamer(unique, adaptive_error=True, geometry_bytes=quarter, **SMALL)
-    configured, prev, trace = np.float32(1.0), np.float32(1.0), []
+    prev, ema, trace, raised = f32(0.0), f32(0.0), [], None
     for f in range(90):
         if f == 70:
             s.geometry_bytes = 2 << 30  # the pressure goes away
-        st = s.step(eye, ps, 1.0)
-        s.check()
-        ema = s.load_factor_ema
-        if ema > np.float32(0.85):
-            want = np.float32(prev * np.float32(1.02))
-        elif ema < np.float32(0.70):
-            want = np.float32(prev * np.float32(0.995))
-        else:
-            want = prev
+        if raised is None and f >= 40 and ema > f32(0.85):
+            raised, high = f, f32(prev + f32(0.25))  # above the adaptive value
+        configured = f32(1.0) if raised is None else high
+        load = f32(f32(s.storage_units) / f32(s.geometry_bytes // 16))  # before this frame's host step
+        ema = f32(f32(f32(0.95) * ema) + f32(f32(0.05) * load))
+        want = max(configured, prev)
+        if ema > f32(0.85):
+            want = f32(want * f32(1.02))
+        elif ema < f32(0.70):
+            want = f32(want * f32(0.995))
         want = max(configured, want)
-        assert np.float32(st["pixel_error"]) == want == s.pixel_error, f
+        st = s.step(eye, ps, float(configured))
+        s.check()
+        assert s.load_factor_ema == ema, f
+        assert f32(st["pixel_error"]) == want == s.pixel_error, f
+        if f == raised:
+            assert want == f32(configured * f32(1.02))  # not the configured value itself
         prev = want
         trace.append(st["pixel_error"])
     trace = np.array(trace)
+    assert raised is not None and raised < 70
     assert np.all(trace >= 1.0) and trace[:30].max() == 1.0
     top = int(trace.argmax())
     assert trace[top] > 1.3 and 70 <= top < 89 and trace[-1] < trace[top]  # rose, then fell

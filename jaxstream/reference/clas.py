@@ -25,12 +25,17 @@ jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that
   their CLAS at initialization, in global group order from block 0: compaction packed by
   actual size; the allocator by its request in units, moving to the next sector's start
   rather than crossing a sector. The initial buffer grows by whole steps (up to the maximum)
-  until it holds them.
-- The CLAS work of a frame uses the update task applied this frame: the device's buffer size
-  becomes `max(current, the size the host decided for that task)` before anything else.
+  until it holds them. Compaction with "ahead" growth starts with the whole maximum.
+- The CLAS work of a frame: the device's buffer size becomes `max(current, the host's)`
+  before anything else, the host's as it is after this frame's host step with "ahead" growth
+  (every frame), the size decided with the applied task with "on_demand" growth.
 - Compaction, before the traversal: unloaded groups lose their CLAS; when any group was
-  unloaded, every resident CLAS is packed from block 0 in address order (a CLAS moves when
-  its offset changes; "moved" counts its blocks). After the traversal: the new CLAS are
+  unloaded, the CLAS are packed: "address", every resident CLAS from block 0 in address
+  order (a CLAS moves when its offset changes); "race" and "thread", the persistent ones
+  (ids 0..P-1, from block 0) stay and the active list's, in its order after the update
+  (skipping its new groups, which have no CLAS yet), follow one after another; "thread"
+  counts a CLAS as moved when its offset changed, "race" always (the sample's threads race
+  for the new addresses). "moved" counts blocks. After the traversal: the new CLAS are
   appended in the task's load order; one that would end past the buffer fails (and the
   append pointer does not advance for it: with the host's guarantee it never happens).
 - Allocator, before the traversal: unloaded groups clear their bits; when anything is loaded
@@ -57,24 +62,33 @@ jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that
 - The request carries the CLAS status at the end of its frame: allocated, used and reserved
   blocks, `max_sized_left` (0 for compaction) and the groups that found no place; a failure
   sets bit `CLAS_ERROR_BIT` of its error bits.
+- "ahead" growth (allocator; step b, for the request read, before anything else of it and
+  whether or not it is dropped): delta = 0 if the request was made at or after the frame of
+  the last step; left = max(0, its `max_sized_left` + delta - the unseen tasks' loads); when
+  left < 3 x max_loads and the buffer is below its maximum, one step to min(size + step,
+  maximum) (a "clas_grow_event"; delta gains the new sectors' pieces, the step's frame is
+  remembered).
 - The host's guarantee (step b, for each load that fits every other budget, after them in
   the failure order, cause "clas"), with the latest completed request (frame f - L) and the
   tasks it does not see: those still queued and those applied in frames f - L + 1 .. f - 1:
-  - allocator: pieces = the request's `max_sized_left` + (host's buffer size - the
-    request's buffer size) / sector size * (sector units // max_allocation) (grown sectors are
-    empty) - the unseen tasks' loads; a load is served only while this task's served loads
-    are fewer than the pieces (each new group takes at most one maximum-size piece);
+  - allocator: pieces = the request's `max_sized_left` + the growth since it - the unseen
+    tasks' loads, the growth being delta ("ahead") or ("on_demand") (host's buffer size - the
+    request's buffer size) / sector size * (sector units // max_allocation) (grown sectors
+    are empty); a load is served only while this task's served loads are fewer than the
+    pieces (each new group takes at most one maximum-size piece);
   - compaction: room = host's buffer size - the request's allocated blocks - the unseen
     tasks' worst cases; a load is served only if this task's served worst cases plus its own
     fit the room.
-  When it does not hold and the buffer can grow by one step without passing the maximum, the
-  host grows it by one step (a "clas_grow_event"; the pieces gain the new sectors' pieces,
-  the room the step) and checks once more; failing that, the load fails with cause "clas".
-  The host's buffer size is kept even when no task is made; a task carries the size as it is
-  after its loads and the device adopts it when the task is applied.
-- Adaptive error: the load factor is `max(storage / geometry budget, allocated / maximum
-  blocks)` (float32 each), the allocated blocks those of the latest completed request (the
-  last value read while no request completes; 0 at first).
+  "on_demand" growth: when it does not hold and the buffer can grow by one step without
+  passing the maximum, the host grows it by one step (the pieces gain the new sectors'
+  pieces, the room the step) and checks once more; failing that, the load fails with cause
+  "clas". The host's buffer size is kept even when no task is made; a task carries the size
+  as it is after its loads.
+- Adaptive error: the CLAS part of the load factor (`ClasHost.load_factor`) is, for the
+  allocator with "pieces", (the pieces of the host's buffer - the latest request's
+  `max_sized_left`) / the pieces of the maximum buffer, otherwise the latest request's
+  allocated blocks / the maximum blocks (float32 each; the values of the latest request
+  read, 0 before the first).
 - Stats: `clas_used/allocated/wasted/free/reserved/moved/built_bytes`, after the frame
   (free = reserved - allocated; moved and built this frame), `clas_max_sized_left` (allocator:
   the status; compaction: free blocks // the largest allocation in blocks), and

@@ -48,10 +48,13 @@ Readings of the model where its text leaves a choice (the simplest one was taken
 - Budgets above their capacity are clamped: `resident_groups` to R, `resident_clusters` to CS.
   The budgets are plain attributes (in bytes where the name says bytes) and may be changed
   between frames.
-- Adaptive error: `load = float32(storage_units) / float32(max(geometry units, 1))`; the
-  EMA starts at 0 and the pixel error at the configured value; the configured value is the
-  `pixel_error` argument of each `step` (`current = max(configured, current * factor)`; the
-  factor is 1 between 0.70 and 0.85 inclusive). Off: the current pixel error is the argument.
+- Adaptive error: `load = float32(storage_units) / float32(max(geometry units, 1))`, read
+  ("before_host", the default) at the start of the frame, before step a, or ("after_host")
+  after step c; the EMA and the pixel error start at 0; the configured value is the
+  `pixel_error` argument of each `step`; "before_host": `current = max(configured,
+  max(configured, current) * factor)`, "after_host": `current = max(configured, current *
+  factor)` (the factor is 1 between 0.70 and 0.85 inclusive). Off: the current pixel error is
+  the argument.
 - `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
   at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
 
@@ -60,9 +63,10 @@ Ray tracing (`ray_tracing=True`, SPEC 7): the CLAS memory of either scheme ("all
 docstring lists its readings. In the frame: the CLAS work before the traversal runs right
 after the update (with the task applied this frame), the work after it right after the age
 filter; the request carries the CLAS status. In the host's step b the CLAS guarantee is the
-last load check (cause `load_fail_clas`, after the clusters), growing the buffer by one step
-where that lets the load in; the adaptive load factor is the larger of the storage and the
-CLAS one. Ray tracing adds `CLAS_STATS_KEYS` to the stats (CLAS quantities in bytes, like
+last load check (cause `load_fail_clas`, after the clusters), preceded ("ahead" growth, the
+allocator) by the buffer's growth for the request read, or ("on_demand") growing the buffer by
+one step where that lets a load in; the adaptive load factor is the larger of the storage and
+the CLAS one. Ray tracing adds `CLAS_STATS_KEYS` to the stats (CLAS quantities in bytes, like
 the geometry) and bit `CLAS_ERROR_BIT` (a new CLAS found no place) to the error bits; a
 raster-only streamer has none of it, and its behaviour does not depend on the CLAS code.
 

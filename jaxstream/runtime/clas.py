@@ -10,7 +10,8 @@ default), one bit per unit. Offsets stored per resident id are in blocks for bot
 
 The passes, named after the sample's shaders (docs/clas.md gives the exact rules):
 
-  compaction  `compaction_unload_groups` + `compaction_pack`    before the traversal
+  compaction  `compaction_unload_groups` + `compaction_pack_active`
+              (or `compaction_pack`, address order)             before the traversal
               `compaction_append`                                after it
   allocator   `allocator_unload_groups`, `allocator_build_freegaps`,
               `allocator_setup_insertion` + `allocator_freegaps_insert`    before
@@ -19,7 +20,9 @@ The passes, named after the sample's shaders (docs/clas.md gives the exact rules
 Orders where the GPU's are arbitrary (fixed here, and in the NumPy oracle): free pieces are
 binned by size and, within a size, by address; a group takes the lowest-addressed piece of
 a bin; groups are served in the update task's load order; failed groups form batches in
-that order over the whole task (the sample batches within each 32-thread subgroup).
+that order over the whole task (the sample batches within each 32-thread subgroup);
+compaction packs the surviving CLAS in active-list order (the sample's threads race for the
+new addresses; `compaction_order="race"` counts every survivor as moved, as that race does).
 """
 
 from __future__ import annotations
