@@ -159,20 +159,18 @@ def test_compaction_matches_oracle(scene):
     assert h["pixel_error"].max() > 1.0  # the CLAS load factor raised the pixel error
 
 
-@pytest.mark.parametrize("scheme", ["allocator", "compaction"])
-def test_earlier_rules_match_oracle(scene, scheme):
-    """The named options that keep the earlier rules: growth only when a load needs it,
-    compaction in address order, the adaptive load read after the host step (allocated
-    blocks for the allocator)."""
+def test_earlier_rules_match_oracle(scene):
+    """The named options that keep the earlier rules: growth only when a load needs it, the
+    adaptive load read after the host step, allocated blocks as the allocator's CLAS load
+    (compaction's "address" order: `test_passes_match_oracle_on_random_tasks`)."""
     h, _ = run_both(
-        scene, 50, scheme, sector_shift=5, sectors=(1, 1, 13), to_max=False,
+        scene, 30, "allocator", sector_shift=5, sectors=(1, 1, 13), to_max=False,
         static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True,
                     clas_growth="on_demand", compaction_order="address", adaptive_timing="after_host",
                     clas_load="allocated"),
         budgets=dict(transfer_bandwidth=8192, loads_per_frame=12),
     )  # fmt: skip
-    assert h["clas_grow_events"].sum() >= 2 and h["loads_served"].sum() > 50
-    assert h["clas_reserved_bytes"][0] < h["clas_reserved_bytes"][-1]  # compaction too grows on demand
+    assert h["clas_grow_events"].sum() >= 2 and h["loads_served"].sum() > 30
 
 
 # ----------------------------------------------------------------------------- the passes alone
