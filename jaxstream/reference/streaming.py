@@ -218,14 +218,14 @@ class ReferenceStreamer:
         scene,
         *,
         max_groups=65536,
-        max_clusters=1 << 20,
+        max_clusters=None,
         max_loads=128,
         max_unloads=1024,
         latency_frames=2,
         async_transfer=False,
         adaptive_error=False,
         adaptive_timing="before_host",
-        max_tasks=8,
+        max_tasks=3,
         max_traversal_items=1 << 20,
         max_render_clusters=1 << 20,
         loads_per_frame=128,
@@ -253,6 +253,10 @@ class ReferenceStreamer:
         from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
 
         self.max_groups = _check_int("max_groups", max_groups, 1)
+        if max_clusters is None:  # the sample's rule: resident groups x the group size
+            sizes = [a.config.group_clusters for a in scene.assets]
+            sizes += [int(n) for a in scene.assets for n in a.group_cluster_count]
+            max_clusters = self.max_groups * max(sizes)
         self.max_clusters = _check_int("max_clusters", max_clusters, 1)
         self.max_loads = _check_int("max_loads", max_loads, 1)
         self.max_unloads = _check_int("max_unloads", max_unloads, 1)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..lod.config import LodConfig
 from .clas import (
     CLAS_GROWTH,
     CLAS_LOADS,
@@ -53,6 +54,7 @@ __all__ = [
     "SceneTables",
     "scene_tables",
     "device_tables",
+    "group_size",
     "init_state",
     "update_scene",
     "agefilter_groups",
@@ -78,17 +80,25 @@ REQUEST_BITS = {"load_overflow": 1 << 3, "unload_overflow": 1 << 4}
 CLAS_ERROR_BIT = ERROR_BITS["clas_alloc_failed"]
 
 
+# The sample's budgets by device memory: 2048 MiB of geometry and of CLAS with 8 GiB or more,
+# else 1024 MiB of each (`StreamingConfig.sample`). Our defaults are the first pair.
+SAMPLE_BUDGET_MIB = {True: 2048, False: 1024}  # keyed by "8 GiB or more"
+
+
 @dataclass(frozen=True)
 class StreamingConfig:
-    """Streaming settings with the sample's defaults.
+    """Streaming settings with the sample's defaults (docs/design.md lists them, and the
+    sample's value wherever ours differs).
 
     Capacities and switches are static (changing one recompiles); the budgets are only the
     defaults of `StreamingBudgets`, which are traced (a sweep changes them freely, up to the
-    capacities).
+    capacities). `StreamingConfig.sample()` is the sample's own start-up configuration.
     """
 
     max_groups: int = 65536  # resident table capacity (grows to hold the persistent groups)
-    max_clusters: int = 1 << 20  # cluster-slot capacity (grows likewise)
+    # Cluster-slot capacity; None: max_groups x the scene's group size (the most clusters a
+    # group may have, 32 by default: 2^21), as the sample derives it. Grows likewise.
+    max_clusters: int | None = None
     max_loads: int = 128  # load list capacity, and most loads served per request
     max_unloads: int = 1024  # unload list capacity, and most unloads served per request
     transfer_bytes_per_frame: int = 32 << 20  # budget: bytes uploaded per frame
@@ -99,7 +109,7 @@ class StreamingConfig:
     transfer_bandwidth: int = 64 << 20  # bytes per frame of the asynchronous transfer queue
     adaptive_error: bool = False  # raise the pixel error under memory pressure (SPEC 6.4)
     adaptive_timing: str = "before_host"  # when its load factor is read (ADAPTIVE_TIMINGS)
-    max_tasks: int = 8  # update tasks waiting to be applied (asynchronous transfer)
+    max_tasks: int = 3  # update tasks in flight (queued, not yet applied); the sample keeps 3
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
     ray_tracing: bool = False  # simulate CLAS memory (SPEC 7); off: no CLAS state or pass exists
     clas_scheme: str = "allocator"  # "allocator" (persistent bitmap allocator) or "compaction"
@@ -120,6 +130,8 @@ class StreamingConfig:
     def __post_init__(self) -> None:
         for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks"):
             v = getattr(self, name)
+            if name == "max_clusters" and v is None:
+                continue
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"StreamingConfig: {name} must be a positive int, got {v!r}")
         for name in ("transfer_bytes_per_frame", "geometry_bytes", "transfer_bandwidth"):
@@ -143,6 +155,19 @@ class StreamingConfig:
             if not isinstance(v, int) or not 0 <= v <= top:
                 raise ValueError(f"StreamingConfig: {name} must be an int in [0, {top}], got {v!r}")
 
+    @classmethod
+    def sample(cls, device_memory_gib: float = 8.0, ray_tracing: bool = True, **changes) -> "StreamingConfig":
+        """The sample's start-up configuration: its renderer (ray tracing, with the persistent
+        CLAS allocator) and its budgets for a device with `device_memory_gib` of memory (2048
+        MiB of geometry and of CLAS from 8 GiB on, else 1024 MiB of each). `changes` override
+        any field. Every other field already defaults to the sample's value."""
+        if not device_memory_gib > 0:
+            raise ValueError(f"StreamingConfig.sample: device_memory_gib must be positive, got {device_memory_gib!r}")
+        budget = SAMPLE_BUDGET_MIB[device_memory_gib >= 8] << 20
+        values = dict(ray_tracing=ray_tracing, clas_scheme="allocator", geometry_bytes=budget, clas_max_bytes=budget)
+        values.update(changes)
+        return cls(**values)
+
     @property
     def effects(self) -> Effects:
         """The effects this configuration simulates (ray tracing and its CLAS scheme)."""
@@ -152,6 +177,8 @@ class StreamingConfig:
         """The static settings; with a scene's tables, the table capacities are grown to hold
         its persistent groups (SPEC 6.2)."""
         groups, clusters = self.max_groups, self.max_clusters
+        if clusters is None:
+            clusters = groups * group_size(tables)
         clas = None
         if self.ray_tracing:
             if tables is None or tables.clas is None:
@@ -265,6 +292,9 @@ class SceneTables:
       group_level      (G,) int32  LoD level
       group_persistent (G,) bool   top of its DAG: always resident
       clas             ClasTables (ray tracing) or None
+      group_size       int, NumPy tables only (None on the device): the most clusters a group
+                       may have (see `group_size`); the default cluster-slot capacity is
+                       max_groups times this
     """
 
     group_units: jax.Array
@@ -272,6 +302,18 @@ class SceneTables:
     group_level: jax.Array
     group_persistent: jax.Array
     clas: object = None
+    group_size: object = None
+
+
+def group_size(tables: "SceneTables | None") -> int:
+    """The scene's group size: the largest `LodConfig.group_clusters` of its assets, or its
+    largest group if that is larger (the sample's `clusterGroupSize`); `LodConfig`'s default
+    without tables."""
+    if tables is None:
+        return LodConfig().group_clusters
+    if tables.group_size is not None:
+        return int(tables.group_size)
+    return int(np.max(np.asarray(tables.group_clusters), initial=1))
 
 
 def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None" = None) -> SceneTables:
@@ -283,6 +325,7 @@ def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None"
         group_clusters=np.concatenate([a.group_cluster_count for a in scene.assets]).astype(np.int32),
         group_level=np.concatenate([a.group_lod_level for a in scene.assets]).astype(np.int32),
         group_persistent=np.concatenate([a.group_terminal for a in scene.assets]).astype(bool),
+        group_size=max(max(a.config.group_clusters, int(a.group_cluster_count.max(initial=1))) for a in scene.assets),
     )
     if config is not None and config.ray_tracing:
         arrays["clas"] = clas_tables(scene, config.clas_model, config.clas_unit_shift)
