@@ -407,7 +407,7 @@ def test_effects_switch_and_raster_unchanged(scene):
     with pytest.raises(ValueError, match="clas_scheme"):
         StreamingConfig(ray_tracing=True, clas_scheme="buddy")
     hr = js.replay(scene, StreamingConfig(runtime=RT_CAPS, age_threshold=3), cams)
-    assert not any(k.startswith("clas") for k in hr)
+    assert not any(k.startswith("clas") for k in hr) and "warn_clas_groups_left" not in hr
     for scheme in ("allocator", "compaction"):
         cfg = StreamingConfig(
             runtime=RT_CAPS, age_threshold=3, ray_tracing=True, clas_scheme=scheme, clas_max_bytes=256 << 20
@@ -419,6 +419,9 @@ def test_effects_switch_and_raster_unchanged(scene):
             assert np.array_equal(hr[k], h[k]), (scheme, k)
         for k in ("clas_used_bytes", "clas_wasted_bytes", "clas_reserved_bytes", "clas_moved_bytes", "clas_max_sized_left"):
             assert k in h
+        # A roomy buffer: the sample's "few CLAS groups left" never comes on.
+        assert not h["warn_clas_groups_left"].any() and h["clas_groups_left_fraction"].min() > 0.5
+        assert 0 < h["clas_use"].max() < 0.5 and h["clas_budget_bytes"][0] == 256 << 20
         assert h["clas_used_bytes"][0] > 0  # persistent groups have their CLAS from the start
         assert h["clas_alloc_failures"].sum() == 0 and h["load_fail_clas"].sum() == 0
 
@@ -456,6 +459,8 @@ def test_tight_clas_buffer_never_fails_and_replay_matches(scene, scheme):
         t.check()
     assert t.history["load_fail_clas"].sum() > 0
     assert t.history["clas_reserved_bytes"].max() == tiny.clas_max_bytes
+    assert t.history["warn_clas_groups_left"].any()  # the sample would warn: few CLAS groups left
+    chex.assert_tree_all_finite({k: t.history[k] for k in ("clas_use", "clas_groups_left_fraction")})
 
 
 def test_check_names_a_broken_clas_invariant(scene):

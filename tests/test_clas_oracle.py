@@ -7,6 +7,7 @@ from __future__ import annotations
 from functools import partial
 from types import SimpleNamespace
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -116,13 +117,20 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
 
 def assert_buffer_events(h, grows=True):
     """Growth in steps (one a frame at most; none where the maximum is reserved from the
-    start), loads refused for CLAS memory, loads and unloads."""
+    start), loads refused for CLAS memory, loads and unloads; the sample's CLAS statistics
+    (equal to the oracle's every frame) in range, its warning on while the buffer is nearly
+    full."""
     if grows:
         assert h["clas_grow_events"].sum() >= 3 and h["clas_grow_events"].max() == 1
     else:
         assert h["clas_grow_events"].sum() == 0 and np.all(h["clas_reserved_bytes"] == h["clas_reserved_bytes"][-1])
     assert h["load_fail_clas"].sum() > 10
     assert h["loads_served"].sum() > 100 and h["unloads_served"].sum() > 30
+    frac = {k: h[k] for k in ("clas_use", "clas_groups_left_fraction")}
+    chex.assert_tree_all_finite(frac)
+    assert all(np.all((v >= 0) & (v <= 1)) for v in frac.values())
+    assert 0 < h["warn_clas_groups_left"].sum() < h["warn_clas_groups_left"].size
+    assert np.all(h["clas_max_sized_left"] <= h["clas_max_sized_reserved"])
 
 
 def test_allocator_matches_oracle(scene):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-
+import chex
 import numpy as np
 import pytest
 
@@ -61,10 +61,20 @@ def run_both(scene, cams, static: dict, budgets: dict):
     return jax_side.history
 
 
+# The stats the sample shows (uses of budgets, resident triangles) and its warnings: compared
+# with the oracle every frame by `run_both`; here, which warnings were on.
+SAMPLE_FLOATS = ("geometry_use",)
+WARNINGS = ("warn_resident_groups", "warn_geometry_memory")
+
+
 def test_oracle_loose_budgets(scenes):
     # Out to 200 units: the sample metric's errors let the finest levels go only that far out.
     h = run_both(scenes["unique"], moving_cameras(80, far=200.0), {}, dict(age_threshold=6))
     assert h["loads_served"].sum() > 20 and h["unloads_served"].sum() > 5
+    chex.assert_tree_all_finite({k: h[k] for k in SAMPLE_FLOATS})
+    assert 0 < h["geometry_use"].max() < 0.01 and h["resident_triangles"].min() > 0
+    for k in WARNINGS:  # budgets far above the demand: the sample would warn of nothing
+        assert not h[k].any(), k
 
 
 def test_oracle_tight_budgets(scenes):
@@ -79,8 +89,20 @@ def test_oracle_tight_budgets(scenes):
         transfer_bytes_per_frame=int(units.max()) * 16 * 2,
         age_threshold=3,
     )
-    h = run_both(scene, moving_cameras(80), {}, budgets)
+    cams = moving_cameras(80)
+    h = run_both(scene, cams, {}, budgets)
     assert h["load_failures"].sum() > 0 and h["forced_clusters"].sum() > 0
+    chex.assert_tree_all_finite({k: h[k] for k in SAMPLE_FLOATS})
+    # The resident table is the limit that binds: its warning is on exactly while it is full.
+    full = h["host_resident_groups"] >= budgets["resident_groups"]
+    assert 0 < full.sum() < full.size and np.array_equal(h["warn_resident_groups"] == 1, full)
+    # A geometry budget exactly the storage of the first loads served: met at 100%, so the
+    # geometry warning comes on; at 98% it would not (the sample warns from 99%).
+    probe = ReferenceStreamer(scene, **CAPS, **RT)
+    first = next(b for b in (probe.step(c.position, c.threshold(1.0))["geometry_bytes"] for c in cams) if b)
+    g = run_both(scene, cams, {}, dict(geometry_bytes=first, age_threshold=3))
+    assert 0 < g["warn_geometry_memory"].sum() < g["warn_geometry_memory"].size
+    assert g["geometry_use"].max() == 1.0 and not g["warn_resident_groups"].any()
 
 
 def test_oracle_latency_async_and_adaptive(scenes):

@@ -499,6 +499,11 @@ def host_begin(
         "request_error_bits": jnp.where(valid, req.error_bits, 0),
         "transfer_units": jnp.where(make, transfer, 0),
         "geometry_units": storage,
+        "geometry_budget_units": budgets.geometry_units,
+        # The sample's "Resident groups": entries the host has given out, loads on their way
+        # included, against the table budget.
+        "host_resident_groups": groups,
+        "resident_groups_budget": jnp.minimum(group_budget, R),
         "pending_loads": pending,
         "pixel_error": pixel_error,
     }

@@ -34,7 +34,16 @@ from ..scene.camera import Camera
 from .plan import FAIL_CAUSES, HostState, host_begin, init_host
 from .sharding import batch_call
 
-__all__ = ["Streamer", "replay", "replay_chunked", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
+__all__ = [
+    "Streamer",
+    "replay",
+    "replay_chunked",
+    "sweep",
+    "FrameInputs",
+    "frame_inputs",
+    "StreamingError",
+    "WARNINGS",
+]
 
 
 # Any camera: an empty replay takes the shapes and dtypes of its inputs from it.
@@ -126,7 +135,9 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
     requests = jax.tree_util.tree_map(lambda ring, x: ring.at[slot].set(x), carry.host.requests, request)
     host = dataclasses.replace(carry.host, requests=requests)
     rg = state.resident_group
-    resident_clusters = jnp.sum(jnp.where(rg >= 0, tables.group_clusters[jnp.maximum(rg, 0)], 0), dtype=jnp.int32)
+    held = jnp.maximum(rg, 0)
+    resident_clusters = jnp.sum(jnp.where(rg >= 0, tables.group_clusters[held], 0), dtype=jnp.int32)
+    resident_triangles = jnp.sum(jnp.where(rg >= 0, tables.group_triangles[held], 0), dtype=jnp.int32)
     stats = dict(hstats)
     stats.update(
         frame=request.frame,
@@ -138,6 +149,7 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         resident_groups=jnp.sum(rg >= 0, dtype=jnp.int32),
         active_groups=state.active_count,
         resident_clusters=resident_clusters,
+        resident_triangles=resident_triangles,
         rendered_clusters=result.render_count,
         rendered_triangles=result.render_triangles,
         forced_clusters=result.forced_clusters,
@@ -155,8 +167,10 @@ def _clas_stats(c, frame_stats, cs) -> dict:
     b = jnp.int32(128 // UNIT_BYTES)
     if cs.scheme == "allocator":
         left = c.max_sized_left
-    else:  # worst-case groups that still fit the buffer
+        reserved = (c.reserved_blocks // cs.sector_blocks) * cs.pieces_per_sector  # of an empty buffer
+    else:  # worst-case groups that still fit the buffer, and that an empty one would hold
         left = (c.reserved_blocks - c.alloc_blocks) // (cs.max_allocation * cs.unit_blocks)
+        reserved = c.reserved_blocks // (cs.max_allocation * cs.unit_blocks)
     return {
         "clas_used_units": c.used_blocks * b,
         "clas_allocated_units": c.alloc_blocks * b,
@@ -166,6 +180,8 @@ def _clas_stats(c, frame_stats, cs) -> dict:
         "clas_moved_units": frame_stats["moved"] * b,
         "clas_built_units": frame_stats["built"] * b,
         "clas_max_sized_left": left,
+        "clas_max_sized_reserved": reserved,
+        "clas_budget_units": jnp.int32(cs.max_blocks) * b,
         "clas_alloc_failures": frame_stats["failed"],
     }
 
@@ -196,9 +212,21 @@ _host_jit = jax.jit(host_step, static_argnames=("static",), donate_argnums=(0,))
 _device_jit = jax.jit(device_step_packed, static_argnames=("static", "shape"), donate_argnames=("carry",))
 
 
+# The sample's three streaming warnings (the message its viewport shows), each a 0/1 stat per
+# frame: resident groups at 100% of the table, CLAS groups left at most 1% (ray tracing only),
+# geometry memory at 99% or more of its budget. Percentages are truncated to whole numbers
+# first, as the sample does.
+WARNINGS = {
+    "warn_resident_groups": "No resident groups left",
+    "warn_clas_groups_left": "Few CLAS groups left",
+    "warn_geometry_memory": "Little geometry memory left",
+}
+
+
 def finish_stats(raw: dict) -> dict:
     """Device/host scalars (or per-frame arrays) -> the public stats: bytes as int64, the
-    mean delivered error, failure total."""
+    mean delivered error, failure total, the uses of budgets as fractions and the sample's
+    warnings (`WARNINGS`), all on the host from the exact integers."""
     out = {}
     for k, v in raw.items():
         v = np.asarray(v)
@@ -211,6 +239,18 @@ def finish_stats(raw: dict) -> dict:
         else:
             out[k] = v
     out["load_failures"] = sum(out[f"load_fail_{c}"] for c in FAIL_CAUSES if f"load_fail_{c}" in out)
+    # A budget of 0 counts as 1 (no division by zero), as the sample's percentages do.
+    geo = np.maximum(out["geometry_budget_bytes"], 1)
+    out["geometry_use"] = out["geometry_bytes"] / geo
+    out["warn_geometry_memory"] = (100 * out["geometry_bytes"] >= 99 * geo).astype(np.int32)
+    groups = np.maximum(out["resident_groups_budget"].astype(np.int64), 1)
+    out["warn_resident_groups"] = (out["host_resident_groups"] >= groups).astype(np.int32)
+    if "clas_budget_bytes" in out:
+        out["clas_use"] = out["clas_allocated_bytes"] / np.maximum(out["clas_budget_bytes"], 1)
+        pieces = np.maximum(out["clas_max_sized_reserved"].astype(np.int64), 1)
+        left = out["clas_max_sized_left"].astype(np.int64)
+        out["clas_groups_left_fraction"] = left / pieces
+        out["warn_clas_groups_left"] = (100 * left < 2 * pieces).astype(np.int32)
     return out
 
 

@@ -130,6 +130,11 @@ CLAS_STATS_KEYS = (
     "clas_moved_bytes",
     "clas_built_bytes",
     "clas_max_sized_left",
+    "clas_max_sized_reserved",
+    "clas_budget_bytes",
+    "clas_use",
+    "clas_groups_left_fraction",
+    "warn_clas_groups_left",
     "clas_alloc_failures",
     "load_fail_clas",
     "clas_grow_events",
@@ -330,8 +335,12 @@ class ClasDevice:
         free = self.reserved_blocks - self.alloc_blocks
         if s.scheme == "allocator":
             left = self.max_sized_left
+            # the maximum-size pieces of this buffer when empty: each whole sector gives its share
+            sectors = self.reserved_blocks // (s.sector_units * s.unit_blocks)
+            reserved = sectors * s.pieces_per_sector
         else:
             left = free // s.max_allocation_blocks
+            reserved = self.reserved_blocks // s.max_allocation_blocks
         return {
             "clas_used_bytes": self.used_blocks * b,
             "clas_allocated_bytes": self.alloc_blocks * b,
@@ -341,6 +350,8 @@ class ClasDevice:
             "clas_moved_bytes": self.moved * b,
             "clas_built_bytes": self.built * b,
             "clas_max_sized_left": left,
+            "clas_max_sized_reserved": reserved,
+            "clas_budget_bytes": s.max_blocks * b,
             "clas_alloc_failures": self.failed,
         }
 

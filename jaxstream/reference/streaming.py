@@ -130,6 +130,13 @@ STATS_KEYS = (
     "geometry_bytes",
     "resident_groups",
     "resident_clusters",
+    "resident_triangles",
+    "host_resident_groups",
+    "resident_groups_budget",
+    "geometry_budget_bytes",
+    "geometry_use",
+    "warn_resident_groups",
+    "warn_geometry_memory",
     "pending_loads",
     "rendered_clusters",
     "rendered_triangles",
@@ -301,6 +308,11 @@ class ReferenceStreamer:
         self.group_level = np.array(level, dtype=np.int32)
         self.group_persistent = np.array(persistent, dtype=bool)
         self.group_clusters = a.group_link[:, 1].astype(np.int64)
+        # Triangles per group, added up from its clusters (the resident-triangles statistic).
+        self.group_triangles = np.zeros(G, dtype=np.int64)
+        for g in range(G):
+            first, count = int(a.group_link[g, 0]), int(a.group_link[g, 1])
+            self.group_triangles[g] = sum(int(t) for t in a.cluster_link[first : first + count, 1])
         assert self.group_units.size == G
         self.num_persistent = P = int(self.group_persistent.sum())
         self.persistent_clusters = Pc = int(self.group_clusters[self.group_persistent].sum())
@@ -416,6 +428,7 @@ class ReferenceStreamer:
         stats["resident_groups"] = int(np.count_nonzero(self.resident_group >= 0))
         occupied = self.resident_group[self.resident_group >= 0]
         stats["resident_clusters"] = int(self.group_clusters[occupied].sum())
+        stats["resident_triangles"] = int(self.group_triangles[occupied].sum())
 
         # CLAS work before the traversal (unloads; compaction's packing / the allocator's scan).
         if self.clas is not None:
@@ -459,8 +472,26 @@ class ReferenceStreamer:
         )
         stats["loads_requested"] = self.load_count
         stats["unloads_requested"] = unload_count
+        self._sample_warnings(stats)
         self.frame = f + 1
         return stats
+
+    @staticmethod
+    def _sample_warnings(stats: dict) -> None:
+        """The sample's whole-number percentages (truncated, a budget of 0 read as 1) and its
+        three warnings: resident groups at 100%, CLAS groups left at most 1%, geometry at 99%."""
+
+        def pct(used, budget):
+            return (100 * used) // max(budget, 1)
+
+        stats["geometry_use"] = stats["geometry_bytes"] / max(stats["geometry_budget_bytes"], 1)
+        stats["warn_geometry_memory"] = int(pct(stats["geometry_bytes"], stats["geometry_budget_bytes"]) >= 99)
+        stats["warn_resident_groups"] = int(pct(stats["host_resident_groups"], stats["resident_groups_budget"]) >= 100)
+        if "clas_budget_bytes" in stats:
+            left, pieces = stats["clas_max_sized_left"], stats["clas_max_sized_reserved"]
+            stats["clas_use"] = stats["clas_allocated_bytes"] / max(stats["clas_budget_bytes"], 1)
+            stats["clas_groups_left_fraction"] = left / max(pieces, 1)
+            stats["warn_clas_groups_left"] = int(pct(left, pieces) <= 1)
 
     # ------------------------------------------------------------------ host
     def _host_begin(self, f: int, configured: np.float32, stats: dict) -> Task | None:
@@ -513,6 +544,9 @@ class ReferenceStreamer:
         stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
         if clas is not None:
             stats["clas_grow_events"] = clas.grew
+        stats["geometry_budget_bytes"] = _units_floor(self.geometry_bytes) * UNIT_BYTES
+        stats["host_resident_groups"] = self.groups_used
+        stats["resident_groups_budget"] = self._budget_groups()
 
         # c. Apply the head of the queue when due.
         applied = None

@@ -289,6 +289,7 @@ class SceneTables:
 
       group_units      (G,) int32  device size in 16-byte units
       group_clusters   (G,) int32  cluster count
+      group_triangles  (G,) int32  triangle count (the resident-triangles statistic)
       group_level      (G,) int32  LoD level
       group_persistent (G,) bool   top of its DAG: always resident
       clas             ClasTables (ray tracing) or None
@@ -299,6 +300,7 @@ class SceneTables:
 
     group_units: jax.Array
     group_clusters: jax.Array
+    group_triangles: jax.Array
     group_level: jax.Array
     group_persistent: jax.Array
     clas: object = None
@@ -323,6 +325,7 @@ def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None"
     arrays = dict(
         group_units=units,
         group_clusters=np.concatenate([a.group_cluster_count for a in scene.assets]).astype(np.int32),
+        group_triangles=np.concatenate([a.group_triangle_count for a in scene.assets]).astype(np.int32),
         group_level=np.concatenate([a.group_lod_level for a in scene.assets]).astype(np.int32),
         group_persistent=np.concatenate([a.group_terminal for a in scene.assets]).astype(bool),
         group_size=max(max(a.config.group_clusters, int(a.group_cluster_count.max(initial=1))) for a in scene.assets),
@@ -338,6 +341,7 @@ def device_tables(tables: SceneTables) -> SceneTables:
     return SceneTables(
         group_units=jnp.asarray(tables.group_units),
         group_clusters=jnp.asarray(tables.group_clusters),
+        group_triangles=jnp.asarray(tables.group_triangles),
         group_level=jnp.asarray(tables.group_level),
         group_persistent=jnp.asarray(tables.group_persistent),
         clas=None if tables.clas is None else device_clas_tables(tables.clas),
