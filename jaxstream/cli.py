@@ -154,6 +154,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from .runtime import RuntimeConfig
     from .runtime.streaming import StreamingConfig
 
+    if args.ray_tracing and not (args.clas_mb >= 128 and args.clas_mb % 4 == 0):
+        raise ValueError(
+            f"--clas-mb must be a multiple of 4 (one allocator sector, MiB) and at least 128 (the CLAS "
+            f"buffer's first size), got {args.clas_mb:g}"
+        )
     scene = _load_scene(args.scene)
     path = path if path is not None else _scene_path(scene)
     config = StreamingConfig(
@@ -165,6 +170,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         async_transfer=args.async_transfer,
         adaptive_error=args.adaptive_error,
         runtime=RuntimeConfig(),
+        ray_tracing=args.ray_tracing is not None,
+        clas_scheme=args.ray_tracing or "allocator",
+        clas_max_bytes=int(args.clas_mb * (1 << 20)),
     )
     cams = path.cameras(args.frames, height=args.height, width=args.width)
     print(
@@ -189,20 +197,28 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     width = max(len(k) for k in summary)
     for k, v in summary.items():
         print(f"  {k:<{width}}  {v}")
+    for line in warning_lines(hist):
+        print(line)
     print(f"{args.frames} frames in {seconds:.1f} s (compiling included); per-frame statistics in {out}/frames.csv, .json")
     return 0
 
 
 def replay_summary(hist: dict, scene) -> dict:
-    """The few numbers a person wants first from a replay."""
+    """The few numbers a person wants first from a replay: what the sample's streaming panel
+    shows (uses of budgets at their peak, with ray tracing the CLAS buffer and the fewest CLAS
+    groups left), and on how many frames each of the sample's warnings was on."""
     import numpy as np
+
+    from .host.streamer import WARNINGS
 
     forced = np.asarray(hist["forced_clusters"])
     nz = np.flatnonzero(forced > 0)
     settled = 0 if nz.size == 0 else int(nz[-1]) + 1
-    return {
+    summary = {
         "peak geometry MiB (active groups)": round(float(np.max(hist["geometry_bytes"])) / (1 << 20), 3),
+        "peak geometry use of budget": f"{100 * float(np.max(hist['geometry_use'])):.1f} %",
         "peak resident groups": int(np.max(hist["resident_groups"])),
+        "peak resident triangles": int(np.max(hist["resident_triangles"])),
         "loads served / requested": f"{int(np.sum(hist['loads_served']))} / {int(np.sum(hist['loads_requested']))}",
         "unloads served / requested": f"{int(np.sum(hist['unloads_served']))} / {int(np.sum(hist['unloads_requested']))}",
         "load failures (transfer, storage, groups, clusters)": ", ".join(
@@ -212,6 +228,34 @@ def replay_summary(hist: dict, scene) -> dict:
         "worst delivered error px": round(float(np.max(hist["delivered_error_max_px"])), 3),
         "mean rendered triangles": int(np.mean(hist["rendered_triangles"])),
     }
+    if "clas_use" in hist:  # ray tracing
+        left = np.asarray(hist["clas_max_sized_left"])
+        worst = int(np.argmin(hist["clas_groups_left_fraction"]))  # the frame nearest the warning
+        summary["peak CLAS MiB (allocated)"] = round(float(np.max(hist["clas_allocated_bytes"])) / (1 << 20), 3)
+        summary["peak CLAS use of budget"] = f"{100 * float(np.max(hist['clas_use'])):.1f} %"
+        share = 100 * float(hist["clas_groups_left_fraction"][worst])
+        summary["fewest CLAS groups left"] = f"{int(left[worst])} ({share:.1f} % of the buffer's)"
+        summary["CLAS load failures"] = int(np.sum(hist["load_fail_clas"]))
+    for key, message in WARNINGS.items():
+        if key in hist:
+            summary[f"frames warning: {message}"] = int(np.sum(hist[key]))
+    return summary
+
+
+def warning_lines(hist: dict) -> list[str]:
+    """One line per warning of the sample that was on during the replay, as its viewport words
+    it, with the frames it was on."""
+    import numpy as np
+
+    from .host.streamer import WARNINGS
+
+    lines = []
+    for key, message in WARNINGS.items():
+        on = np.flatnonzero(np.asarray(hist.get(key, ())))
+        if on.size:
+            frames = len(hist[key])
+            lines.append(f"WARNING: Streaming: {message}: on {on.size} of {frames} frames (first at frame {int(on[0])})")
+    return lines
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -259,6 +303,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--latency", type=int, default=2, help="frames between a request and the host reading it")
     r.add_argument("--async-transfer", action="store_true")
     r.add_argument("--adaptive-error", action="store_true")
+    r.add_argument("--ray-tracing", choices=("allocator", "compaction"),
+                   help="also simulate the CLAS memory of ray tracing, with this scheme (default: raster only)")  # fmt: skip
+    r.add_argument("--clas-mb", type=float, default=2048.0, help="CLAS budget with --ray-tracing (default 2 GiB)")
     r.add_argument("--height", type=int, default=1080)
     r.add_argument("--width", type=int, default=1920)
     r.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -109,7 +109,17 @@ def test_preview_and_replay_on_a_saved_asset(tmp_path, capsys):
     assert max(int(r["geometry_bytes"]) for r in rows) <= 0.05 * (1 << 20)
     frames = json.loads((out / "frames.json").read_text())
     assert len(frames["loads_served"]) == 12
-    assert json.loads((out / "summary.json").read_text())["peak resident groups"] >= 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["peak resident groups"] >= 1
+    # What the sample's streaming panel shows, and its warnings counted over the frames.
+    assert summary["peak resident triangles"] == max(frames["resident_triangles"]) > 0
+    assert "peak geometry use of budget" in text
+    for key, message in (("warn_resident_groups", "No resident groups left"),
+                         ("warn_geometry_memory", "Little geometry memory left")):  # fmt: skip
+        on = sum(frames[key])
+        assert summary[f"frames warning: {message}"] == on
+        assert (f"WARNING: Streaming: {message}: on {on} of 12 frames" in text) == (on > 0)
+    assert "warn_clas_groups_left" not in frames  # raster only
 
 
 TWO_PATHS = """# a file as the sample's Save writes it: two paths, the second empty
@@ -155,3 +165,9 @@ def test_path_index_is_checked_before_the_scene_is_loaded(tmp_path, capsys, comm
     with pytest.warns(CameraPathWarning):
         assert path == CameraPath.load(file, 2) and path.num_keyframes == 2 and not path.smooth
         assert _chosen_path(_parser().parse_args([command, "--path", str(file)])) == CameraPath.load(file, 0)
+
+
+def test_replay_bad_clas_budget_is_one_line_error(capsys):
+    code = main(["replay", "--ray-tracing", "allocator", "--clas-mb", "100", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--clas-mb" in err and err.count("\n") == 1
