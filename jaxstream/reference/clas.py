@@ -91,8 +91,12 @@ jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that
   read, 0 before the first).
 - Stats: `clas_used/allocated/wasted/free/reserved/moved/built_bytes`, after the frame
   (free = reserved - allocated; moved and built this frame), `clas_max_sized_left` (allocator:
-  the status; compaction: free blocks // the largest allocation in blocks), and
-  `clas_alloc_failures`; from the host `load_fail_clas` and `clas_grow_events` (steps taken).
+  the status; compaction: free blocks // the largest allocation in blocks),
+  `clas_max_sized_reserved` (the same for an empty buffer of the reserved size: its whole
+  sectors times the pieces of an empty sector; compaction: reserved blocks // the largest
+  allocation), `clas_budget_bytes` (the maximum) and `clas_alloc_failures`; from the host
+  `load_fail_clas` and `clas_grow_events` (steps taken). The streaming oracle adds the
+  sample's `clas_use`, `clas_groups_left_fraction` and `warn_clas_groups_left` from these.
 """
 
 from __future__ import annotations

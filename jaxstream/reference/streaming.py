@@ -55,6 +55,13 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   max(configured, current) * factor)`, "after_host": `current = max(configured, current *
   factor)` (the factor is 1 between 0.70 and 0.85 inclusive). Off: the current pixel error is
   the argument.
+- The sample's panel: `resident_triangles` (after the update, like `resident_groups`),
+  `host_resident_groups` (`groups_used` after step b: the host's count, as the sample's),
+  `resident_groups_budget` (clamped to R), `geometry_budget_bytes` (floor units x 16);
+  `geometry_use` and, with ray tracing, `clas_use` and `clas_groups_left_fraction` are
+  Python float quotients (a zero divisor read as 1); the warnings compare the sample's
+  truncated percentages `(100 * used) // max(budget, 1)` with 100 (resident groups, at
+  least), 1 (CLAS groups left, at most) and 99 (geometry, at least).
 - `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
   at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
 
