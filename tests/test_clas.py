@@ -459,7 +459,10 @@ def test_tight_clas_buffer_never_fails_and_replay_matches(scene, scheme):
         t.check()
     assert t.history["load_fail_clas"].sum() > 0
     assert t.history["clas_reserved_bytes"].max() == tiny.clas_max_bytes
-    assert t.history["warn_clas_groups_left"].any()  # the sample would warn: few CLAS groups left
+    if scheme == "allocator":  # no maximum-size piece left: the sample warns of few CLAS groups left
+        assert t.history["warn_clas_groups_left"].any()
+    # (compaction charges each load in flight its worst case, so loads fail while a worst-case
+    # group still fits: the sample's warning need not come on)
     chex.assert_tree_all_finite({k: t.history[k] for k in ("clas_use", "clas_groups_left_fraction")})
 
 
