@@ -87,12 +87,14 @@ def test_defaults_are_the_samples(scene):
     # The oracle's defaults are the same.
     ref = ReferenceStreamer(scene)
     assert (ref.R, ref.CS, ref.max_tasks) == (static.max_groups, static.max_clusters, c.max_tasks)
-    # The sample at start-up: ray tracing with the allocator, budgets by device memory.
+    # The sample at start-up: ray tracing with the allocator, culling, budgets by device memory.
+    assert c.culled_error_scale == 2.0 and not c.culling
     for gib, mib in ((8, 2048), (24, 2048), (4, 1024)):
         s = StreamingConfig.sample(device_memory_gib=gib)
-        assert s.ray_tracing and s.clas_scheme == "allocator"
+        assert s.ray_tracing and s.clas_scheme == "allocator" and s.culling
         assert s.geometry_bytes == s.clas_max_bytes == mib << 20
-        assert dataclasses.replace(s, ray_tracing=False, geometry_bytes=c.geometry_bytes, clas_max_bytes=c.clas_max_bytes) == c
+        back = dict(ray_tracing=False, culling=False, geometry_bytes=c.geometry_bytes, clas_max_bytes=c.clas_max_bytes)
+        assert dataclasses.replace(s, **back) == c  # nothing else differs
     assert StreamingConfig.sample(4, geometry_bytes=1 << 20).geometry_bytes == 1 << 20
     with pytest.raises(ValueError, match="device_memory_gib"):
         StreamingConfig.sample(device_memory_gib=0)
@@ -119,12 +121,14 @@ def test_defaults_are_the_samples(scene):
     # The oracle's defaults are the same.
     ref = ReferenceStreamer(scene)
     assert (ref.R, ref.CS, ref.max_tasks) == (static.max_groups, static.max_clusters, c.max_tasks)
-    # The sample at start-up: ray tracing with the allocator, budgets by device memory.
+    # The sample at start-up: ray tracing with the allocator, culling, budgets by device memory.
+    assert c.culled_error_scale == 2.0 and not c.culling
     for gib, mib in ((8, 2048), (24, 2048), (4, 1024)):
         s = StreamingConfig.sample(device_memory_gib=gib)
-        assert s.ray_tracing and s.clas_scheme == "allocator"
+        assert s.ray_tracing and s.clas_scheme == "allocator" and s.culling
         assert s.geometry_bytes == s.clas_max_bytes == mib << 20
-        assert dataclasses.replace(s, ray_tracing=False, geometry_bytes=c.geometry_bytes, clas_max_bytes=c.clas_max_bytes) == c
+        back = dict(ray_tracing=False, culling=False, geometry_bytes=c.geometry_bytes, clas_max_bytes=c.clas_max_bytes)
+        assert dataclasses.replace(s, **back) == c  # nothing else differs
     assert StreamingConfig.sample(4, geometry_bytes=1 << 20).geometry_bytes == 1 << 20
     with pytest.raises(ValueError, match="device_memory_gib"):
         StreamingConfig.sample(device_memory_gib=0)

@@ -158,13 +158,15 @@ class StreamingConfig:
     @classmethod
     def sample(cls, device_memory_gib: float = 8.0, ray_tracing: bool = True, **changes) -> "StreamingConfig":
         """The sample's start-up configuration: its renderer (ray tracing, with the persistent
-        CLAS allocator) and its budgets for a device with `device_memory_gib` of memory (2048
-        MiB of geometry and of CLAS from 8 GiB on, else 1024 MiB of each). `changes` override
-        any field. Every other field already defaults to the sample's value."""
+        CLAS allocator), its frustum culling (on), and its budgets for a device with
+        `device_memory_gib` of memory (2048 MiB of geometry and of CLAS from 8 GiB on, else
+        1024 MiB of each). `changes` override any field. Every other field already defaults to
+        the sample's value."""
         if not device_memory_gib > 0:
             raise ValueError(f"StreamingConfig.sample: device_memory_gib must be positive, got {device_memory_gib!r}")
         budget = SAMPLE_BUDGET_MIB[device_memory_gib >= 8] << 20
-        values = dict(ray_tracing=ray_tracing, clas_scheme="allocator", geometry_bytes=budget, clas_max_bytes=budget)
+        values = dict(ray_tracing=ray_tracing, clas_scheme="allocator", culling=True, geometry_bytes=budget,
+                      clas_max_bytes=budget)  # fmt: skip
         values.update(changes)
         return cls(**values)
 
