@@ -118,8 +118,7 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
 def assert_buffer_events(h, grows=True):
     """Growth in steps (one a frame at most; none where the maximum is reserved from the
     start), loads refused for CLAS memory, loads and unloads; the sample's CLAS statistics
-    (equal to the oracle's every frame) in range, its warning on while the buffer is nearly
-    full."""
+    (equal to the oracle's every frame) in range."""
     if grows:
         assert h["clas_grow_events"].sum() >= 3 and h["clas_grow_events"].max() == 1
     else:
@@ -129,7 +128,7 @@ def assert_buffer_events(h, grows=True):
     frac = {k: h[k] for k in ("clas_use", "clas_groups_left_fraction")}
     chex.assert_tree_all_finite(frac)
     assert all(np.all((v >= 0) & (v <= 1)) for v in frac.values())
-    assert 0 < h["warn_clas_groups_left"].sum() < h["warn_clas_groups_left"].size
+    assert not h["warn_clas_groups_left"].all()
     assert np.all(h["clas_max_sized_left"] <= h["clas_max_sized_reserved"])
 
 
@@ -165,6 +164,8 @@ def test_compaction_matches_oracle(scene):
     assert h["clas_moved_bytes"].sum() > 0 and ref.clas.events["packs"] > 5  # packing moved CLAS
     assert h["clas_wasted_bytes"].max() == 0
     assert h["pixel_error"].max() > 1.0  # the CLAS load factor raised the pixel error
+    # The buffer nearly full: the sample's "few CLAS groups left" on, equal to the oracle's.
+    assert h["warn_clas_groups_left"].any()
 
 
 def test_earlier_rules_match_oracle(scene):

@@ -51,7 +51,7 @@ def streaming_static(cs, max_loads=2, adaptive=False, timing="before_host"):
 def tables():
     one = jnp.ones(G, jnp.int32)
     return SceneTables(
-        group_units=one, group_clusters=one, group_level=jnp.zeros(G, jnp.int32),
+        group_units=one, group_clusters=one, group_triangles=one, group_level=jnp.zeros(G, jnp.int32),
         group_persistent=jnp.zeros(G, bool),
         clas=ClasTables(blocks=32 * one, units=32 * one, worst_blocks=12 * one),
     )  # fmt: skip
