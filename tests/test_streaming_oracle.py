@@ -56,6 +56,12 @@ def run_both(scene, cams, static: dict, budgets: dict):
         host = jax_side.host
         assert np.array_equal(np.asarray(host.in_table), ref.in_table), f
         assert int(host.storage_units) == ref.storage_units, f
+        if host.storage is not None:  # every group stored at the same place
+            got_at = {g: (int(host.storage.g_block[g]), int(host.storage.g_off[g])) for g in ref.storage_handles}
+            assert got_at == {g: (h[0], h[1].offset) for g, h in ref.storage_handles.items()}, f
+            assert int(host.storage.requested) == ref.storage.requested, f
+        if host.ranges is not None:  # and the same cluster ids
+            assert {g: int(host.ranges.g_first[g]) for g in ref.group_first_cluster} == ref.group_first_cluster, f
         rl = jax_side.rendered()
         assert np.array_equal(rl.instance_ids, ref.render_instance), f
     return jax_side.history
@@ -91,3 +97,31 @@ def test_oracle_latency_async_and_adaptive(scenes):
         dict(transfer_bandwidth=4096, loads_per_frame=6, age_threshold=4, geometry_bytes=1 << 15),
     )
     assert h["pending_loads"].max() > 0
+
+
+@pytest.mark.parametrize(
+    "gdiv, cdiv, static",
+    [
+        (2, 1, {}),  # the blocks refuse loads the exact sum would take
+        (1, 3, {}),  # the cluster id ranges fragment
+        (2, 3, dict(storage_model="sum", cluster_ids="count")),  # the exact accounting, as before
+    ],
+    ids=["blocks", "ranges", "sum-count"],
+)
+def test_oracle_storage_models_under_pressure(scenes, gdiv, cdiv, static):
+    scene = scenes["unique"]
+    tables = js.Streamer(scene, StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT))).tables
+    units, clusters = np.asarray(tables.group_units), np.asarray(tables.group_clusters)
+    persistent = np.asarray(tables.group_persistent)
+    budgets = dict(
+        geometry_bytes=int(units[~persistent].sum()) * 16 // gdiv,
+        resident_clusters=int(clusters.sum()) // cdiv,
+        age_threshold=2,
+    )
+    h = run_both(scene, moving_cameras(90, near=2.0, far=3000.0), dict(max_tasks=3, **static), budgets)
+    assert h["unloads_served"].sum() > 0
+    if not static:
+        key = "storage_refused_ideal_fits" if cdiv == 1 else "clusters_refused_ideal_fits"
+        assert h[key].sum() > 0 and h["refused_ideal_fits"].sum() >= h[key].sum()
+    else:
+        assert "refused_ideal_fits" not in h and h["load_fail_clusters"].sum() > 0

@@ -24,6 +24,7 @@ from ..runtime.streaming import (
     UpdateTask,
 )
 from ..runtime.types import pytree_dataclass
+from . import storage as S
 
 __all__ = ["HostState", "HostClas", "init_host", "host_begin", "empty_request", "FAIL_CAUSES"]
 
@@ -43,6 +44,9 @@ class HostState:
       requests                                  the L requests in flight (Request, batched)
       ema, pixel_error ()  float32              adaptive error (constant when off; the
                                                 pixel error starts at 0, as the sample's)
+      clas                                      HostClas (ray tracing) or None
+      storage                                   storage.BlockStorage (storage_model "blocks") or None
+      ranges                                    storage.ClusterRanges (cluster_ids "ranges") or None
     """
 
     in_table: jax.Array
@@ -68,6 +72,8 @@ class HostState:
     ema: jax.Array
     pixel_error: jax.Array
     clas: object = None  # HostClas (ray tracing)
+    storage: object = None  # BlockStorage (the sample's storage blocks)
+    ranges: object = None  # ClusterRanges (the sample's cluster id ranges)
 
 
 @pytree_dataclass
@@ -149,7 +155,11 @@ def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float =
         ema=jnp.float32(0.0),
         pixel_error=jnp.float32(pixel_error),
         clas=None if static.clas is None else init_host_clas(static),
-    )
+        storage=None if static.storage_model != "blocks" else S.init_block_storage(
+            static.storage_regions, G, Q, L, static.max_unloads),
+        ranges=None if static.cluster_ids != "ranges" else S.init_cluster_ranges(
+            static.cluster_runs, G, static.max_clusters, clusters, persistent),
+    )  # fmt: skip
 
 
 def init_host_clas(static: StreamingStatic) -> HostClas:
@@ -224,13 +234,17 @@ def _clas_room(c, req: Request, pending_loads, pending_worst, static: StreamingS
     return c.reserved_blocks - req.clas.alloc_blocks - pending_worst
 
 
-def _load_factor(storage, c, budgets: StreamingBudgets, static: StreamingStatic):
-    """The adaptive error's load factor: storage over the geometry budget, and with ray
-    tracing the larger of that and the CLAS use (allocator "pieces": consumed maximum-size
-    pieces over those of the largest buffer; otherwise the allocated or packed blocks over
-    the largest buffer). Float32, each quotient rounded once."""
+def _load_factor(storage, c, budgets: StreamingBudgets, static: StreamingStatic, blocks=None):
+    """The adaptive error's load factor: storage over the geometry budget (with the sample's
+    storage blocks, its requested units, refusals included, over the whole blocks the budget
+    allows), and with ray tracing the larger of that and the CLAS use (allocator "pieces":
+    consumed maximum-size pieces over those of the largest buffer; otherwise the allocated or
+    packed blocks over the largest buffer). Float32, each quotient rounded once."""
     f32 = jnp.float32
-    load = storage.astype(f32) / jnp.maximum(budgets.geometry_units, 1).astype(f32)
+    used, top = storage, budgets.geometry_units
+    if blocks is not None:
+        used, top = blocks.requested, S.storage_max_units(blocks, budgets.geometry_units)
+    load = used.astype(f32) / jnp.maximum(top, 1).astype(f32)
     cs = static.clas
     if cs is not None:
         if cs.scheme == "allocator" and cs.load == "pieces":
@@ -276,7 +290,7 @@ def host_begin(
     ema, pixel_error = host.ema, host.pixel_error
     if static.adaptive_error and static.adaptive_timing == "before_host":
         previous = jnp.maximum(jnp.asarray(configured_pixel_error, jnp.float32), host.pixel_error)
-        load = _load_factor(host.storage_units, host.clas, budgets, static)
+        load = _load_factor(host.storage_units, host.clas, budgets, static, host.storage)
         ema, pixel_error = _adaptive(load, host.ema, previous, configured_pixel_error, zero)
 
     # a. Completed updates free the storage of the groups they unloaded.
@@ -284,6 +298,19 @@ def host_begin(
     storage = host.storage_units - jnp.sum(jnp.where(done, host.free_units, 0), dtype=i32)
     free_frame = jnp.where(done, -1, host.free_frame)
     free_units = jnp.where(done, 0, host.free_units)
+    st = host.storage
+    if st is not None:  # the sample's blocks: the completed tasks' unloads, in apply order
+        st = S.storage_begin(st, budgets.geometry_units)
+        order = jnp.argsort(jnp.where(done, host.free_frame, jnp.iinfo(jnp.int32).max), stable=True)
+        flat = lambda x: x[order].reshape(-1)  # noqa: E731
+        freeing = jnp.broadcast_to(done[order][:, None], st.f_size.shape).reshape(-1)
+        st = jax.lax.cond(
+            jnp.any(done),
+            lambda s_: S.storage_free_batch(s_, flat(s_.f_block), flat(s_.f_off), flat(s_.f_size), freeing),
+            lambda s_: s_,
+            st,
+        )
+        st = dataclasses.replace(st, f_size=jnp.where(done[:, None], 0, st.f_size))
 
     # b. The request made L frames ago (the latest completed one).
     slot = f % L
@@ -311,6 +338,11 @@ def host_begin(
     in_table = host.in_table.at[jnp.where(served_u, ug, in_table_size(host))].set(False, mode="drop")
     u_units = jnp.sum(jnp.where(served_u, tables.group_units[ug], 0), dtype=i32)
     u_clusters = jnp.sum(jnp.where(served_u, tables.group_clusters[ug], 0), dtype=i32)
+    if st is not None:  # their allocations travel with the task until it completes
+        (u_block, u_off), _ = _compact((st.g_block[ug], st.g_off[ug]), served_u, static.max_unloads)
+    rs = host.ranges
+    if rs is not None:
+        u_first, u_n = rs.g_first[ug], tables.group_clusters[ug]
 
     # Loads in list order, sequentially (fit checks and the stop rule depend on what came first).
     nl = jnp.where(handle, jnp.minimum(req.load_count, static.max_loads), 0)
@@ -342,20 +374,36 @@ def host_begin(
         return ok | (grow & fits(room)), room, reserved, grow.astype(i32)
 
     def load_one(k, c):
-        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr, worst, room, reserved, grew) = c
+        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr, worst, room, reserved, grew, st, rs,
+         ideal) = c  # fmt: skip
         g = req.load_list[k]
         units = tables.group_units[g]
         ncl = tables.group_clusters[g]
         active = ~stop & (n < budgets.loads_per_frame) & ~in_tab[g]
         ok_t = transfer + units <= budgets.transfer_units
-        ok_s = stor + units <= budgets.geometry_units
+        sum_s = stor + units <= budgets.geometry_units  # the exact sum ("sum"; the ideal of "blocks")
+        count_c = clusters + ncl <= cluster_budget  # the cluster count ("count"; the ideal of "ranges")
+        ok_s, ok_c = sum_s, count_c
+        if st is not None:  # the sample's blocks (tried for every load it looks at)
+            ok_s, found, region, sum_ok = S.storage_find(st, units, budgets.geometry_units)
+        if rs is not None:  # the sample's cluster id ranges
+            ok_c, run = S.ranges_find(rs, ncl, cluster_budget)
         ok_g = (free_ids[n] < R) & (groups < group_budget)
-        ok_c = clusters + ncl <= cluster_budget
         ok_x, room, reserved, g_step = clas_check(g, n, worst, room, reserved, ok_t & ok_s & ok_g & ok_c, active)
         grew = grew + g_step
         fits = ok_t & ok_s & ok_g & ok_c & ok_x
         serve = active & fits
         fail = active & ~fits
+        if st is not None:
+            st = S.storage_commit(st, g, units, found, region, ok_s & active, sum_ok & active, serve)
+        if rs is not None:
+            rs = S.ranges_take(rs, g, run, ncl, serve)
+        others = ok_t & ok_g & ok_x
+        ideal = ideal + jnp.stack([
+            fail & ~ok_s & sum_s & ok_c & others,  # refused by the blocks, the sum would take it
+            fail & ~ok_c & count_c & ok_s & others,  # refused by the ranges, the count would take it
+            fail & sum_s & count_c & others,  # refused, the exact accounting would serve it
+        ]).astype(i32)  # fmt: skip
         cause = jnp.where(~ok_t, 0, jnp.where(~ok_s, 1, jnp.where(~ok_g, 2, jnp.where(~ok_c, 3, 4))))
         fails = fails.at[cause].add(fail.astype(i32))
         if cs is not None:
@@ -383,13 +431,19 @@ def host_begin(
             room,
             reserved,
             grew,
+            st,
+            rs,
+            ideal,
         )
 
     zeros_l = jnp.zeros(static.max_loads, i32)
     c = (in_table, host.host_rid, i32(0), storage, host.groups_used, host.clusters_used, i32(0),
-         budgets.loads_per_frame <= 0, jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0, reserved0, i32(0))  # fmt: skip
+         budgets.loads_per_frame <= 0, jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0, reserved0, i32(0), st, rs,
+         jnp.zeros(3, i32))  # fmt: skip
     (in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, l_group, l_rid, l_worst, _, reserved,
-     grew) = jax.lax.fori_loop(0, nl, load_one, c)  # fmt: skip
+     grew, st, rs, ideal) = jax.lax.fori_loop(0, nl, load_one, c)  # fmt: skip
+    if rs is not None:  # the unloads' cluster ids go back after the loads (the sample's flush)
+        rs = S.ranges_release(rs, u_first, u_n, served_u)
     # The unloads' ids and clusters are released only now, after this task's loads.
     id_free = host.id_free.at[jnp.where(served_u, host.host_rid[ug], R)].set(True, mode="drop")
     id_free = id_free.at[jnp.where(jnp.arange(static.max_loads) < n_load, l_rid, R)].set(False, mode="drop")
@@ -416,9 +470,13 @@ def host_begin(
             q_worst=put(hclas.q_worst, l_worst),
             q_reserved=put(hclas.q_reserved, reserved),
         )
+    if st is not None:
+        st = dataclasses.replace(st, q_block=put(st.q_block, u_block), q_off=put(st.q_off, u_off))
     host = dataclasses.replace(
         host,
         clas=hclas,
+        storage=st,
+        ranges=rs,
         q_unload_group=put(host.q_unload_group, u_group),
         q_unload_rid=put(host.q_unload_rid, u_rid),
         q_unload_count=put(host.q_unload_count, n_unload),
@@ -460,6 +518,17 @@ def host_begin(
     fslot = f % (L + 1)
     free_frame = free_frame.at[fslot].set(jnp.where(apply, f + L, free_frame[fslot]))
     free_units = free_units.at[fslot].set(jnp.where(apply, host.q_unload_units[h], free_units[fslot]))
+    if st is not None:
+        held = jnp.arange(static.max_unloads) < host.q_unload_count[h]
+        sizes = jnp.where(held, tables.group_units[host.q_unload_group[h]], 0)
+        st = host.storage
+        st = dataclasses.replace(
+            st,
+            f_block=st.f_block.at[fslot].set(jnp.where(apply, st.q_block[h], st.f_block[fslot])),
+            f_off=st.f_off.at[fslot].set(jnp.where(apply, st.q_off[h], st.f_off[fslot])),
+            f_size=st.f_size.at[fslot].set(jnp.where(apply, sizes, st.f_size[fslot])),
+        )
+        host = dataclasses.replace(host, storage=st)
     q_head = jnp.where(apply, (h + 1) % Q, h)
     q_size = host.q_size - apply.astype(i32)
     idx = (q_head + jnp.arange(Q)) % Q
@@ -468,7 +537,7 @@ def host_begin(
     # d. Adaptive error at the "after_host" time (traced only when on): from this frame's
     # host state, the factor applied to the previous value.
     if static.adaptive_error and static.adaptive_timing == "after_host":
-        load = _load_factor(storage, host.clas, budgets, static)
+        load = _load_factor(storage, host.clas, budgets, static, st)
         ema, pixel_error = _adaptive(load, host.ema, host.pixel_error, configured_pixel_error, zero)
     elif not static.adaptive_error:
         pixel_error = jnp.asarray(configured_pixel_error, jnp.float32)
@@ -505,6 +574,15 @@ def host_begin(
     if cs is not None:
         stats["load_fail_clas"] = fails[4]
         stats["clas_grow_events"] = grew + grew_ahead
+    if st is not None:
+        stats["geometry_requested_units"] = st.requested
+        stats["geometry_leaked_units"] = st.requested - storage
+        stats["geometry_reserved_units"] = jnp.sum(st.b_created >= 0, dtype=i32) * st.block_units
+        stats["storage_refused_ideal_fits"] = ideal[0]
+    if rs is not None:
+        stats["clusters_refused_ideal_fits"] = ideal[1]
+    if st is not None or rs is not None:
+        stats["refused_ideal_fits"] = ideal[2]
     return host, task, stats
 
 

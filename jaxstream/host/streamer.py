@@ -32,6 +32,7 @@ from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
 from ..scene.camera import Camera
 from .plan import FAIL_CAUSES, HostState, host_begin, init_host
+from .storage import check_storage
 from .sharding import batch_call
 
 __all__ = ["Streamer", "replay", "replay_chunked", "sweep", "FrameInputs", "frame_inputs", "StreamingError"]
@@ -476,6 +477,21 @@ def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | 
             fail("storage used exceeds the geometry budget")
         if int(h.groups_used) > static.max_groups:
             fail("the resident table is over capacity")
+    if h.storage is not None:
+        st = h.storage
+        size_of = t.group_units
+        queued_allocs = [(int(st.q_block[q, k]), int(st.q_off[q, k]), int(size_of[h.q_unload_group[q, k]]))
+                         for q in queued[q_live] for k in range(int(h.q_unload_count[q]))]  # fmt: skip
+        freeing = [(int(b), int(o), int(z)) for b, o, z in zip(st.f_block.reshape(-1), st.f_off.reshape(-1),
+                                                               st.f_size.reshape(-1)) if z > 0]  # fmt: skip
+        check_storage(st, h.in_table, t.group_persistent, size_of, queued_allocs, freeing, fail)
+    if h.ranges is not None:
+        rs = h.ranges
+        g = np.flatnonzero(h.in_table)
+        spans = sorted([(int(rs.g_first[x]), int(rs.g_first[x] + t.group_clusters[x])) for x in g]
+                       + [(int(a), int(a + n)) for a, n in zip(rs.run_start, rs.run_len) if n > 0])  # fmt: skip
+        if any(a1 > b0 for (_, a1), (b0, _) in zip(spans, spans[1:])) or sum(b - a for a, b in spans) != static.max_clusters:
+            fail("cluster ids: the in-table groups' ranges and the free runs do not tile the id space")
     if static.clas is not None:
         check_clas(s, t, static.clas, last, fail)
 

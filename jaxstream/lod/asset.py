@@ -178,8 +178,37 @@ class LodAsset:
 
     @property
     def group_persistent(self) -> np.ndarray:
-        """Groups that are always resident when streaming: the top of the DAG."""
-        return self.group_terminal
+        """Groups that are always resident when streaming (`persistent_groups("root")`)."""
+        return self.persistent_groups()[0]
+
+    def persistent_groups(self, rule: str = "root") -> tuple[np.ndarray, str]:
+        """The groups streaming keeps resident, and why: ((G,) bool, reason).
+
+        "root" (the sample's rule): the single group of the last level, when that level is
+        one group holding one cluster; every other group streams, terminal ones included.
+        An asset that does not end so (reduction stopped at several clusters) keeps all its
+        terminal groups instead, as "terminal" does for every asset (the sample's builder
+        always ends in one cluster and would refuse such an asset)."""
+        if rule not in ("root", "terminal"):
+            raise ValueError(f"persistent_groups: rule must be 'root' or 'terminal', got {rule!r}")
+        terminal = self.group_terminal.copy()
+        if self.num_groups == 0:
+            return terminal, "no groups"
+        last = np.flatnonzero(self.group_lod_level == self.group_lod_level.max())
+        single = last.size == 1 and int(self.group_cluster_count[last[0]]) == 1
+        if rule == "root" and single:
+            mask = np.zeros(self.num_groups, bool)
+            mask[last[0]] = True
+            return mask, "the last level's only group, one cluster (the sample's rule)"
+        levels = sorted({int(x) for x in self.group_lod_level[terminal]})
+        why = f"{int(terminal.sum())} terminal groups (levels {', '.join(map(str, levels))})"
+        if rule == "terminal":
+            return terminal, why + ": every terminal group (persistent='terminal')"
+        clusters = int(self.group_cluster_count[last].sum())
+        return terminal, (
+            why + f": the last level has {last.size} group(s) and {clusters} cluster(s), not one cluster, "
+            "so every terminal group stays resident (the sample's rule needs one root cluster)"
+        )
 
     def cluster_triangles(self, cluster_ids) -> np.ndarray:
         """The triangles of the given clusters, concatenated in the given order: (k, 3) int32."""

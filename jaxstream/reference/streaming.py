@@ -92,6 +92,7 @@ import numpy as np
 
 from ..lod.select import FLT_MAX, coarse_enough, sphere_in_frustum
 from .clas import CLAS_ERROR_BIT, CLAS_STATS_KEYS, ClasDevice, ClasHost, ClasStatus, clas_settings
+from .offset_allocator import SAMPLE_BLOCK_UNITS, BlockStorage, IdRanges
 
 __all__ = [
     "ReferenceStreamer",
@@ -101,6 +102,8 @@ __all__ = [
     "STATS_KEYS",
     "CLAS_STATS_KEYS",
     "CLAS_ERROR_BIT",
+    "BLOCK_STATS_KEYS",
+    "RANGE_STATS_KEYS",
     "UNIT_BYTES",
 ]
 
@@ -143,6 +146,18 @@ STATS_KEYS = (
 )
 
 
+# storage_model="blocks" adds these stats; cluster_ids="ranges" the second set (and the last
+# key of the first: loads refused that the exact accounting would have served).
+BLOCK_STATS_KEYS = (
+    "geometry_requested_bytes",
+    "geometry_leaked_bytes",
+    "geometry_reserved_bytes",
+    "storage_refused_ideal_fits",
+    "refused_ideal_fits",
+)
+RANGE_STATS_KEYS = ("clusters_refused_ideal_fits", "refused_ideal_fits")
+
+
 @dataclass
 class Request:
     """What the device hands to the host at the end of frame `frame`."""
@@ -166,6 +181,7 @@ class Task:
     loads: list = field(default_factory=list)
     transfer_units: int = 0
     free_units: int = 0  # storage of its unloads, freed at apply + L
+    free_handles: list = field(default_factory=list)  # storage_model "blocks": their allocations
     clas_worst: int = 0  # ray tracing: worst-case CLAS blocks of its loads
     clas_reserved: int = 0  # ray tracing: the CLAS buffer size (blocks) the host decided with it
 
@@ -188,6 +204,17 @@ def _metric_distance(sphere, eye, w, s, near):
         dx, dy, dz = eye[0] - wx, eye[1] - wy, eye[2] - wz
         dist_centre = np.sqrt((dx * dx + dy * dy) + dz * dz)
         return np.maximum(near, dist_centre - r * s)
+
+
+def _persistent_of(asset, rule) -> list:
+    """Per group of the asset: persistent? "root": only the group of the highest level when
+    that level is one group of one cluster; otherwise (and for "terminal") every terminal group."""
+    levels = [int(x) for x in asset.group_lod_level]
+    top = max(levels, default=0)
+    last = [g for g, level in enumerate(levels) if level == top]
+    if rule == "root" and len(last) == 1 and int(asset.group_cluster_count[last[0]]) == 1:
+        return [g == last[0] for g in range(len(levels))]
+    return [bool(x) for x in asset.group_terminal]
 
 
 def _check_int(name, value, low):
@@ -249,6 +276,9 @@ class ReferenceStreamer:
         clas_model=None,
         culling=False,
         culled_error_scale=2.0,
+        storage_model="blocks",
+        cluster_ids="ranges",
+        persistent="root",
     ):
         from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
 
@@ -288,14 +318,21 @@ class ReferenceStreamer:
         self.cluster_sphere = np.concatenate([asset.cluster_sphere for asset in scene.assets]).astype(f32)
         self.num_groups = G = int(a.group_link.shape[0])
         self.num_instances = int(a.instance_geometry.shape[0])
-        units, level, persistent = [], [], []
+        if storage_model not in ("blocks", "sum"):
+            raise ValueError(f"ReferenceStreamer: storage_model must be 'blocks' or 'sum', got {storage_model!r}")
+        if cluster_ids not in ("ranges", "count"):
+            raise ValueError(f"ReferenceStreamer: cluster_ids must be 'ranges' or 'count', got {cluster_ids!r}")
+        if persistent not in ("root", "terminal"):
+            raise ValueError(f"ReferenceStreamer: persistent must be 'root' or 'terminal', got {persistent!r}")
+        self.storage_model, self.cluster_ids, self.persistent = storage_model, cluster_ids, persistent
+        units, level, keep = [], [], []
         for asset in scene.assets:
             units.extend(_units_ceil(b) for b in asset.group_bytes)
             level.extend(int(x) for x in asset.group_lod_level)
-            persistent.extend(bool(x) for x in asset.group_terminal)
+            keep.extend(_persistent_of(asset, persistent))
         self.group_units = np.array(units, dtype=np.int64)
         self.group_level = np.array(level, dtype=np.int32)
-        self.group_persistent = np.array(persistent, dtype=bool)
+        self.group_persistent = np.array(keep, dtype=bool)
         self.group_clusters = a.group_link[:, 1].astype(np.int64)
         assert self.group_units.size == G
         self.num_persistent = P = int(self.group_persistent.sum())
@@ -354,8 +391,25 @@ class ReferenceStreamer:
         self.storage_units = 0
         self.clusters_used = Pc
         self.groups_used = P
+        # The sample's storage blocks: the block size is fixed by the budget at the start.
+        self.storage = None
+        self.storage_handles: dict[int, tuple] = {}  # in-table group -> its allocation
+        if storage_model == "blocks":
+            big = [g for g in range(G) if not self.group_persistent[g] and self.group_units[g] >= SAMPLE_BLOCK_UNITS]
+            if big:
+                raise ValueError(f"ReferenceStreamer: storage_model='blocks': group {big[0]} needs 128 MiB or more")
+            self.storage = BlockStorage(min(SAMPLE_BLOCK_UNITS, max(1, _units_floor(self.geometry_bytes))))
+        # The sample's cluster ids: persistent groups first, in group order.
+        self.cluster_pool = None
+        self.group_first_cluster: dict[int, int] = {}
+        if cluster_ids == "ranges":
+            self.cluster_pool = IdRanges(self.CS, Pc)
+            pos = 0
+            for g in np.flatnonzero(self.group_persistent):
+                self.group_first_cluster[int(g)] = pos
+                pos += int(self.group_clusters[g])
         self.task_queue: list[Task] = []
-        self.pending_frees: list[tuple[int, int]] = []  # (complete frame, units)
+        self.pending_frees: list[tuple[int, int, list]] = []  # (complete frame, units, allocations)
         self._last_apply = None  # apply frame of the last task queued
         self._requests: dict[int, Request] = {}
         self.load_factor_ema = f32(0.0)
@@ -401,7 +455,9 @@ class ReferenceStreamer:
             this = np.asarray(frustum, dtype=f32).reshape(6, 4)
             planes = this if self._cull_planes is None else self._cull_planes
             self._cull_planes = this
-        stats = {k: 0 for k in STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())}
+        keys = STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())
+        keys += (BLOCK_STATS_KEYS if self.storage is not None else ()) + (RANGE_STATS_KEYS if self.cluster_pool else ())
+        stats = dict.fromkeys(keys, 0)
 
         # 1. Host begin.
         self.applied_task = self._host_begin(f, f32(pixel_error), stats)
@@ -466,11 +522,13 @@ class ReferenceStreamer:
             self._adapt(configured, max(configured, self.pixel_error))
         # a. Completed updates free their unloaded storage.
         still = []
-        for complete, units in self.pending_frees:
+        for complete, units, handles in self.pending_frees:
             if complete <= f:
                 self.storage_units -= units
+                for handle in handles:
+                    self.storage.free(handle)
             else:
-                still.append((complete, units))
+                still.append((complete, units, handles))
         self.pending_frees = still
 
         # b. The request of frame f - L.
@@ -504,11 +562,15 @@ class ReferenceStreamer:
                     self._last_apply = task.apply
                     self.task_queue.append(task)
                     if task.free_units:
-                        self.pending_frees.append((task.apply + L, task.free_units))
+                        self.pending_frees.append((task.apply + L, task.free_units, task.free_handles))
                     self.last_task = task
         stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
         if clas is not None:
             stats["clas_grow_events"] = clas.grew
+        if self.storage is not None:
+            stats["geometry_requested_bytes"] = self.storage.requested * UNIT_BYTES
+            stats["geometry_leaked_bytes"] = (self.storage.requested - self.storage_units) * UNIT_BYTES
+            stats["geometry_reserved_bytes"] = len(self.storage.active) * self.storage.block_units * UNIT_BYTES
 
         # c. Apply the head of the queue when due.
         applied = None
@@ -529,7 +591,11 @@ class ReferenceStreamer:
     def _adapt(self, configured: np.float32, current: np.float32) -> None:
         """One step of the adaptive error from the host state as it is now, `current` the
         value the factor applies to."""
-        load = f32(f32(self.storage_units) / f32(max(_units_floor(self.geometry_bytes), 1)))
+        used, top = self.storage_units, _units_floor(self.geometry_bytes)
+        if self.storage is not None:  # the sample's: requested units (refusals included) over whole blocks
+            bu = self.storage.block_units
+            used, top = self.storage.requested, top // bu * bu
+        load = f32(f32(used) / f32(max(top, 1)))
         if self.clas_host is not None:  # CLAS use counts too
             load = max(load, self.clas_host.load_factor())
         self.load_factor_ema = f32(f32(f32(0.95) * self.load_factor_ema) + f32(f32(0.05) * load))
@@ -565,43 +631,76 @@ class ReferenceStreamer:
             task.unloads.append((int(g), int(self.host_rid[g])))
             self.host_rid[g] = -1
             task.free_units += int(self.group_units[g])
+            if self.storage is not None:
+                task.free_handles.append(self.storage_handles.pop(int(g)))
 
         # Loads in list order.
         transfer_budget = _units_floor(self.transfer_bytes_per_frame)
         storage_budget = _units_floor(self.geometry_bytes)
         if clas is not None:
             clas.begin_loads(request, self.task_queue)
+        storage, pool = self.storage, self.cluster_pool
+        if storage is not None:
+            counts["storage_refused_ideal_fits"] = counts["refused_ideal_fits"] = 0
+        if pool is not None:
+            counts["clusters_refused_ideal_fits"] = counts["refused_ideal_fits"] = 0
         for g in request.loads[: min(request.load_count, self.max_loads)]:
             if len(task.loads) >= self.loads_per_frame:
                 break
             if self.in_table[g]:
                 continue
+            g = int(g)
             units, n = int(self.group_units[g]), int(self.group_clusters[g])
-            if task.transfer_units + units > transfer_budget:
-                cause = "load_fail_transfer"
-            elif self.storage_units + units > storage_budget:
-                cause = "load_fail_storage"
-            elif not self._free or self.groups_used >= self._budget_groups():
-                cause = "load_fail_groups"
-            elif self.clusters_used + n > self._budget_clusters():
-                cause = "load_fail_clusters"
-            elif clas is not None and not clas.admit(int(g), len(task.loads), task.clas_worst):
-                cause = "load_fail_clas"
+            # Every check is evaluated (the blocks' allocation is real: it raises the
+            # requested count even when it fails, and is given back when another check fails).
+            ok_t = task.transfer_units + units <= transfer_budget
+            sum_s = self.storage_units + units <= storage_budget
+            handle = None
+            if storage is not None:
+                handle = storage.allocate(units, storage_budget)
+                ok_s = handle is not None
             else:
-                cause = None
+                ok_s = sum_s
+            ok_g = bool(self._free) and self.groups_used < self._budget_groups()
+            count_c = self.clusters_used + n <= self._budget_clusters()
+            ok_c = pool.find(n, self._budget_clusters()) is not None if pool is not None else count_c
+            ok_x = True
+            if clas is not None and ok_t and ok_s and ok_g and ok_c:
+                ok_x = clas.admit(g, len(task.loads), task.clas_worst)
+            elif clas is not None:  # as it stands (no growth for a load refused before it)
+                ok_x = clas._holds(g, len(task.loads), task.clas_worst)
+            cause = None
+            for name, ok in (("transfer", ok_t), ("storage", ok_s), ("groups", ok_g), ("clusters", ok_c),
+                             ("clas", ok_x)):  # fmt: skip
+                if not ok:
+                    cause = "load_fail_" + name
+                    break
             if cause is not None:
                 counts[cause] += 1
+                others = ok_t and ok_g and ok_x
+                if storage is not None:
+                    counts["storage_refused_ideal_fits"] += int(not ok_s and sum_s and ok_c and others)
+                    if handle is not None:
+                        storage.free(handle)
+                if pool is not None:
+                    counts["clusters_refused_ideal_fits"] += int(not ok_c and count_c and ok_s and others)
+                if storage is not None or pool is not None:
+                    counts["refused_ideal_fits"] += int(sum_s and count_c and others)
                 if n < STOP_BELOW_CLUSTERS:
                     break
                 continue
             r = heapq.heappop(self._free)
             self.in_table[g] = True
             self.host_rid[g] = r
-            task.loads.append((int(g), int(r)))
+            task.loads.append((g, int(r)))
             task.transfer_units += units
             self.storage_units += units
             self.groups_used += 1
             self.clusters_used += n
+            if storage is not None:
+                self.storage_handles[g] = handle
+            if pool is not None:
+                self.group_first_cluster[g] = pool.create_range(n, self._budget_clusters())
             if clas is not None:
                 task.clas_worst += self.clas_settings.group_worst[g]
 
@@ -610,6 +709,8 @@ class ReferenceStreamer:
             heapq.heappush(self._free, r)
             self.clusters_used -= int(self.group_clusters[g])
             self.groups_used -= 1
+            if pool is not None:
+                pool.destroy_range(self.group_first_cluster.pop(g), int(self.group_clusters[g]))
         counts["unloads_served"] = len(task.unloads)
         counts["loads_served"] = len(task.loads)
         if clas is not None:
@@ -798,7 +899,7 @@ class ReferenceStreamer:
         need(bool(np.all((self.resident_age >= 0) & (self.resident_age <= AGE_MAX))), "age outside 0..65535")
         # Storage.
         active_units = int(self.group_units[self.in_table & ~self.group_persistent].sum())
-        pending = sum(u for _, u in self.pending_frees)
+        pending = sum(u for _, u, _ in self.pending_frees)
         need(
             self.storage_units == active_units + pending,
             f"storage_units {self.storage_units} != in-table units {active_units} + pending frees {pending}",
@@ -826,6 +927,39 @@ class ReferenceStreamer:
         need(np.unique(used).size == used.size, "two in-table groups share a resident id")
         need(np.intersect1d(free, used).size == 0, "free_ids overlaps used ids")
         need(free.size + used.size == R, f"free ids {free.size} + used ids {used.size} != R {R}")
+        # The sample's storage blocks: each block is its free regions and live allocations.
+        if self.storage is not None:
+            st = self.storage
+            held = [h for _, _, hs in self.pending_frees for h in hs] + [h for t in self.task_queue for h in t.free_handles]
+            need(sorted(self.storage_handles) == [int(g) for g in np.flatnonzero(self.in_table & ~self.group_persistent)],
+                 "storage: the groups with an allocation are not the in-table active ones")  # fmt: skip
+            held += list(self.storage_handles.values())
+            spans = {slot: [] for slot in st.active}
+            for slot, node, size in held:
+                need(slot in spans and node.used and node.size == size, "storage: an allocation outside a live block")
+                spans[slot].append((node.offset, node.offset + size, False))
+            for slot in st.active:
+                spans[slot] += [(o, o + n, True) for o, n in st.slots[slot].free_regions()]
+                pos, prev_free = 0, False
+                for o, e, free in sorted(spans[slot]):
+                    need(o == pos, f"storage: block {slot} has a gap or an overlap at unit {pos}")
+                    need(not (free and prev_free), f"storage: two free regions touch in block {slot}")
+                    pos, prev_free = e, free
+                need(pos == st.block_units, f"storage: block {slot} is not covered to its end")
+            empty = [slot for slot in st.active if st.slots[slot].empty()]
+            need(not empty or len(st.active) == 1, "storage: an empty block is live next to another")
+            need(st.requested >= sum(h[2] for h in held), "storage: requested units below the live allocations")
+        # The sample's cluster ids: in-table groups hold disjoint ranges, the rest is free.
+        if self.cluster_pool is not None:
+            need(sorted(self.group_first_cluster) == [int(g) for g in np.flatnonzero(self.in_table)],
+                 "cluster ids: the groups with a range are not the in-table ones")  # fmt: skip
+            used = sorted((c, c + int(self.group_clusters[g])) for g, c in self.group_first_cluster.items())
+            spans = sorted(used + [(a, b) for a, b in self.cluster_pool.ranges])
+            pos = 0
+            for a, b in spans:
+                need(a >= pos, "cluster ids: two ranges overlap")
+                pos = b
+            need(self.cluster_pool.free_count() + sum(b - a for a, b in used) == self.CS, "cluster ids: ids lost")
         # CLAS memory (ray tracing).
         if self.clas is not None:
             self.clas.check(self.resident_group, need)

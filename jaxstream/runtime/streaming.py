@@ -74,8 +74,29 @@ UNIT_BYTES = 16  # byte quantities are int32 counts of 16-byte units (2 GiB = 2^
 # true demand); these bits only say it happened. `Request.error_bits` holds the traversal's
 # overflow bits (ERROR_BITS), which are errors: detail was dropped.
 REQUEST_BITS = {"load_overflow": 1 << 3, "unload_overflow": 1 << 4}
+STORAGE_MODELS = ("blocks", "sum")
+CLUSTER_IDS = ("ranges", "count")
+PERSISTENT_RULES = ("root", "terminal")
+SAMPLE_BLOCK_UNITS = (128 << 20) // 16  # the sample's storage block, in 16-byte units
+MAX_BLOCKS = 256  # storage blocks at most (32 GiB of 128 MiB blocks): the block table's size
 # A newly loaded group's CLAS found no place: the host's guarantee failed (must never happen).
 CLAS_ERROR_BIT = ERROR_BITS["clas_alloc_failed"]
+
+
+def region_capacity(groups: int, persistent: int, resident: int, tasks: int, latency: int, unloads: int) -> int:
+    """Free regions never outnumber live allocations plus live blocks. Live allocations:
+    in-table groups, plus the unloads of tasks queued or applied but not yet complete
+    (each task's unloads are distinct groups)."""
+    active = max(0, min(resident - persistent, groups - persistent))
+    pending = tasks + latency + 1
+    allocations = min(active + pending * unloads, (groups - persistent) * (pending + 1))
+    return max(allocations, 0) + MAX_BLOCKS + 1
+
+
+def run_capacity(groups: int, persistent: int, resident: int) -> int:
+    """Free runs never outnumber the allocated ranges (in-table groups, persistent ones one
+    range) plus one."""
+    return max(0, min(resident - persistent, groups - persistent)) + 2
 
 
 @dataclass(frozen=True)
@@ -116,6 +137,12 @@ class StreamingConfig:
     # instances, traversed with `culled_error_scale` (the default of a frame's inputs; traced).
     culling: bool = False
     culled_error_scale: float = 2.0
+    # The sample's memory management (docs/streaming_model.md); the exact-sum accounting is
+    # kept as named options: "sum" (storage fits while the active bytes fit the budget) and
+    # "count" (clusters fit while their count fits the budget).
+    storage_model: str = "blocks"  # "blocks": 128 MiB blocks of offset allocators (the sample) | "sum"
+    cluster_ids: str = "ranges"  # "ranges": a contiguous first-fit id range per group (the sample) | "count"
+    persistent: str = "root"  # "root": the last level's single cluster (the sample) | "terminal"
 
     def __post_init__(self) -> None:
         for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks"):
@@ -135,7 +162,9 @@ class StreamingConfig:
             raise ValueError(f"StreamingConfig: culling must be True or False, got {self.culling!r}")
         check_culled_error_scale("StreamingConfig", self.culled_error_scale)
         for name, allowed in (("adaptive_timing", ADAPTIVE_TIMINGS), ("clas_growth", CLAS_GROWTH),
-                              ("compaction_order", COMPACTION_ORDERS), ("clas_load", CLAS_LOADS)):  # fmt: skip
+                              ("compaction_order", COMPACTION_ORDERS), ("clas_load", CLAS_LOADS),
+                              ("storage_model", STORAGE_MODELS), ("cluster_ids", CLUSTER_IDS),
+                              ("persistent", PERSISTENT_RULES)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"StreamingConfig: {name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name, top in (("clas_unit_shift", 8), ("clas_sector_shift", 16)):
@@ -158,10 +187,24 @@ class StreamingConfig:
                 raise ValueError("StreamingConfig.static: ray tracing needs the scene's tables with CLAS sizes "
                                  "(scene_tables(scene, to_device=False, config=config))")  # fmt: skip
             clas = clas_static(self, tables)
+        num_groups, num_persistent = groups, 0
         if tables is not None:
             persistent = np.asarray(tables.group_persistent)
-            groups = max(groups, int(persistent.sum()))
+            num_groups, num_persistent = persistent.size, int(persistent.sum())
+            groups = max(groups, num_persistent)
             clusters = max(clusters, int(np.asarray(tables.group_clusters)[persistent].sum()))
+            big = np.asarray(tables.group_units)[~persistent] >= SAMPLE_BLOCK_UNITS
+            if self.storage_model == "blocks" and np.any(big):
+                raise ValueError(
+                    f"StreamingConfig: storage_model='blocks': group {int(np.flatnonzero(~persistent)[big][0])} "
+                    "needs 128 MiB or more, more than a storage block (the sample would give it a buffer of its own)"
+                )
+        regions = runs = 0
+        if self.storage_model == "blocks":
+            regions = region_capacity(num_groups, num_persistent, groups, self.max_tasks, self.latency_frames,
+                                      self.max_unloads)  # fmt: skip
+        if self.cluster_ids == "ranges":
+            runs = run_capacity(num_groups, num_persistent, groups)
         return StreamingStatic(
             max_groups=groups,
             max_clusters=clusters,
@@ -175,6 +218,10 @@ class StreamingConfig:
             clas=clas,
             culling=self.culling_mode,
             adaptive_timing=self.adaptive_timing,
+            storage_model=self.storage_model,
+            cluster_ids=self.cluster_ids,
+            storage_regions=regions,
+            cluster_runs=runs,
         )
 
     @property
@@ -213,6 +260,10 @@ class StreamingStatic:
     clas: ClasStatic | None = None  # ray tracing only
     culling: str = "off"  # the traversal's culling mode (types.CULLING_MODES)
     adaptive_timing: str = "before_host"  # ADAPTIVE_TIMINGS
+    storage_model: str = "sum"
+    cluster_ids: str = "count"
+    storage_regions: int = 0  # "blocks": free-region slots (a bound: never overflows)
+    cluster_runs: int = 0  # "ranges": free-run slots (a bound likewise)
 
 
 @pytree_dataclass
@@ -263,7 +314,7 @@ class SceneTables:
       group_units      (G,) int32  device size in 16-byte units
       group_clusters   (G,) int32  cluster count
       group_level      (G,) int32  LoD level
-      group_persistent (G,) bool   top of its DAG: always resident
+      group_persistent (G,) bool   always resident (`LodAsset.persistent_groups`)
       clas             ClasTables (ray tracing) or None
     """
 
@@ -277,12 +328,13 @@ class SceneTables:
 def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None" = None) -> SceneTables:
     """The scene's streaming tables; with a ray-tracing `config`, its CLAS sizes too (as
     `ClasTablesNP` when not `to_device`: the static settings read two scalars of it)."""
+    rule = config.persistent if config is not None else "root"
     units = np.concatenate([-(-a.group_bytes.astype(np.int64) // UNIT_BYTES) for a in scene.assets]).astype(np.int32)
     arrays = dict(
         group_units=units,
         group_clusters=np.concatenate([a.group_cluster_count for a in scene.assets]).astype(np.int32),
         group_level=np.concatenate([a.group_lod_level for a in scene.assets]).astype(np.int32),
-        group_persistent=np.concatenate([a.group_terminal for a in scene.assets]).astype(bool),
+        group_persistent=np.concatenate([a.persistent_groups(rule)[0] for a in scene.assets]).astype(bool),
     )
     if config is not None and config.ray_tracing:
         arrays["clas"] = clas_tables(scene, config.clas_model, config.clas_unit_shift)
