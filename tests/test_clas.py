@@ -419,8 +419,29 @@ def test_effects_switch_and_raster_unchanged(scene):
             assert np.array_equal(hr[k], h[k]), (scheme, k)
         for k in ("clas_used_bytes", "clas_wasted_bytes", "clas_reserved_bytes", "clas_moved_bytes", "clas_max_sized_left"):
             assert k in h
-        assert h["clas_used_bytes"][0] > 0  # persistent groups have their CLAS from the start
+        assert h["clas_persistent_bytes"][0] > 0  # the persistent groups' CLAS, in a buffer of their own
         assert h["clas_alloc_failures"].sum() == 0 and h["load_fail_clas"].sum() == 0
+
+
+@pytest.mark.parametrize("scheme", ["allocator", "compaction"])
+def test_persistent_clas_live_outside_the_buffer(scene, scheme):
+    """As the sample's low-detail buffer: the persistent groups' CLAS are counted apart
+    (exactly), the buffer starts empty at its configured size, all its pieces free."""
+    cfg = small_rt(scheme)
+    s = js.Streamer(scene, cfg)
+    c, cs = s.state.clas, s.static.clas
+    assert int(c.alloc_blocks) == 0 and int(c.used_blocks) == 0 and np.all(np.asarray(c.offset) == -1)
+    assert cs.initial_blocks == cfg.clas_initial_bytes // 128
+    model = ClasSizeModel()
+    want = 0
+    ends = np.cumsum([a.num_groups for a in scene.assets])[:-1]
+    for a, keep in zip(scene.assets, np.split(np.asarray(s.tables.group_persistent), ends)):
+        for g in np.flatnonzero(keep):
+            cl = slice(int(a.group_cluster_offset[g]), int(a.group_cluster_offset[g] + a.group_cluster_count[g]))
+            want += int(model.actual_bytes(a.cluster_triangle_count[cl], a.cluster_vertex_count[cl]).sum())
+    assert want > 0 and cs.persistent_blocks * 128 == want
+    if scheme == "allocator":  # every sector of the initial buffer yields its maximum-size pieces
+        assert int(c.max_sized_left) == (cs.initial_blocks // cs.sector_blocks) * cs.pieces_per_sector
 
 
 @pytest.mark.parametrize("scheme", ["allocator", "compaction"])
@@ -443,8 +464,9 @@ def test_tight_clas_buffer_never_fails_and_replay_matches(scene, scheme):
     assert h["clas_reserved_bytes"].max() <= cfg.clas_max_bytes
     if scheme == "compaction":
         assert h["clas_moved_bytes"].sum() > 0 and h["clas_wasted_bytes"].max() == 0
-    else:
-        assert h["clas_wasted_bytes"].max() > 0 and h["clas_moved_bytes"].max() == 0
+    else:  # (the buffer starts empty, without the persistent CLAS: no odd pieces, little waste)
+        assert np.all(h["clas_wasted_bytes"] >= 0) and h["clas_moved_bytes"].max() == 0
+        assert h["clas_used_bytes"].max() > 0
     r = js.replay(scene, cfg, cams)
     for k in h:
         assert np.array_equal(h[k], r[k]), k

@@ -16,7 +16,7 @@ import jaxstream as js
 from jaxstream.lod import LodConfig, build_lod
 from jaxstream.lod import procedural as P
 from jaxstream.reference.clas import CLAS_STATS_KEYS, ClasDevice, ClasSettings
-from jaxstream.reference.streaming import STATS_KEYS, ReferenceStreamer, Task
+from jaxstream.reference.streaming import BLOCK_STATS_KEYS, RANGE_STATS_KEYS, STATS_KEYS, ReferenceStreamer, Task
 from jaxstream.runtime import RuntimeConfig
 from jaxstream.runtime.clas import (
     ClasSizeModel,
@@ -85,7 +85,8 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
     kw.setdefault("unloads_per_frame", config.max_unloads)
     ref = ReferenceStreamer(scene, **kw)
     cs, rs = jx.static.clas, ref.clas_settings
-    for name in ("unit_blocks", "sector_units", "max_allocation", "max_blocks", "grow_blocks", "initial_blocks"):
+    for name in ("unit_blocks", "sector_units", "max_allocation", "max_blocks", "grow_blocks", "initial_blocks",
+                 "persistent_blocks"):  # fmt: skip
         assert getattr(cs, name) == getattr(rs, name), name
     tables = jx.tables.clas
     assert np.array_equal(np.asarray(tables.units), rs.group_units)
@@ -96,7 +97,7 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
         want = ref.step(cam.position, cam.threshold(1.0))
         jx.check()
         ref.check()
-        assert set(want) == set(STATS_KEYS) | set(CLAS_STATS_KEYS)
+        assert set(want) == set(STATS_KEYS) | set(CLAS_STATS_KEYS) | set(BLOCK_STATS_KEYS) | set(RANGE_STATS_KEYS)
         for k, v in want.items():
             if k.startswith("delivered_error"):  # float readbacks (see test_streaming_oracle.py)
                 assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-9), (f, k)

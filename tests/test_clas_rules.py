@@ -201,16 +201,18 @@ def test_growth_modes_trace_only_their_own_rule():
 
 # ----------------------------------------------------------------------------- compaction's order
 
-# Persistent group 0 (6 blocks) at block 0, then A, B, C, D (groups 1-4: 3, 5, 2, 4 blocks)
-# loaded in this order: at 6, 9, 14, 16, active list [A, B, C, D].
+# Persistent group 0 (6 blocks) keeps its CLAS apart (the sample's low-detail buffer); A, B,
+# C, D (groups 1-4: 3, 5, 2, 4 blocks) loaded in this order at 0, 3, 8, 10, active list
+# [A, B, C, D].
 SIZES = (6, 3, 5, 2, 4)
+LOADED = [-1, 0, 3, 8, 10]
 # unloaded group -> the active list after the swap-remove, and per order: new offsets of
-# groups 0..4 (-1: unloaded) and blocks counted as moved
+# groups 0..4 (-1: none in the buffer) and blocks counted as moved
 PACKS = {
-    2: ([1, 4, 3], {"thread": ([0, 6, -1, 13, 9], 4 + 2), "address": ([0, 6, -1, 9, 11], 2 + 4),
-                    "race": ([0, 6, -1, 13, 9], 3 + 4 + 2)}),
-    1: ([4, 2, 3], {"thread": ([0, -1, 10, 15, 6], 4 + 5 + 2), "address": ([0, -1, 6, 11, 13], 5 + 2 + 4),
-                    "race": ([0, -1, 10, 15, 6], 4 + 5 + 2)}),
+    2: ([1, 4, 3], {"thread": ([-1, 0, -1, 7, 3], 4 + 2), "address": ([-1, 0, -1, 3, 5], 2 + 4),
+                    "race": ([-1, 0, -1, 7, 3], 3 + 4 + 2)}),
+    1: ([4, 2, 3], {"thread": ([-1, -1, 4, 9, 0], 4 + 5 + 2), "address": ([-1, -1, 0, 5, 7], 5 + 2 + 4),
+                    "race": ([-1, -1, 4, 9, 0], 4 + 5 + 2)}),
 }  # fmt: skip
 
 
@@ -220,9 +222,10 @@ def test_compaction_packs_in_the_configured_order(order, gone):
     """The sample's threads, one per old active group in active-list order, take new
     addresses from an atomic counter: "race" counts every surviving active CLAS as moved,
     "thread" only those whose offset changed in active-list order, "address" packs by address.
-    Persistent CLAS never move and are never counted."""
+    Persistent CLAS are not in the buffer: never packed, moved or counted."""
     active, want = PACKS[gone]
     offsets, moved = want[order]
+    left = sum(SIZES[1:]) - SIZES[gone]
     # the oracle
     s = ClasSettings(
         scheme="compaction", unit_blocks=1, sector_units=SECTOR, max_allocation=96, max_blocks=4 * SECTOR,
@@ -233,18 +236,18 @@ def test_compaction_packs_in_the_configured_order(order, gone):
     task = Task(made=0, apply=0, loads=[(g, g) for g in (1, 2, 3, 4)])
     dev.before_traversal(task, active=[1, 2, 3, 4])
     dev.after_traversal(task)
-    assert dev.offset[:5].tolist() == [0, 6, 9, 14, 16] and dev.moved == 0  # loads alone move nothing
+    assert dev.offset[:5].tolist() == LOADED and dev.moved == 0  # loads alone move nothing
     dev.before_traversal(Task(made=1, apply=1, unloads=[(gone, gone)]), active=active)
-    assert dev.offset[:5].tolist() == offsets and dev.moved == moved and dev.alloc_blocks == sum(SIZES) - SIZES[gone]
+    assert dev.offset[:5].tolist() == offsets and dev.moved == moved and dev.alloc_blocks == left
     # the JAX pass
     R = 8
     off = np.full(R, -1, np.int32)
-    off[:5] = [0, 6, 9, 14, 16]
+    off[:5] = LOADED
     alloc = np.zeros(R, np.int32)
-    alloc[:5] = SIZES
+    alloc[1:5] = SIZES[1:]
     j = jnp.asarray
     state = ClasState(offset=j(off), alloc=j(alloc), reserved_blocks=j(np.int32(4 * SECTOR)),
-                      used_blocks=j(np.int32(sum(SIZES))), alloc_blocks=j(np.int32(sum(SIZES))))  # fmt: skip
+                      used_blocks=j(np.int32(sum(SIZES[1:]))), alloc_blocks=j(np.int32(sum(SIZES[1:]))))  # fmt: skip
     state = compaction_unload_groups(state, j(np.array([gone], np.int32)), j(np.int32(1)), j(np.array([SIZES[gone]])))
     lst = np.zeros(R, np.int32)
     lst[:3] = active
@@ -255,7 +258,7 @@ def test_compaction_packs_in_the_configured_order(order, gone):
     else:
         state, got = compaction_pack_active(state, j(lst), j(np.int32(3)), j(pos), order == "race")
     assert np.asarray(state.offset)[:5].tolist() == offsets and int(got) == moved
-    assert int(state.alloc_blocks) == sum(SIZES) - SIZES[gone]
+    assert int(state.alloc_blocks) == left
 
 
 # ----------------------------------------------------------------------------- adaptive error

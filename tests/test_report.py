@@ -131,3 +131,24 @@ def test_report_of_a_real_build():
     opened = build_lod(*terrain(30)).report()
     assert opened.repairs.get("open_edges", 0) > 0 or "open" in str(opened)
     assert str(opened).count("\n") >= len(opened.levels) + 4
+
+
+def test_which_groups_are_persistent_and_why():
+    # The sample's rule: the last level's only group, when it holds one cluster; other
+    # terminal groups (here group 1, stuck and terminal) stream.
+    asset = make_asset([[[10, 8], [12]], [[9]]], terminal=[1, 2])
+    mask, why = asset.persistent_groups()
+    assert list(np.flatnonzero(mask)) == [2] and "last level's only group" in why
+    report = build_report(asset)
+    assert report.totals["persistent_groups"] == [2]
+    assert report.totals["persistent_bytes"] == int(asset.group_bytes[2])
+    assert "note: persistent: group 2 (level 1, 1 cluster, 9 triangles): the last level's only group" in str(report)
+    # "terminal" keeps today's rule: every terminal group.
+    assert list(np.flatnonzero(asset.persistent_groups("terminal")[0])) == [1, 2]
+    # An asset that stopped at several clusters keeps its terminal groups, and says so.
+    stopped = make_asset([[[128, 128], [128, 100]], [[120, 110], [118]]])
+    mask, why = stopped.persistent_groups()
+    assert list(np.flatnonzero(mask)) == [2, 3] and "not one cluster" in why
+    assert "note: persistent: groups 2, 3 (348 triangles): 2 terminal groups (levels 1)" in str(build_report(stopped))
+    with pytest.raises(ValueError, match="rule"):
+        asset.persistent_groups("every")

@@ -289,3 +289,25 @@ def test_offset_allocator_merges_both_neighbours():
     assert a.free_regions() == [(0, 10), (20, 80)]
     a.free(y)
     assert a.free_regions() == [(0, 100)] and a.empty() and a.nodes_in_use == 1
+
+
+# ----------------------------------------------------------------------------- persistent groups
+
+
+def test_persistent_groups_follow_the_rule_per_asset():
+    import jaxstream as js
+    from handmade_asset import make_asset
+    from jaxstream.reference.streaming import ReferenceStreamer
+    from jaxstream.runtime.streaming import StreamingConfig, scene_tables
+
+    root = make_asset([[[10, 8], [12]], [[9]]], terminal=[1, 2])  # ends in one cluster: group 2 only
+    stopped = make_asset([[[12, 12], [12, 10]], [[12, 11], [11]]])  # ends in 3 clusters: groups 2, 3
+    scene = js.Scene.from_assets([root, stopped], [(0, np.eye(3, 4)), (1, np.eye(3, 4))])
+    want = {"root": [2, 5, 6], "terminal": [1, 2, 5, 6]}  # global ids (the second asset starts at 3)
+    for rule, ids in want.items():
+        tables = scene_tables(scene, to_device=False, config=StreamingConfig(persistent=rule))
+        assert list(np.flatnonzero(tables.group_persistent)) == ids, rule
+        ref = ReferenceStreamer(scene, max_groups=64, max_clusters=256, persistent=rule)
+        assert list(np.flatnonzero(ref.group_persistent)) == ids, rule
+    with pytest.raises(ValueError, match="persistent"):
+        StreamingConfig(persistent="all")

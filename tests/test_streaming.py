@@ -237,12 +237,19 @@ def test_only_the_effects_the_scene_calls_for(scene):
             .as_text()
         )
 
-    off = host_hlo(cfg())
-    adaptive = host_hlo(cfg(adaptive_error=True))
-    asynchronous = host_hlo(cfg(async_transfer=True))
+    exact = dict(storage_model="sum", cluster_ids="count")
+    off = host_hlo(cfg(**exact))
+    adaptive = host_hlo(cfg(adaptive_error=True, **exact))
+    asynchronous = host_hlo(cfg(async_transfer=True, **exact))
     assert "1.02" in adaptive and "1.02" not in off
     assert "0.995" in adaptive and "0.995" not in off
     assert asynchronous.count("divide(") > off.count("divide(")
+    # The sample's storage blocks (bins: leading zeros; frees: a sort) and cluster id ranges
+    # (their release: a sort) exist only when configured.
+    blocks = host_hlo(cfg(storage_model="blocks", cluster_ids="count"))
+    ranges = host_hlo(cfg(storage_model="sum", cluster_ids="ranges"))
+    assert "count-leading-zeros" in blocks and "count-leading-zeros" not in off + ranges
+    assert " sort(" in blocks and " sort(" in ranges and " sort(" not in off
 
 
 def test_the_fma_guard_survives_compilation(scene):

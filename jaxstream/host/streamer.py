@@ -168,6 +168,7 @@ def _clas_stats(c, frame_stats, cs) -> dict:
         "clas_built_units": frame_stats["built"] * b,
         "clas_max_sized_left": left,
         "clas_alloc_failures": frame_stats["failed"],
+        "clas_persistent_units": jnp.int32(cs.persistent_blocks) * b,
     }
 
 
@@ -499,10 +500,11 @@ def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | 
 def check_clas(s, t, cs, last, fail) -> None:
     """The CLAS invariants (SPEC 7), on host copies of the state and tables."""
     c = s.clas
-    held = np.flatnonzero(s.resident_group >= 0)
+    rg = s.resident_group
+    held = np.flatnonzero((rg >= 0) & ~t.group_persistent[np.maximum(rg, 0)])  # persistent CLAS live apart
     has = np.flatnonzero(c.offset >= 0)
     if not np.array_equal(np.sort(has), held):
-        fail("CLAS: the resident ids with a CLAS are not exactly the resident groups")
+        fail("CLAS: the resident ids with a CLAS in the buffer are not exactly the active resident groups")
     off = c.offset[held].astype(np.int64)
     size = c.alloc[held].astype(np.int64)
     actual = t.clas.blocks[s.resident_group[held]].astype(np.int64)

@@ -173,6 +173,7 @@ def build_report(asset) -> LodReport:
         )
 
     last = levels[-1] if levels else None
+    persistent, persistent_reason = asset.persistent_groups()
     totals = {
         "levels": num_levels,
         "groups": int(asset.num_groups),
@@ -181,7 +182,10 @@ def build_report(asset) -> LodReport:
         "triangles": sum(s.triangles for s in levels),
         "input_triangles": levels[0].triangles if levels else 0,
         "bytes": sum(s.bytes for s in levels),
-        "persistent_bytes": int(asset.group_bytes[asset.group_terminal].astype(np.int64).sum()),
+        "persistent_bytes": int(asset.group_bytes[persistent].astype(np.int64).sum()),
+        # the groups streaming keeps resident (the sample's rule: the last level's one cluster)
+        "persistent_groups": [int(g) for g in np.flatnonzero(persistent)],
+        "persistent_reason": persistent_reason,
         "terminal_groups": int(asset.group_terminal.sum()),
         "stuck_groups": sum(s.stuck_groups for s in levels),
         "stuck_triangles": sum(s.stuck_triangles for s in levels),
@@ -201,6 +205,7 @@ def build_report(asset) -> LodReport:
     if not isinstance(repairs, dict):
         repairs = {"repairs": repairs}
     notes = _builder_notes(info)
+    notes.append(_persistent_note(asset, persistent, persistent_reason))
     if last is not None and not totals["single_root"]:
         notes.append(
             f"reduction stopped at level {last.level}: {_count(last.triangles, 'triangle')} in "
@@ -241,6 +246,21 @@ def _builder_notes(info: dict) -> list[str]:
             value = ", ".join(f"{k}={_jsonable(v)}" for k, v in value.items())
         notes.append(f"{key}: {value}")
     return notes
+
+
+def _persistent_note(asset, persistent, reason) -> str:
+    """Which groups stay resident when streaming, and why."""
+    ids = np.flatnonzero(persistent)
+    if ids.size == 1:
+        g = int(ids[0])
+        return (
+            f"persistent: group {g} (level {int(asset.group_lod_level[g])}, "
+            f"{_count(int(asset.group_cluster_count[g]), 'cluster')}, "
+            f"{_count(int(asset.group_triangle_count[g]), 'triangle')}): {reason}"
+        )
+    shown = ", ".join(map(str, ids[:8])) + (", ..." if ids.size > 8 else "")
+    tris = int(asset.group_triangle_count[ids].astype(np.int64).sum())
+    return f"persistent: groups {shown} ({_count(tris, 'triangle')}): {reason}"
 
 
 def _count(n: int, noun: str) -> str:

@@ -21,18 +21,17 @@ jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that
   `max(32, ceil(worst cluster / unit_blocks) * clusters_per_group)` units, where
   `clusters_per_group` is the largest of every asset's `group_clusters` and its largest group;
   it must fit a sector.
-- The buffer sizes (initial, growth step, maximum) are whole sectors. Persistent groups get
-  their CLAS at initialization, in global group order from block 0: compaction packed by
-  actual size; the allocator by its request in units, moving to the next sector's start
-  rather than crossing a sector. The initial buffer grows by whole steps (up to the maximum)
-  until it holds them. Compaction with "ahead" growth starts with the whole maximum.
+- The buffer sizes (initial, growth step, maximum) are whole sectors. The persistent groups'
+  CLAS live in a buffer of their own (the sample's low-detail buffer, sized exactly: the
+  stat `clas_persistent_bytes`), outside this one: the allocator starts with every piece
+  free, compaction with nothing packed, and neither ever moves, frees or counts them.
+  Compaction with "ahead" growth starts with the whole maximum.
 - The CLAS work of a frame: the device's buffer size becomes `max(current, the host's)`
   before anything else, the host's as it is after this frame's host step with "ahead" growth
   (every frame), the size decided with the applied task with "on_demand" growth.
 - Compaction, before the traversal: unloaded groups lose their CLAS; when any group was
   unloaded, the CLAS are packed: "address", every resident CLAS from block 0 in address
-  order (a CLAS moves when its offset changes); "race" and "thread", the persistent ones
-  (ids 0..P-1, from block 0) stay and the active list's, in its order after the update
+  order (a CLAS moves when its offset changes); "race" and "thread", the active list's, in its order after the update
   (skipping its new groups, which have no CLAS yet), follow one after another; "thread"
   counts a CLAS as moved when its offset changed, "race" always (the sample's threads race
   for the new addresses). "moved" counts blocks. After the traversal: the new CLAS are
@@ -131,6 +130,7 @@ CLAS_STATS_KEYS = (
     "clas_built_bytes",
     "clas_max_sized_left",
     "clas_alloc_failures",
+    "clas_persistent_bytes",
     "load_fail_clas",
     "clas_grow_events",
 )
@@ -152,7 +152,7 @@ class ClasSettings:
     max_allocation: int  # units
     max_blocks: int
     grow_blocks: int
-    initial_blocks: int  # grown to hold the persistent CLAS
+    initial_blocks: int
     worst_cluster_blocks: int
     group_blocks: tuple  # (G,) actual CLAS blocks of each group
     group_units: tuple  # (G,) the allocator's request, units
@@ -160,6 +160,7 @@ class ClasSettings:
     growth: str = "ahead"  # "ahead" (the sample's) or "on_demand"
     compaction_order: str = "race"  # "race" (the sample's count), "thread" or "address"
     load: str = "pieces"  # the adaptive load factor's CLAS part with the allocator: "pieces" or "allocated"
+    persistent_blocks: int = 0  # the persistent groups' CLAS, in their own buffer
 
     @property
     def sector_blocks(self) -> int:
@@ -192,26 +193,6 @@ class ClasStatus:
     reserved_blocks: int
     max_sized_left: int  # 0 for compaction
     failed: int
-
-
-def _persistent_layout(s: ClasSettings, persistent_groups) -> list:
-    """(offset, size) in blocks of each persistent group, in the order given."""
-    out = []
-    if s.scheme == "compaction":
-        pos = 0
-        for g in persistent_groups:
-            b = s.group_blocks[g]
-            out.append((pos, b))
-            pos += b
-        return out
-    S, pos = s.sector_units, 0  # units
-    for g in persistent_groups:
-        u = s.group_units[g]
-        if pos % S + u > S:  # would cross a sector: start the next one
-            pos = (pos // S + 1) * S
-        out.append((pos * s.unit_blocks, u * s.unit_blocks))
-        pos += u
-    return out
 
 
 def clas_settings(scene, persistent_groups, group_clusters, *, scheme, unit_shift, sector_shift, initial_bytes,
@@ -259,17 +240,11 @@ def clas_settings(scene, persistent_groups, group_clusters, *, scheme, unit_shif
         growth=growth,
         compaction_order=compaction_order,
         load=load,
+        persistent_blocks=sum(blocks[g] for g in persistent_groups),
     )
-    layout = _persistent_layout(s, persistent_groups)
-    end = max((o + b for o, b in layout), default=0)
-    if end > s.max_blocks:
-        raise ValueError("ReferenceStreamer: the persistent CLAS do not fit clas_max_bytes")
-    initial = s.initial_blocks
     if scheme == "compaction" and growth == "ahead":  # the whole maximum from the start
-        initial = s.max_blocks
-    while initial < end:
-        initial = min(s.max_blocks, initial + s.grow_blocks)
-    return dataclasses.replace(s, initial_blocks=initial)
+        s = dataclasses.replace(s, initial_blocks=s.max_blocks)
+    return s
 
 
 class ClasDevice:
@@ -302,13 +277,7 @@ class ClasDevice:
         )  # fmt: skip
         self._units = bytearray(s.max_units) if s.scheme == "allocator" else None
         self._bins = None
-        self.num_persistent = len(persistent_groups)  # resident ids 0..P-1
-        for r, (g, (o, b)) in enumerate(zip(persistent_groups, _persistent_layout(s, persistent_groups))):
-            self.offset[r], self.alloc[r] = o, b
-            self.used_blocks += s.group_blocks[g]
-            self.alloc_blocks += b
-            if self._units is not None:
-                self._set(o // s.unit_blocks, b // s.unit_blocks)
+        self.num_persistent = len(persistent_groups)  # resident ids 0..P-1: their CLAS live apart
         self.max_sized_left = None
         if self._units is not None:
             self.max_sized_left = len(self._free_pieces()[s.max_allocation])
@@ -342,6 +311,7 @@ class ClasDevice:
             "clas_built_bytes": self.built * b,
             "clas_max_sized_left": left,
             "clas_alloc_failures": self.failed,
+            "clas_persistent_bytes": s.persistent_blocks * b,
         }
 
     # ------------------------------------------------------------------ bits
@@ -401,12 +371,12 @@ class ClasDevice:
         self.alloc_blocks = pos
 
     def _compaction_pack_active(self, active, count_all: bool) -> None:
-        """The surviving active CLAS packed one after another in the order of the active
-        list, after the persistent ones (ids 0..P-1, from block 0, never moved); the list's
-        new groups have no CLAS yet and are skipped. A CLAS counts as moved when its offset
-        changed, or, with `count_all` (the sample's atomic race), always."""
+        """The surviving active CLAS packed one after another from block 0 in the order of the
+        active list (the persistent ones live apart); the list's new groups have no CLAS yet
+        and are skipped. A CLAS counts as moved when its offset changed, or, with `count_all`
+        (the sample's atomic race), always."""
         self.events["packs"] += 1
-        pos = sum(int(self.alloc[r]) for r in range(self.num_persistent))
+        pos = 0
         for r in active:
             r = int(r)
             if self.offset[r] < 0:
@@ -541,8 +511,9 @@ class ClasDevice:
     # ------------------------------------------------------------------ invariants
     def check(self, resident_group, need) -> None:
         s = self.s
-        held = [r for r in range(self.offset.size) if resident_group[r] >= 0]
-        need(sorted(int(r) for r in np.flatnonzero(self.offset >= 0)) == held, "CLAS: ids with a CLAS != resident ids")
+        held = [r for r in range(self.num_persistent, self.offset.size) if resident_group[r] >= 0]
+        need(sorted(int(r) for r in np.flatnonzero(self.offset >= 0)) == held,
+             "CLAS: ids with a CLAS in the buffer != the active resident ids")  # fmt: skip
         used = sum(s.group_blocks[resident_group[r]] for r in held)
         need(self.used_blocks == used, f"CLAS: used_blocks {self.used_blocks} != {used}")
         spans = sorted((int(self.offset[r]), int(self.offset[r] + self.alloc[r])) for r in held)

@@ -166,12 +166,13 @@ class ClasStatic:
       max_allocation  units of the largest group allocation (worst cluster x clusters per group)
       max_blocks      the CLAS buffer's largest size (its capacity), in blocks
       grow_blocks     a growth step, in blocks
-      initial_blocks  the reserved size at the start (grown to hold the persistent groups;
-                      compaction with "ahead" growth: max_blocks)
+      initial_blocks  the reserved size at the start (compaction with "ahead" growth: max_blocks)
       worst_blocks    the worst-case size of one cluster's CLAS, in blocks
       growth          "ahead" or "on_demand" (CLAS_GROWTH)
       compaction_order  "race", "thread" or "address" (COMPACTION_ORDERS)
       load            the adaptive load factor's CLAS part: "pieces" or "allocated" (CLAS_LOADS)
+      persistent_blocks  the persistent groups' CLAS, exactly: kept in a buffer of their own
+                      (the sample's low-detail buffer), outside this one
     """
 
     scheme: str
@@ -185,6 +186,7 @@ class ClasStatic:
     growth: str = "ahead"
     compaction_order: str = "race"
     load: str = "pieces"
+    persistent_blocks: int = 0
 
     def __post_init__(self) -> None:
         for name, allowed in (("growth", CLAS_GROWTH), ("compaction_order", COMPACTION_ORDERS), ("load", CLAS_LOADS)):
@@ -294,17 +296,11 @@ def clas_static(config, tables_np) -> ClasStatic | None:
         )
     max_blocks = config.clas_max_bytes // CLAS_BLOCK_BYTES
     initial = config.clas_initial_bytes // CLAS_BLOCK_BYTES
-    persistent_need = _persistent_extent(tables_np, config.clas_scheme, unit_blocks, sector_units)
     step = config.clas_grow_bytes // CLAS_BLOCK_BYTES
     if config.clas_scheme == "compaction" and config.clas_growth == "ahead":
         initial = max_blocks  # the sample reserves the whole maximum for compaction
-    while initial < persistent_need and initial < max_blocks:
-        initial = min(max_blocks, initial + step)
-    if persistent_need > max_blocks:
-        raise ValueError(
-            f"StreamingConfig: the persistent groups' CLAS need {persistent_need * CLAS_BLOCK_BYTES} bytes, "
-            f"more than clas_max_bytes ({config.clas_max_bytes})"
-        )
+    pg = np.asarray(tables_np.group_persistent)
+    persistent_blocks = int(np.asarray(tables_np.clas.blocks)[pg].astype(np.int64).sum())
     return ClasStatic(
         scheme=config.clas_scheme,
         unit_blocks=unit_blocks,
@@ -317,6 +313,7 @@ def clas_static(config, tables_np) -> ClasStatic | None:
         growth=config.clas_growth,
         compaction_order=config.compaction_order,
         load=config.clas_load,
+        persistent_blocks=persistent_blocks,
     )
 
 
@@ -368,60 +365,21 @@ def device_clas_tables(t: ClasTablesNP) -> ClasTables:
     return ClasTables(blocks=jnp.asarray(t.blocks), units=jnp.asarray(t.units), worst_blocks=jnp.asarray(t.worst_blocks))
 
 
-def _persistent_extent(tables_np, scheme, unit_blocks, sector_units) -> int:
-    """Blocks up to the end of the persistent groups' CLAS as `init_clas` places them."""
-    offs, sizes = _persistent_layout(tables_np, scheme, unit_blocks, sector_units)
-    return int((offs + sizes).max(initial=0))
-
-
-def _persistent_layout(tables_np, scheme, unit_blocks, sector_units):
-    """Persistent groups in group order, packed from block 0: compaction by actual size;
-    the allocator by its allocation (units), moving to the next sector rather than crossing one."""
-    pg = np.flatnonzero(np.asarray(tables_np.group_persistent))
-    c = tables_np.clas
-    blocks, units = np.asarray(c.blocks), np.asarray(c.units)
-    if scheme == "compaction":
-        sizes = blocks[pg].astype(np.int64)
-        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if sizes.size else sizes
-        return offs, sizes
-    offs, sizes, pos = [], [], 0
-    for g in pg:
-        u = int(units[g])
-        if pos % sector_units + u > sector_units:
-            pos = (pos // sector_units + 1) * sector_units
-        offs.append(pos * unit_blocks)
-        sizes.append(u * unit_blocks)
-        pos += u
-    return np.array(offs, np.int64), np.array(sizes, np.int64)
-
-
 def init_clas(tables_np, static: ClasStatic, resident_capacity: int) -> ClasState:
-    """Persistent groups (resident ids 0..P-1 in group order, as `init_state`) get their CLAS
-    at initialization; the allocator's status comes from a first free-gap scan."""
-    offs, sizes = _persistent_layout(tables_np, static.scheme, static.unit_blocks, static.sector_units)
-    P = offs.size
+    """An empty buffer: the persistent groups' CLAS live apart (`ClasStatic.persistent_blocks`),
+    so the allocator starts with every piece free; its status comes from a first scan."""
     R = resident_capacity
-    offset = np.full(R, -1, np.int32)
-    alloc = np.zeros(R, np.int32)
-    offset[:P] = offs
-    alloc[:P] = sizes
-    pg = np.flatnonzero(np.asarray(tables_np.group_persistent))
-    used = int(np.asarray(tables_np.clas.blocks)[pg].astype(np.int64).sum())
     j = jnp.asarray
     state = ClasState(
-        offset=j(offset),
-        alloc=j(alloc),
+        offset=j(np.full(R, -1, np.int32)),
+        alloc=j(np.zeros(R, np.int32)),
         reserved_blocks=j(np.int32(static.initial_blocks)),
-        used_blocks=j(np.int32(used)),
-        alloc_blocks=j(np.int32(int(sizes.sum()))),
+        used_blocks=j(np.int32(0)),
+        alloc_blocks=j(np.int32(0)),
     )
     if static.scheme == "compaction":
         return state
-    bits = np.zeros(static.max_units, bool)
-    ub = static.unit_blocks
-    for o, s in zip(offs, sizes):
-        bits[o // ub : (o + s) // ub] = True
-    words = np.packbits(bits.reshape(-1, 32), axis=1, bitorder="little").view("<u4").reshape(-1).astype(np.uint32)
+    words = np.zeros(static.words, np.uint32)
     state = dataclasses.replace(state, bitmap=j(words), max_sized_left=j(np.int32(0)))
     gaps = _init_scan(state, static)
     return dataclasses.replace(state, max_sized_left=gaps.counts[static.max_allocation - MIN_ALLOCATION])
@@ -769,10 +727,10 @@ def compaction_pack(clas: ClasState):
 
 
 def compaction_pack_active(clas: ClasState, active, active_count, active_pos, race: bool):
-    """Pack the surviving active CLAS in active-list order (the order of the sample's
-    threads, one per old active group), after the persistent ones, which stay where they are
-    (from block 0). Entries of the list without a CLAS (this task's new groups, placed after
-    the traversal) are skipped.
+    """Pack the surviving active CLAS from block 0 in active-list order (the order of the
+    sample's threads, one per old active group; the persistent groups' CLAS live apart).
+    Entries of the list without a CLAS (this task's new groups, placed after the traversal)
+    are skipped. (`active_pos` is not needed: nothing outside the active list is packed.)
 
     Moved: `race` counts every surviving active CLAS (the sample's threads take new
     addresses from an atomic counter in no fixed order, so an address hardly ever stays the
@@ -782,15 +740,13 @@ def compaction_pack_active(clas: ClasState, active, active_count, active_pos, ra
     rid = jnp.where(live, active, 0)
     take = live & (clas.offset[rid] >= 0)
     sizes = jnp.where(take, clas.alloc[rid], 0)
-    kept = (clas.offset >= 0) & (active_pos < 0)  # persistent: resident outside the active list
-    base = jnp.sum(jnp.where(kept, clas.alloc, 0), dtype=jnp.int32)
-    new_k = base + jnp.cumsum(sizes, dtype=jnp.int32) - sizes
+    new_k = jnp.cumsum(sizes, dtype=jnp.int32) - sizes
     offset = clas.offset.at[jnp.where(take, rid, R)].set(new_k, mode="drop")
     if race:
         moved = jnp.sum(sizes, dtype=jnp.int32)
     else:
         moved = jnp.sum(jnp.where(take & (new_k != clas.offset[rid]), sizes, 0), dtype=jnp.int32)
-    end = base + jnp.sum(sizes, dtype=jnp.int32)
+    end = jnp.sum(sizes, dtype=jnp.int32)
     return dataclasses.replace(clas, offset=offset, alloc_blocks=end), moved
 
 

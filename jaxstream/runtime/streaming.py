@@ -126,7 +126,7 @@ class StreamingConfig:
     clas_scheme: str = "allocator"  # "allocator" (persistent bitmap allocator) or "compaction"
     clas_unit_shift: int = 0  # allocator unit = 128 bytes << shift
     clas_sector_shift: int = 10  # allocator sector = 32 << shift units (allocations never cross one)
-    clas_initial_bytes: int = 128 << 20  # CLAS buffer at the start (grown to hold the persistent CLAS)
+    clas_initial_bytes: int = 128 << 20  # CLAS buffer at the start (the persistent CLAS live apart)
     clas_max_bytes: int = 2 << 30  # the CLAS buffer never grows past this (the sample's, >= 8 GiB devices)
     clas_grow_bytes: int = 128 << 20  # growth step
     clas_growth: str = "ahead"  # "ahead" (the sample's) or "on_demand" (runtime.clas.CLAS_GROWTH)
