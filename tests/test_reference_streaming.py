@@ -13,7 +13,7 @@ import pytest
 import jaxstream as js
 from jaxstream.lod import LodConfig, build_lod, select_clusters
 from jaxstream.lod import procedural as P
-from jaxstream.reference.streaming import STATS_KEYS, ReferenceStreamer, Request
+from jaxstream.reference.streaming import BLOCK_STATS_KEYS, RANGE_STATS_KEYS, STATS_KEYS, ReferenceStreamer, Request
 
 SMALL = dict(max_groups=1024, max_clusters=1 << 14)  # keep the resident table small (fast checks)
 UNLIMITED = dict(SMALL, max_loads=4096, loads_per_frame=4096, max_unloads=4096, unloads_per_frame=4096)
@@ -62,7 +62,8 @@ def run(scene, views, pixel_error=1.0, on_frame=None, **kw):
         before = (s.active.copy(),) if on_frame else None
         st = s.step(eye, ps, pixel_error)
         s.check()
-        assert set(st) == set(STATS_KEYS)
+        extra = (BLOCK_STATS_KEYS if s.storage is not None else ()) + (RANGE_STATS_KEYS if s.cluster_pool else ())
+        assert set(st) == set(STATS_KEYS) | set(extra)
         stats.append(st)
         if on_frame:
             on_frame(s, st, *before)
@@ -242,7 +243,7 @@ def test_unloaded_storage_freed_after_latency(unique):
         t = s.last_task
         if t is not None and t.free_units:
             seen.append(t)
-            assert (t.apply + s.latency_frames, t.free_units) in s.pending_frees
+            assert (t.apply + s.latency_frames, t.free_units) in [(c, u) for c, u, _ in s.pending_frees]
 
     run(unique, moving(60), on_frame=track, latency_frames=3, **dict(SMALL, age_threshold=4))
     assert seen

@@ -72,7 +72,7 @@ class JaxStorage:
         ok, found, region, sum_ok = _find(self.st, jnp.int32(size), jnp.int32(self.budget))
         self.st = _commit(self.st, jnp.int32(key), jnp.int32(size), found, region, ok, sum_ok, ok & serve)
         if bool(ok) and serve:
-            self.addr[key] = (int(self.st.g_block[key]), int(self.st.g_off[key]), size)
+            self.addr[key] = (int(self.st.a_block[key]), int(self.st.a_off[key]), size)
             return self.addr[key][:2]
         return None
 
@@ -265,13 +265,13 @@ def test_cluster_ranges_fragment():
 
 
 def test_cluster_ranges_jax():
-    rs = S.init_cluster_ranges(8, 4, 10, np.zeros(4, np.int32), np.zeros(4, bool))
+    rs = S.init_cluster_ranges(8, 4, 10, np.zeros(0, np.int32))
     find, take = jax.jit(S.ranges_find), jax.jit(S.ranges_take)
     for g, n in enumerate((4, 2, 4)):
         ok, slot = find(rs, n, 10)
         rs = take(rs, g, slot, n, ok)
-    assert list(np.asarray(rs.g_first)[:3]) == [0, 4, 6]
-    rs = jax.jit(S.ranges_release)(rs, rs.g_first[:3], jnp.array([4, 2, 4]), jnp.array([True, False, True]))
+    assert list(np.asarray(rs.a_first)[:3]) == [0, 4, 6]
+    rs = jax.jit(S.ranges_release)(rs, rs.a_first[:3], jnp.array([4, 2, 4]), jnp.array([True, False, True]))
     runs = sorted((int(a), int(n)) for a, n in zip(rs.run_start, rs.run_len) if n > 0)
     assert runs == [(0, 4), (6, 4)]
     assert not bool(find(rs, 5, 10)[0])  # 8 free, no 5 in a row

@@ -57,11 +57,13 @@ def run_both(scene, cams, static: dict, budgets: dict):
         assert np.array_equal(np.asarray(host.in_table), ref.in_table), f
         assert int(host.storage_units) == ref.storage_units, f
         if host.storage is not None:  # every group stored at the same place
-            got_at = {g: (int(host.storage.g_block[g]), int(host.storage.g_off[g])) for g in ref.storage_handles}
+            rid = np.asarray(host.host_rid)
+            got_at = {g: (int(host.storage.a_block[rid[g]]), int(host.storage.a_off[rid[g]])) for g in ref.storage_handles}
             assert got_at == {g: (h[0], h[1].offset) for g, h in ref.storage_handles.items()}, f
             assert int(host.storage.requested) == ref.storage.requested, f
         if host.ranges is not None:  # and the same cluster ids
-            assert {g: int(host.ranges.g_first[g]) for g in ref.group_first_cluster} == ref.group_first_cluster, f
+            rid = np.asarray(host.host_rid)
+            assert {g: int(host.ranges.a_first[rid[g]]) for g in ref.group_first_cluster} == ref.group_first_cluster, f
         rl = jax_side.rendered()
         assert np.array_equal(rl.instance_ids, ref.render_instance), f
     return jax_side.history

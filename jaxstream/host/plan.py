@@ -156,9 +156,9 @@ def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float =
         pixel_error=jnp.float32(pixel_error),
         clas=None if static.clas is None else init_host_clas(static),
         storage=None if static.storage_model != "blocks" else S.init_block_storage(
-            static.storage_regions, G, Q, L, static.max_unloads),
+            static.storage_regions, R, Q, L, static.max_unloads),
         ranges=None if static.cluster_ids != "ranges" else S.init_cluster_ranges(
-            static.cluster_runs, G, static.max_clusters, clusters, persistent),
+            static.cluster_runs, R, static.max_clusters, clusters[persistent]),
     )  # fmt: skip
 
 
@@ -339,10 +339,11 @@ def host_begin(
     u_units = jnp.sum(jnp.where(served_u, tables.group_units[ug], 0), dtype=i32)
     u_clusters = jnp.sum(jnp.where(served_u, tables.group_clusters[ug], 0), dtype=i32)
     if st is not None:  # their allocations travel with the task until it completes
-        (u_block, u_off), _ = _compact((st.g_block[ug], st.g_off[ug]), served_u, static.max_unloads)
+        ur = host.host_rid[ug]
+        (u_block, u_off), _ = _compact((st.a_block[ur], st.a_off[ur]), served_u, static.max_unloads)
     rs = host.ranges
     if rs is not None:
-        u_first, u_n = rs.g_first[ug], tables.group_clusters[ug]
+        u_first, u_n = rs.a_first[host.host_rid[ug]], tables.group_clusters[ug]
 
     # Loads in list order, sequentially (fit checks and the stop rule depend on what came first).
     nl = jnp.where(handle, jnp.minimum(req.load_count, static.max_loads), 0)
@@ -395,9 +396,9 @@ def host_begin(
         serve = active & fits
         fail = active & ~fits
         if st is not None:
-            st = S.storage_commit(st, g, units, found, region, ok_s & active, sum_ok & active, serve)
+            st = S.storage_commit(st, free_ids[n], units, found, region, ok_s & active, sum_ok & active, serve)
         if rs is not None:
-            rs = S.ranges_take(rs, g, run, ncl, serve)
+            rs = S.ranges_take(rs, free_ids[n], run, ncl, serve)
         others = ok_t & ok_g & ok_x
         ideal = ideal + jnp.stack([
             fail & ~ok_s & sum_s & ok_c & others,  # refused by the blocks, the sum would take it

@@ -68,15 +68,15 @@ _BIG = np.int32(np.iinfo(np.int32).max)
 
 @pytree_dataclass
 class BlockStorage:
-    """The sub-allocator's state (F region slots, B = MAX_BLOCKS, G groups, Q queued tasks,
-    L + 1 free slots, U = max_unloads).
+    """The sub-allocator's state (F region slots, B = MAX_BLOCKS, R resident ids, Q queued
+    tasks, L + 1 free slots, U = max_unloads).
 
       r_block, r_off, r_size, r_stamp (F,) int32  free regions (r_block -1: empty slot)
       b_created, b_freed (B,) int32  block slots (see the module doc)
       block_units ()  int32  block size, fixed by the first frame's budget (0 before it)
       requested   ()  int32  the sample's allocated size: refused requests raise it too
       stamp       ()  int32  the last stamp given
-      g_block, g_off (G,) int32  each in-table group's allocation
+      a_block, a_off (R,) int32  the allocation of the group holding each resident id
       q_block, q_off (Q, U) int32  the allocations of each queued task's unloads
       f_block, f_off, f_size (L + 1, U) int32  those of applied tasks, freed on completion
     """
@@ -90,8 +90,8 @@ class BlockStorage:
     block_units: jax.Array
     requested: jax.Array
     stamp: jax.Array
-    g_block: jax.Array
-    g_off: jax.Array
+    a_block: jax.Array
+    a_off: jax.Array
     q_block: jax.Array
     q_off: jax.Array
     f_block: jax.Array
@@ -101,15 +101,15 @@ class BlockStorage:
 
 @pytree_dataclass
 class ClusterRanges:
-    """Free cluster ids as runs (K slots; length 0: empty slot), and each in-table group's
-    first cluster id (persistent groups hold 0 .. persistent clusters - 1)."""
+    """Free cluster ids as runs (K slots; length 0: empty slot), and the first cluster id of
+    the group holding each resident id (persistent groups, ids 0..P-1, hold the first ids)."""
 
     run_start: jax.Array
     run_len: jax.Array
-    g_first: jax.Array
+    a_first: jax.Array
 
 
-def init_block_storage(F: int, G: int, Q: int, L: int, U: int) -> BlockStorage:
+def init_block_storage(F: int, R: int, Q: int, L: int, U: int) -> BlockStorage:
     zi = lambda *s: jnp.zeros(s, jnp.int32)  # noqa: E731
     return BlockStorage(
         r_block=jnp.full(F, -1, jnp.int32),
@@ -121,8 +121,8 @@ def init_block_storage(F: int, G: int, Q: int, L: int, U: int) -> BlockStorage:
         block_units=jnp.int32(0),
         requested=jnp.int32(0),
         stamp=jnp.int32(0),
-        g_block=zi(G),
-        g_off=zi(G),
+        a_block=zi(R),
+        a_off=zi(R),
         q_block=zi(Q, U),
         q_off=zi(Q, U),
         f_block=zi(L + 1, U),
@@ -131,16 +131,17 @@ def init_block_storage(F: int, G: int, Q: int, L: int, U: int) -> BlockStorage:
     )
 
 
-def init_cluster_ranges(K: int, G: int, capacity: int, persistent_clusters: np.ndarray, persistent: np.ndarray):
-    """One free run after the persistent groups' ids (given in global group order)."""
-    first = np.zeros(G, np.int32)
-    counts = np.where(persistent, persistent_clusters, 0).astype(np.int64)
-    first[persistent] = (np.cumsum(counts) - counts)[persistent]
+def init_cluster_ranges(K: int, R: int, capacity: int, persistent_clusters: np.ndarray):
+    """The persistent groups (resident ids 0..P-1, their cluster counts given in that order)
+    take the first ids; one free run after them."""
+    counts = np.asarray(persistent_clusters, np.int64)
+    first = np.zeros(R, np.int32)
+    first[: counts.size] = np.cumsum(counts) - counts
     taken = int(counts.sum())
     start = np.zeros(K, np.int32)
     length = np.zeros(K, np.int32)
     start[0], length[0] = taken, max(0, capacity - taken)
-    return ClusterRanges(run_start=jnp.asarray(start), run_len=jnp.asarray(length), g_first=jnp.asarray(first))
+    return ClusterRanges(run_start=jnp.asarray(start), run_len=jnp.asarray(length), a_first=jnp.asarray(first))
 
 
 # ----------------------------------------------------------------------------- size classes
@@ -268,11 +269,12 @@ def storage_find(st: BlockStorage, units, budget):
     return ok, found, region, sum_ok
 
 
-def storage_commit(st: BlockStorage, g, units, found, region, ok, sum_ok, serve) -> BlockStorage:
-    """What a request does, given `storage_find`'s answer and whether the load is served.
+def storage_commit(st: BlockStorage, rid, units, found, region, ok, sum_ok, serve) -> BlockStorage:
+    """What a request does, given `storage_find`'s answer and whether the load is served
+    (with resident id `rid`).
 
     Served: the region shrinks from its front (a new stamp; gone when used up), or a new
-    block is made with the rest of it as a region, and the group records its allocation.
+    block is made with the rest of it as a region, and the resident id records the allocation.
     Stored but not served (another check refused the load): the sample allocates and frees
     at once, which puts the region back whole at its bin's head (a new stamp); a block made
     for it would be destroyed again at once (no change). Refused by the blocks: `requested`
@@ -299,8 +301,9 @@ def storage_commit(st: BlockStorage, g, units, found, region, ok, sum_ok, serve)
     r_size = r_size.at[k].set(jnp.where(make, st.block_units - units, r_size[k]))
     r_stamp = r_stamp.at[k].set(jnp.where(make, t, r_stamp[k]))
     b_created = st.b_created.at[slot].set(jnp.where(make, t, st.b_created[slot]))
-    g_block = st.g_block.at[g].set(jnp.where(serve, jnp.where(found, st.r_block[i], slot), st.g_block[g]))
-    g_off = st.g_off.at[g].set(jnp.where(serve, jnp.where(found, st.r_off[i], 0), st.g_off[g]))
+    at = jnp.where(serve, rid, st.a_block.shape[0])  # dropped unless served
+    a_block = st.a_block.at[at].set(jnp.where(found, st.r_block[i], slot), mode="drop")
+    a_off = st.a_off.at[at].set(jnp.where(found, st.r_off[i], 0), mode="drop")
     keeps = sum_ok & ~(ok & ~serve)
     return dataclasses.replace(
         st,
@@ -309,8 +312,8 @@ def storage_commit(st: BlockStorage, g, units, found, region, ok, sum_ok, serve)
         r_size=r_size,
         r_stamp=r_stamp,
         b_created=b_created,
-        g_block=g_block,
-        g_off=g_off,
+        a_block=a_block,
+        a_off=a_off,
         requested=st.requested + jnp.where(keeps, units, 0),
         stamp=t,
     )
@@ -327,13 +330,15 @@ def ranges_find(rs: ClusterRanges, n, limit):
     return jnp.any(fits), slot
 
 
-def ranges_take(rs: ClusterRanges, g, slot, n, serve) -> ClusterRanges:
+def ranges_take(rs: ClusterRanges, rid, slot, n, serve) -> ClusterRanges:
+    """A served load (resident id `rid`) takes the first n ids of run `slot`."""
     s = jnp.where(serve, n, 0)
+    at = jnp.where(serve, rid, rs.a_first.shape[0])
     return dataclasses.replace(
         rs,
         run_start=rs.run_start.at[slot].add(s),
         run_len=rs.run_len.at[slot].add(-s),
-        g_first=rs.g_first.at[g].set(jnp.where(serve, rs.run_start[slot], rs.g_first[g])),
+        a_first=rs.a_first.at[at].set(rs.run_start[slot], mode="drop"),
     )
 
 
@@ -359,7 +364,7 @@ def ranges_release(rs: ClusterRanges, first, n, valid) -> ClusterRanges:
 # ----------------------------------------------------------------------------- invariants
 
 
-def check_storage(st, in_table, persistent, units, queued_unloads, pending_frees, fail) -> None:
+def check_storage(st, in_table, host_rid, persistent, units, queued_unloads, pending_frees, fail) -> None:
     """NumPy checks on host copies: free regions and live allocations tile every live block
     exactly, no two free regions touch, each allocation lies in a live block; `requested`
     is at least the live allocations. `queued_unloads` / `pending_frees`: lists of
@@ -377,7 +382,7 @@ def check_storage(st, in_table, persistent, units, queued_unloads, pending_frees
             fail("storage: a free region outside a live block, or empty")
         spans[int(b)].append((int(o), int(o) + int(s), True))
     g = np.flatnonzero(np.asarray(in_table) & ~np.asarray(persistent))
-    allocs = [(int(st.g_block[x]), int(st.g_off[x]), int(units[x])) for x in g]
+    allocs = [(int(st.a_block[host_rid[x]]), int(st.a_off[host_rid[x]]), int(units[x])) for x in g]
     allocs += list(queued_unloads) + list(pending_frees)
     for b, o, s in allocs:
         if b not in spans:

@@ -485,11 +485,12 @@ def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | 
                          for q in queued[q_live] for k in range(int(h.q_unload_count[q]))]  # fmt: skip
         freeing = [(int(b), int(o), int(z)) for b, o, z in zip(st.f_block.reshape(-1), st.f_off.reshape(-1),
                                                                st.f_size.reshape(-1)) if z > 0]  # fmt: skip
-        check_storage(st, h.in_table, t.group_persistent, size_of, queued_allocs, freeing, fail)
+        check_storage(st, h.in_table, h.host_rid, t.group_persistent, size_of, queued_allocs, freeing, fail)
     if h.ranges is not None:
         rs = h.ranges
         g = np.flatnonzero(h.in_table)
-        spans = sorted([(int(rs.g_first[x]), int(rs.g_first[x] + t.group_clusters[x])) for x in g]
+        first = rs.a_first[h.host_rid[g]]
+        spans = sorted([(int(a), int(a + t.group_clusters[x])) for a, x in zip(first, g)]
                        + [(int(a), int(a + n)) for a, n in zip(rs.run_start, rs.run_len) if n > 0])  # fmt: skip
         if any(a1 > b0 for (_, a1), (b0, _) in zip(spans, spans[1:])) or sum(b - a for a, b in spans) != static.max_clusters:
             fail("cluster ids: the in-table groups' ranges and the free runs do not tile the id space")

@@ -55,6 +55,19 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   max(configured, current) * factor)`, "after_host": `current = max(configured, current *
   factor)` (the factor is 1 between 0.70 and 0.85 inclusive). Off: the current pixel error is
   the argument.
+- Storage and cluster ids (`storage_model`, `cluster_ids`; `reference.offset_allocator`):
+  with "blocks" every load the host looks at is offered to the block storage (its sum
+  check on the requested counter, then the blocks), whatever the other checks say, and an
+  allocation whose load another check refuses is freed at once; the block size is fixed by
+  `geometry_bytes` at construction; a task's unloads keep their allocations until the task
+  completes, then free them in unload order. With "ranges" a load needs a free run of `n`
+  cluster ids below `resident_clusters` (the first such run by address gives its first `n`),
+  and a task's unloads give their ranges back after its loads. `storage_units` stays the
+  exact sum in both models; "sum" and "count" are the exact checks. The counters of loads
+  the exact accounting would have served count refused loads that pass every exact check,
+  the CLAS one as it stands (without growth) when an earlier check failed.
+- Persistent groups (`persistent`): "root" keeps the highest level's group of an asset when
+  that level is one group of one cluster, else (and with "terminal") every terminal group.
 - `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
   at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
 
@@ -230,7 +243,7 @@ class ReferenceStreamer:
     `resident_group`, `resident_age`, `resident_level`, `resident_active_pos`, `active` (the
     first `active_count` entries), `frame`; host `in_table`, `host_rid`, `free_ids` (sorted),
     `storage_units`, `clusters_used`, `groups_used`, `pixel_error`, `load_factor_ema`,
-    `task_queue`, `pending_frees` [(complete frame, units)]; this frame's `render_instance`,
+    `task_queue`, `pending_frees` [(complete frame, units, allocations)]; this frame's `render_instance`,
     `render_cluster` (clamped), `load_list`, `unload_list` (clamped), `load_count`,
     `unload_count` (unclamped), `request_error_bits`, `last_task` (made this frame, or None),
     `applied_task` (applied this frame, or None). Ray tracing: `clas` (the device's CLAS
@@ -930,7 +943,7 @@ class ReferenceStreamer:
         # The sample's storage blocks: each block is its free regions and live allocations.
         if self.storage is not None:
             st = self.storage
-            held = [h for _, _, hs in self.pending_frees for h in hs] + [h for t in self.task_queue for h in t.free_handles]
+            held = [h for _, _, hs in self.pending_frees for h in hs]  # queued tasks' too (recorded when queued)
             need(sorted(self.storage_handles) == [int(g) for g in np.flatnonzero(self.in_table & ~self.group_persistent)],
                  "storage: the groups with an allocation are not the in-table active ones")  # fmt: skip
             held += list(self.storage_handles.values())
