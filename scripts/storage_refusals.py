@@ -110,8 +110,8 @@ def main() -> int:
                   f"peak leak {sm['peak_leaked_bytes'] / 2**10:.0f} KiB, forced frames {sm['frames_with_forced']} | "
                   f"exact served {ex['loads_served']}, fails storage {ex['load_fail_storage']} "
                   f"clusters {ex['load_fail_clusters']}, forced frames {ex['frames_with_forced']}", flush=True)  # fmt: skip
-    if args.json:
-        Path(args.json).write_text(json.dumps({"devices": [str(d) for d in jax.devices()], "scenes": rows}, indent=1))
+        if args.json:  # after every scene (a long run may be cut short)
+            Path(args.json).write_text(json.dumps({"devices": [str(d) for d in jax.devices()], "scenes": rows}, indent=1))
     return 0
 
 
