@@ -261,7 +261,9 @@ def test_adaptive_error(unique):
     eye, ps = cam.position, cam.threshold(1.0)
     f32 = np.float32
 
-    s = ReferenceStreamer(unique, adaptive_error=True, geometry_bytes=quarter, **SMALL)
+    # the exact storage sum as the load (with the sample's blocks it is their requested
+    # counter over whole blocks: test_streaming_oracle.py checks that one against JAX)
+    s = ReferenceStreamer(unique, adaptive_error=True, geometry_bytes=quarter, storage_model="sum", **SMALL)
     prev, ema, trace, raised = f32(0.0), f32(0.0), [], None
     for f in range(90):
         if f == 70:
@@ -296,6 +298,25 @@ def test_adaptive_error(unique):
     assert all(st["pixel_error"] == 2.0 for st in stats)
     _, stats = run(unique, [(eye, ps)] * 20, pixel_error=1.5, geometry_bytes=quarter, **SMALL)
     assert all(st["pixel_error"] == 1.5 for st in stats)
+
+
+def test_adaptive_load_with_the_sample_storage_blocks(unique):
+    """With storage_model="blocks" the load is the sample's: the requested counter (refused
+    requests included) over the whole blocks the budget allows."""
+    s0 = ReferenceStreamer(unique, **SMALL)
+    budget = int(s0.group_units[~s0.group_persistent].sum()) * 16 // 3 + 40  # not whole blocks
+    cam = camera((50.0, 20.0, 40.0))
+    f32, ema = np.float32, np.float32(0.0)
+    s = ReferenceStreamer(unique, adaptive_error=True, geometry_bytes=budget, **SMALL)
+    bu = s.storage.block_units
+    assert bu == budget // 16  # below 128 MiB: one block of the whole budget
+    for f in range(30):
+        load = f32(f32(s.storage.requested) / f32(budget // 16 // bu * bu))
+        ema = f32(f32(f32(0.95) * ema) + f32(f32(0.05) * load))
+        st = s.step(cam.position, cam.threshold(1.0))
+        s.check()
+        assert s.load_factor_ema == ema, f
+    assert st["geometry_requested_bytes"] >= st["geometry_bytes"] > 0
 
 
 def test_fewer_than_8_clusters_stops_the_loads(unique):
