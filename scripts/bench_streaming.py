@@ -371,6 +371,8 @@ def machine() -> dict:
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
+        "code": bt.code_version(),
+        "lod_error_metric": bt._lod_metric(),
         "chunks": list(dataclasses.astuple(RuntimeConfig().resolved()))[2:],
     }
 
@@ -477,7 +479,8 @@ def _targets(cpu: dict, gpus: list[dict]) -> list[str]:
 def _run_section(run_: dict, cpu: dict | None) -> list[str]:
     i = run_["info"]
     out = [
-        f"## {i['backend'].upper()}: {i['device_kind']}, {i['cpu']} ({i['cores']} cores), jax {i['jax']}, {i['date']}",
+        f"## {i['backend'].upper()}: {i['device_kind']}, {i['cpu']} ({i['cores']} cores), jax {i['jax']}, {i['date']}, "
+        f"code {i.get('code', 'unrecorded')}, LoD error {i.get('lod_error_metric', 'unrecorded')}",
         "",
         f"Replays of {i['frames']} frames along each scene's path; stepping, the short replay beside it and the "
         f"oracle on the same path sampled at {i['step_frames']} frames; the short replay and stepping alternated "
@@ -613,6 +616,7 @@ def render(docs: Path) -> str:
         "be slower than the plain one and its host share is an upper bound.",
         "",
     ]
+    out += bt.mixed_runs_note(runs)
     cpu = next((r for r in runs if r["info"]["backend"] == "cpu"), None)
     gpus = [r for r in runs if r["info"]["backend"] == "gpu"]
     if cpu is not None:

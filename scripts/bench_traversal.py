@@ -47,6 +47,44 @@ from jaxstream.runtime.metric import coarse_enough  # noqa: E402
 CACHE = ROOT / ".bench_cache"
 
 
+def code_version() -> str:
+    """The git commit measured (JAXSTREAM_COMMIT where the checkout has no .git, as on a
+    device machine), with '+' when the tree had uncommitted changes."""
+    import os
+    import subprocess
+
+    if os.environ.get("JAXSTREAM_COMMIT"):
+        return os.environ["JAXSTREAM_COMMIT"]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        return head + ("+" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def mixed_runs_note(runs: list[dict]) -> list[str]:
+    """A warning for a page whose runs measured different code or LoD error metrics (each
+    machine's section names its own), so no one compares them as if they were alike."""
+    kinds = sorted({(r["info"].get("code", "unrecorded"), r["info"].get("lod_error_metric", "unrecorded")) for r in runs})
+    if len(kinds) < 2:
+        return []
+    listed = "; ".join(f"code {c}, LoD error {m}" for c, m in kinds)
+    return [
+        f"**These runs measured different code** ({listed}). The LoD error metric changes every cut, so "
+        "figures of different metrics are not comparable: a target that sets one machine against another "
+        "compares different work until both are rerun on the same code.",
+        "",
+    ]
+
+
+def _lod_metric() -> str:
+    from jaxstream.lod import LodConfig
+
+    c = LodConfig()
+    return f"{c.error_metric} (agg {c.simplify_aggressiveness:g})"
+
+
 def asset(name: str, triangles: int, build: bool = True):
     path = CACHE / f"{name}.lod.npz"
     if path.exists():
@@ -196,6 +234,8 @@ def run(args) -> dict:
         "machine": platform.processor() or platform.machine(),
         "cpu": _cpu_name(),
         "date": time.strftime("%Y-%m-%d"),
+        "code": code_version(),
+        "lod_error_metric": _lod_metric(),
     }
     print(info)
     big = asset("demo100k", 100_000)
@@ -348,6 +388,7 @@ def render(docs: Path) -> str:
         "same run. Assets: the procedural demo mesh at 10k, 100k and 10M triangles."
     )
     out.append("")
+    out += mixed_runs_note(runs)
     cpu = next((r for r in runs if r["info"]["backend"] == "cpu" and not r.get("tag")), None)
     gpu = [r for r in runs if r["info"]["backend"] == "gpu"]
     if cpu is not None:
@@ -356,6 +397,7 @@ def render(docs: Path) -> str:
         i = run_["info"]
         out.append(
             f"## {i['backend'].upper()}: {i['device_kind']} ({i['cpu']}), jax {i['jax']}, {i['date']}, "
+            f"code {i.get('code', 'unrecorded')}, LoD error {i.get('lod_error_metric', 'unrecorded')}, "
             f"chunks {i.get('chunks')}"
         )
         out.append("")
