@@ -434,7 +434,8 @@ def test_persistent_clas_live_outside_the_buffer(scene, scheme):
     s = js.Streamer(scene, cfg)
     c, cs = s.state.clas, s.static.clas
     assert int(c.alloc_blocks) == 0 and int(c.used_blocks) == 0 and np.all(np.asarray(c.offset) == -1)
-    assert cs.initial_blocks == cfg.clas_initial_bytes // 128
+    # The allocator starts at its configured size; compaction reserves its whole maximum.
+    assert cs.initial_blocks == (cfg.clas_initial_bytes if scheme == "allocator" else cfg.clas_max_bytes) // 128
     model = ClasSizeModel()
     want = 0
     ends = np.cumsum([a.num_groups for a in scene.assets])[:-1]

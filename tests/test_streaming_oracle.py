@@ -106,9 +106,11 @@ def test_oracle_tight_budgets(scenes):
     assert 0 < full.sum() < full.size and np.array_equal(h["warn_resident_groups"] == 1, full)
     # A geometry budget exactly the storage of the first loads served: met at 100%, so the
     # geometry warning comes on; at 98% it would not (the sample warns from 99%).
-    probe = ReferenceStreamer(scene, **CAPS, **RT)
+    # (With the exact accounting: the sample's storage blocks round allocations up, so they
+    # refuse a budget of exactly the bytes held before reaching it.)
+    probe = ReferenceStreamer(scene, **CAPS, **RT, storage_model="sum")
     first = next(b for b in (probe.step(c.position, c.threshold(1.0))["geometry_bytes"] for c in cams) if b)
-    g = run_both(scene, cams, {}, dict(geometry_bytes=first, age_threshold=3))
+    g = run_both(scene, cams, dict(storage_model="sum"), dict(geometry_bytes=first, age_threshold=3))
     assert 0 < g["warn_geometry_memory"].sum() < g["warn_geometry_memory"].size
     assert g["geometry_use"].max() == 1.0 and not g["warn_resident_groups"].any()
 
