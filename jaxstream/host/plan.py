@@ -569,7 +569,11 @@ def host_begin(
         "request_error_bits": jnp.where(valid, req.error_bits, 0),
         "transfer_units": jnp.where(make, transfer, 0),
         "geometry_units": storage,
-        "geometry_budget_units": budgets.geometry_units,
+        # The budget as the sample's panel counts it: with its blocks, the whole blocks the
+        # budget allows (its maxDataBytes), measured against the requested units.
+        "geometry_budget_units": (
+            budgets.geometry_units if st is None else S.storage_max_units(st, budgets.geometry_units)
+        ),
         # The sample's "Resident groups": entries the host has given out, loads on their way
         # included, against the table budget.
         "host_resident_groups": groups,

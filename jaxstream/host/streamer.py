@@ -241,10 +241,12 @@ def finish_stats(raw: dict) -> dict:
         else:
             out[k] = v
     out["load_failures"] = sum(out[f"load_fail_{c}"] for c in FAIL_CAUSES if f"load_fail_{c}" in out)
-    # A budget of 0 counts as 1 (no division by zero), as the sample's percentages do.
+    # A budget of 0 counts as 1 (no division by zero), as the sample's percentages do. With the
+    # sample's storage blocks, its panel shows the requested bytes (refusals included).
     geo = np.maximum(out["geometry_budget_bytes"], 1)
-    out["geometry_use"] = out["geometry_bytes"] / geo
-    out["warn_geometry_memory"] = (100 * out["geometry_bytes"] >= 99 * geo).astype(np.int32)
+    used = out.get("geometry_requested_bytes", out["geometry_bytes"])
+    out["geometry_use"] = used / geo
+    out["warn_geometry_memory"] = (100 * used >= 99 * geo).astype(np.int32)
     groups = np.maximum(out["resident_groups_budget"].astype(np.int64), 1)
     out["warn_resident_groups"] = (out["host_resident_groups"] >= groups).astype(np.int32)
     if "clas_budget_bytes" in out:

@@ -57,7 +57,9 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   the argument.
 - The sample's panel: `resident_triangles` (after the update, like `resident_groups`),
   `host_resident_groups` (`groups_used` after step b: the host's count, as the sample's),
-  `resident_groups_budget` (clamped to R), `geometry_budget_bytes` (floor units x 16);
+  `resident_groups_budget` (clamped to R), `geometry_budget_bytes` (floor units x 16; with
+  the blocks, rounded down to whole blocks) against `geometry_bytes` (with the blocks,
+  `geometry_requested_bytes`);
   `geometry_use` and, with ray tracing, `clas_use` and `clas_groups_left_fraction` are
   Python float quotients (a zero divisor read as 1); the warnings compare the sample's
   truncated percentages `(100 * used) // max(budget, 1)` with 100 (resident groups, at
@@ -560,8 +562,9 @@ class ReferenceStreamer:
         def pct(used, budget):
             return (100 * used) // max(budget, 1)
 
-        stats["geometry_use"] = stats["geometry_bytes"] / max(stats["geometry_budget_bytes"], 1)
-        stats["warn_geometry_memory"] = int(pct(stats["geometry_bytes"], stats["geometry_budget_bytes"]) >= 99)
+        used = stats.get("geometry_requested_bytes", stats["geometry_bytes"])  # blocks: the requested bytes
+        stats["geometry_use"] = used / max(stats["geometry_budget_bytes"], 1)
+        stats["warn_geometry_memory"] = int(pct(used, stats["geometry_budget_bytes"]) >= 99)
         stats["warn_resident_groups"] = int(pct(stats["host_resident_groups"], stats["resident_groups_budget"]) >= 100)
         if "clas_budget_bytes" in stats:
             left, pieces = stats["clas_max_sized_left"], stats["clas_max_sized_reserved"]
@@ -622,7 +625,10 @@ class ReferenceStreamer:
         stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
         if clas is not None:
             stats["clas_grow_events"] = clas.grew
-        stats["geometry_budget_bytes"] = _units_floor(self.geometry_bytes) * UNIT_BYTES
+        budget = _units_floor(self.geometry_bytes)
+        if self.storage is not None:  # the sample's maxDataBytes: the whole blocks of the budget
+            budget = budget // self.storage.block_units * self.storage.block_units
+        stats["geometry_budget_bytes"] = budget * UNIT_BYTES
         stats["host_resident_groups"] = self.groups_used
         stats["resident_groups_budget"] = self._budget_groups()
         if self.storage is not None:
