@@ -113,6 +113,13 @@ def test_oracle_tight_budgets(scenes):
     g = run_both(scene, cams, dict(storage_model="sum"), dict(geometry_bytes=first, age_threshold=3))
     assert 0 < g["warn_geometry_memory"].sum() < g["warn_geometry_memory"].size
     assert g["geometry_use"].max() == 1.0 and not g["warn_resident_groups"].any()
+    # The sample's blocks (the default): its panel's requested bytes over the budget's whole
+    # blocks reach 99% under a quarter of the active bytes, and the warning comes on.
+    quarter = dict(budgets, geometry_bytes=int(units[~persistent].sum()) * 16 // 4)
+    del quarter["resident_groups"]
+    q = run_both(scene, cams, {}, quarter)
+    assert 0 < q["warn_geometry_memory"].sum() < q["warn_geometry_memory"].size
+    assert np.all(q["geometry_use"][q["warn_geometry_memory"] == 1] >= 0.99) and not q["warn_resident_groups"].any()
 
 
 def test_oracle_latency_async_and_adaptive(scenes):
