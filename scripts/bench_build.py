@@ -92,7 +92,8 @@ def _load(name: str, path: Path | None):
 
 
 def _persistent_triangles(asset) -> int:
-    return int(asset.group_triangle_count[asset.group_terminal].astype(np.int64).sum())
+    """Triangles of the groups streaming keeps resident (`LodAsset.persistent_groups`)."""
+    return int(asset.group_triangle_count[asset.group_persistent].astype(np.int64).sum())
 
 
 def _quality(asset) -> dict:
@@ -855,7 +856,8 @@ def page(data: dict) -> str:
         "\"kept mean\" is the mean over levels of triangles / triangles of the level below; \"geomean\" is "
         "(top triangles / input triangles) ^ (1 / steps). Stuck triangles are summed over levels: with \"carry\" a "
         "group's triangles that stay stuck on the next level too are counted again there. Persistent triangles are "
-        "those of terminal groups (the top, and groups never simplified again), which streaming keeps resident.",
+        "those of the groups streaming keeps resident (`LodAsset.persistent_groups`: the last level's single "
+        "cluster, or every terminal group of an asset that does not end in one).",
         "",
         "## Stuck policies side by side",
         "",
