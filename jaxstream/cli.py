@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.run(args) or 0)
     except (ValueError, OSError) as error:
-        # Bad input gets one clear line, not a traceback (SPEC section 9).
+        # Bad input gets one clear line, not a traceback (docs/design.md).
         print(f"jaxstream {args.command}: error: {error}", file=sys.stderr)
         return 2
 

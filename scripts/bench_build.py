@@ -1,4 +1,4 @@
-"""Benchmark of the offline LoD builder (SPEC section 3) against the targets of its issue.
+"""Benchmark of the offline LoD builder (docs/design.md) against the targets of its issue.
 
     python scripts/bench_build.py [--meshes DIR] [--out docs/build.md] [--repeat N]
 

@@ -1,4 +1,4 @@
-"""Camera: validation, the LoD threshold of SPEC 4 and its inverse, matrices and frustum."""
+"""Camera: validation, the LoD threshold of docs/design.md and its inverse, matrices and frustum."""
 
 import math
 

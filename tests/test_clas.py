@@ -1,4 +1,4 @@
-"""CLAS memory (SPEC 7): the size model, the allocator's passes under random load/unload
+"""CLAS memory (docs/design.md): the size model, the allocator's passes under random load/unload
 sequences (hypothesis, fixed shapes), its edge cases, compaction, and the effects switch."""
 
 from __future__ import annotations

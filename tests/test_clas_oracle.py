@@ -1,4 +1,4 @@
-"""Ray tracing's CLAS memory (SPEC 7): the JAX passes and host plan against the sequential
+"""Ray tracing's CLAS memory (docs/design.md): the JAX passes and host plan against the sequential
 NumPy oracle (jaxstream/reference/clas.py), frame by frame, exactly, for both schemes; and the
 oracle's allocator and compaction on small cases worked out by hand."""
 

@@ -1,4 +1,4 @@
-"""Reading mesh files: every format, scenes with transforms, and every bad input of SPEC 9."""
+"""Reading mesh files: every format, scenes with transforms, and every bad input of docs/design.md."""
 
 from __future__ import annotations
 
@@ -158,7 +158,7 @@ def test_single_mesh_file_gives_one_entry_with_identity(tmp_path, mesh):
         assert is_closed_oriented(faces)
 
 
-# ---------------------------------------------------------------- bad input (SPEC 9)
+# ---------------------------------------------------------------- bad input (docs/design.md)
 
 
 def test_missing_file(tmp_path):

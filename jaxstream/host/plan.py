@@ -1,9 +1,9 @@
-"""The host's decisions between frames (SPEC 6.4), as one pure function over arrays.
+"""The host's decisions between frames (docs/streaming_model.md), as one pure function over arrays.
 
 `host_begin` takes the host's small state, the requests in flight and the budgets, and
 returns the update task to apply this frame. It is jitted on its own by the `Streamer`
 (stepping) and traced inside the `lax.scan` of `replay` (one compiled call): the same code
-either way. docs/streaming_model.md gives the exact rules; SPEC 6.4 the reasons.
+either way. docs/streaming_model.md gives the exact rules and their reasons.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ class HostState:
 
 @pytree_dataclass
 class HostClas:
-    """The host's CLAS bookkeeping (SPEC 7's guarantee), in 128-byte blocks.
+    """The host's CLAS bookkeeping (docs/design.md), in 128-byte blocks.
 
       reserved_blocks ()  the CLAS buffer size as the host has decided it (growth included)
       q_worst, q_reserved (Q,)  per queued task: worst-case blocks of its loads, buffer size

@@ -541,7 +541,7 @@ def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | 
 
 
 def check_clas(s, t, cs, last, fail) -> None:
-    """The CLAS invariants (SPEC 7), on host copies of the state and tables."""
+    """The CLAS invariants (docs/design.md), on host copies of the state and tables."""
     c = s.clas
     rg = s.resident_group
     held = np.flatnonzero((rg >= 0) & ~t.group_persistent[np.maximum(rg, 0)])  # persistent CLAS live apart

@@ -1,4 +1,4 @@
-"""Offline cluster LoD building (SPEC section 3). NumPy only: this package never imports JAX."""
+"""Offline cluster LoD building (docs/design.md). NumPy only: this package never imports JAX."""
 
 from .asset import LodAsset, group_device_bytes
 from .build import build_lod

@@ -1,4 +1,4 @@
-"""LoD assets on disk: a versioned, checksummed file, written atomically (SPEC sections 3, 9).
+"""LoD assets on disk: a versioned, checksummed file, written atomically (docs/design.md).
 
 File format ("jaxstream-lod", FORMAT_VERSION): an uncompressed `.npz` (a zip of `.npy`
 arrays, never pickled) holding every array of `ARRAY_FIELDS` under its own name, plus

@@ -1,6 +1,6 @@
 """Bounding spheres stored in float32 that really contain what they claim, and distances.
 
-SPEC section 3: storing a sphere in float32 naively (round centre and radius independently)
+docs/design.md: storing a sphere in float32 naively (round centre and radius independently)
 breaks containment. Here every sphere is made in two steps: the centre is rounded to float32
 first, then the radius is computed in float64 from that rounded centre and the float32 data
 it must hold, and rounded *up* to float32.

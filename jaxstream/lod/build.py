@@ -1,4 +1,4 @@
-"""The LoD build loop of SPEC section 3: clusterize, group, simplify, repeat.
+"""The LoD build loop of docs/design.md: clusterize, group, simplify, repeat.
 
 Only the order of the steps lives here; each step is its own module. One level per
 iteration, until a single group holding a single cluster remains (the root) or nothing

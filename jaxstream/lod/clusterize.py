@@ -1,4 +1,4 @@
-"""Clusterize triangles: split them into compact, well-filled clusters (SPEC section 3, step 1).
+"""Clusterize triangles: split them into compact, well-filled clusters (docs/design.md, step 1).
 
 A vectorised k-d bisection of triangle centroids. Every segment (the triangles one group of
 the previous level produced) is split on its own, so no cluster crosses a previous group's

@@ -1,4 +1,4 @@
-"""Build configuration of the offline LoD builder (SPEC section 3)."""
+"""Build configuration of the offline LoD builder (docs/design.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Group clusters that share many edges (SPEC section 3, step 2).
+"""Group clusters that share many edges (docs/design.md, step 2).
 
 Greedy agglomeration in rounds, like the coarsening of a multilevel graph partitioner: in
 each round every group is matched with at most one neighbour, heaviest shared border first

@@ -1,4 +1,4 @@
-"""The spatial hierarchy over groups (SPEC section 3, last part).
+"""The spatial hierarchy over groups (docs/design.md, last part).
 
 For each LoD level a tree of up to `width` children per node is built over that level's
 groups by k-d splits of their sphere centres; leaves are one node per group. The level roots

@@ -1,4 +1,4 @@
-"""Validate, weld and clean an input mesh before the LoD build (SPEC sections 3 and 9)."""
+"""Validate, weld and clean an input mesh before the LoD build (docs/design.md)."""
 
 from __future__ import annotations
 

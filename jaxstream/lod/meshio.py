@@ -1,4 +1,4 @@
-"""Reading triangle meshes from files (SPEC sections 3 and 9), through trimesh.
+"""Reading triangle meshes from files (docs/design.md), through trimesh.
 
 Two entry points read the same files the same way:
 - `load_mesh(path)`: one mesh, scene node transforms applied, meshes concatenated.

@@ -9,7 +9,7 @@ return (vertices (V, 3) float64, faces (F, 3) int64).
 - `torus`, `terrain`: closed and open grids of any size.
 - `bowtie`: two closed components sharing one vertex (non-manifold at that vertex).
 - `with_degenerate_and_duplicate_faces`, `unwelded`: valid-but-dirty input for the
-  builder's repair paths (SPEC section 9).
+  builder's repair paths (docs/design.md).
 """
 
 from __future__ import annotations

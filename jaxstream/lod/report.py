@@ -194,7 +194,7 @@ def build_report(asset) -> LodReport:
         "last_level_groups": last.groups if last else 0,
         "last_level_clusters": last.clusters if last else 0,
         "last_level_triangles": last.triangles if last else 0,
-        # SPEC section 3: the loop ends with one group holding one cluster, unless nothing
+        # docs/design.md: the loop ends with one group holding one cluster, unless nothing
         # simplifies further (open borders, locked vertices).
         "single_root": bool(last is not None and last.groups == 1 and last.clusters == 1),
         "error_metric": asset.config.error_metric,

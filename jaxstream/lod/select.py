@@ -1,4 +1,4 @@
-"""The all-resident cut of SPEC section 5 in plain NumPy: the oracle for the JAX traversal.
+"""The all-resident cut of docs/design.md in plain NumPy: the oracle for the JAX traversal.
 
 The decision is evaluated in float32 in one fixed order, written out in `coarse_enough`, so
 that an implementation that follows the same order (the JAX traversal does) resolves ties
@@ -10,7 +10,7 @@ that an implementation that follows the same order (the JAX traversal does) reso
     distance     = max(near, dist_centre - r * s)
     coarse       = min(e * s, FLT_MAX) >= (threshold * error_scale) * distance
 
-The test is the SPEC's `e * s / distance >= threshold * error_scale` multiplied through by
+The test is the rule `e * s / distance >= threshold * error_scale` multiplied through by
 the distance (positive: at least `near`), which keeps infinities and NaN out of the decision:
 terminal groups have error FLT_MAX, and `e * s` is clamped there instead of overflowing.
 
@@ -105,7 +105,7 @@ def select_clusters(
 ) -> np.ndarray:
     """Cluster ids (sorted) of the cut for one instance with everything resident.
 
-    Traversal of SPEC section 5: from the root, a child node is visited when `coarse_enough`
+    Traversal of docs/design.md: from the root, a child node is visited when `coarse_enough`
     holds for its metric; a group leaf that passes is traversed, and each of its clusters is
     rendered when it has no generating group or its generating group does not pass (the
     cluster is fine enough). `eye` is in world space; `transform` is the instance's 3x4

@@ -1,4 +1,4 @@
-"""Simplify one group with fast-simplification, safely (SPEC section 3, step 3).
+"""Simplify one group with fast-simplification, safely (docs/design.md, step 3).
 
 fast-simplification 0.2.0 is used with `preserve_border=True`, which keeps the vertices on
 the open edges of the sub-mesh it is given bit-identical. What it does not do, and what is
@@ -293,7 +293,7 @@ def deviation_bound(
     Forward (the part tests check against an exact brute force): for every input vertex v,
     the distance to the output surface is at most the distance to the triangles around the
     output vertex v merged into, a subset of that surface; alone that over-estimated the
-    true maximum by 2-6x (SPEC section 3 saw 2-4x), so it is tightened with the triangles
+    true maximum by 2-6x (2-4x was seen before), so it is tightened with the triangles
     whose centroids are nearest (`tightened_max`), which brought it to the exact maximum on
     the meshes measured. Reverse: every new output vertex is within the distance to the
     input triangles around the vertex it survived from (tightened the same way). All are

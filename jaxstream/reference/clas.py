@@ -1,9 +1,9 @@
-"""CLAS memory of ray tracing (SPEC 7) for the sequential oracle: both schemes, device and host.
+"""CLAS memory of ray tracing (docs/design.md) for the sequential oracle: both schemes, device and host.
 
 `ReferenceStreamer(..., ray_tracing=True)` holds one `ClasDevice` (the CLAS buffer and the
-passes of SPEC 6.3 steps 3 and 6) and one `ClasHost` (the host's guarantee of SPEC 7 and the
+passes of docs/streaming_model.md steps 3 and 6) and one `ClasHost` (the host's guarantee of docs/design.md and the
 buffer's growth). Everything is plain Python over lists, ints and one `bytearray` holding a
-byte per allocator unit (0 free, 1 used), written from SPEC 7, not from the JAX passes.
+byte per allocator unit (0 free, 1 used), written from docs/design.md, not from the JAX passes.
 
 Units: every CLAS quantity is a count of 128-byte *blocks* (the CLAS alignment); the
 allocator works in *units* of `unit_blocks = 1 << clas_unit_shift` blocks; offsets and
@@ -11,7 +11,7 @@ allocations stored per resident id are in blocks for both schemes. A sector has
 `32 << clas_sector_shift` units. The stats report bytes (blocks * 128), like the JAX
 history after `finish_stats`.
 
-Readings of SPEC 7 where its text leaves a choice (jaxstream/runtime/clas.py and
+Readings of docs/design.md where its text leaves a choice (jaxstream/runtime/clas.py and
 jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that they agree):
 
 - Sizes: a group's CLAS is the sum of its clusters' actual sizes (`ClasSizeModel`, each
@@ -338,7 +338,7 @@ class ClasDevice:
         assert self._units.find(0, start, start + n) < 0, "CLAS oracle: freeing units that are not used"
         self._units[start : start + n] = b"\x00" * n
 
-    # ------------------------------------------------------------------ SPEC 6.3 step 3
+    # ------------------------------------------------------------------ docs/streaming_model.md step 3
     def before_traversal(self, task, reserved=None, active=()) -> None:
         """The buffer size (`reserved`, the host's this frame, with "ahead" growth; else the
         applied task's); unloads; compaction's packing (in the order of `active`, the active
@@ -433,7 +433,7 @@ class ClasDevice:
                     bins[n].append(start)
         return bins
 
-    # ------------------------------------------------------------------ SPEC 6.3 step 6
+    # ------------------------------------------------------------------ docs/streaming_model.md step 6
     def after_traversal(self, task) -> None:
         loads = task.loads if task is not None else []
         if self.s.scheme == "compaction":

@@ -1,4 +1,4 @@
-"""The streaming frame of SPEC section 6 as a sequential NumPy oracle (docs/streaming_model.md).
+"""The streaming frame as a sequential NumPy oracle (docs/streaming_model.md).
 
 `ReferenceStreamer` runs one frame at a time, exactly in the order of docs/streaming_model.md:
 host begin (completed updates, the request of frame f - L, apply, adaptive error), the
@@ -80,7 +80,7 @@ Readings of the model where its text leaves a choice (the simplest one was taken
 - `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
   at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
 
-Ray tracing (`ray_tracing=True`, SPEC 7): the CLAS memory of either scheme ("allocator" or
+Ray tracing (`ray_tracing=True`, docs/design.md): the CLAS memory of either scheme ("allocator" or
 "compaction"), device passes and host guarantee, lives in `jaxstream.reference.clas`, whose
 docstring lists its readings. In the frame: the CLAS work before the traversal runs right
 after the update (with the task applied this frame), the work after it right after the age

@@ -1,4 +1,4 @@
-"""The traversal of SPEC section 5 as hierarchical vectorised NumPy, for all instances at once.
+"""The traversal of docs/design.md as hierarchical vectorised NumPy, for all instances at once.
 
 This is how a user would write the pass by hand: a breadth-first frontier of (instance, node)
 pairs, expanded one depth at a time with `np.repeat`, the test in the same float32 order as

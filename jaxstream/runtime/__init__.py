@@ -1,4 +1,4 @@
-"""The device passes in JAX (SPEC sections 5 to 8): pure functions over pytrees."""
+"""The device passes in JAX (docs/design.md): pure functions over pytrees."""
 
 from .frame import PreloadedRenderer, RenderList, preloaded_frame, readback, render_preloaded, view_of
 from .scene_arrays import scene_arrays, scene_shape

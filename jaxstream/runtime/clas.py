@@ -1,4 +1,4 @@
-"""CLAS memory for ray tracing (SPEC 7): the size model, compaction, the persistent allocator.
+"""CLAS memory for ray tracing (docs/design.md): the size model, compaction, the persistent allocator.
 
 Only a ray-traced scene has any of this: `StreamingState.clas`, `Request.clas`,
 `UpdateTask.clas_reserved_blocks` and `SceneTables.clas` are None otherwise, and the frame
@@ -99,7 +99,7 @@ class ClasSizeModel:
     worst(T, V)  = align128(worst_header + worst_vertex * V + worst_triangle * T)
 
     The driver's real numbers are not public, so these are a model calibrated on the two
-    published facts SPEC 7 quotes: NVIDIA's vk_animated_clusters reports 271 MB for 8.43 M
+    published facts: NVIDIA's vk_animated_clusters reports 271 MB for 8.43 M
     clustered triangles with the BLAS, about 32 B a triangle, so a built CLAS of a typical
     cluster (128 triangles, about 80 vertices) should take somewhat less, here
     128 + 12 * 80 + 14 * 128 = 2,880 B (22.5 B a triangle: 12 B per vertex is float32
@@ -146,7 +146,7 @@ class Effects:
     """What a scene's frame simulates beyond raster streaming (static: changing it recompiles).
 
     `ray_tracing` adds the CLAS state and passes; `clas_scheme` picks which of the two schemes
-    of SPEC 7 places the CLAS ("allocator": the persistent bitmap allocator; "compaction")."""
+    of docs/design.md places the CLAS ("allocator": the persistent bitmap allocator; "compaction")."""
 
     ray_tracing: bool = False
     clas_scheme: str = "allocator"
@@ -778,7 +778,7 @@ def clas_before_traversal(
     clas: ClasState, task, tables, resident_group_before, static: ClasStatic, active=None, active_count=None,
     active_pos=None,
 ):
-    """SPEC 6.3 step 3 for the configured scheme. `resident_group_before` is the resident
+    """Step 3 of the frame (docs/streaming_model.md) for the configured scheme. `resident_group_before` is the resident
     table's group column before the update (the unloaded ids' groups); `active`,
     `active_count`, `active_pos` the active list after it (compaction in "race" or "thread"
     order packs in its order). The buffer size becomes the task's `clas_reserved_blocks` if
@@ -834,7 +834,7 @@ def allocator_build_freegaps_if(clas, pred, static):
 
 
 def clas_after_traversal(clas: ClasState, bins, task, tables, static: ClasStatic):
-    """SPEC 6.3 step 6: place the newly loaded groups' CLAS. Returns (clas, stats)."""
+    """Step 6 of the frame (docs/streaming_model.md): place the newly loaded groups' CLAS. Returns (clas, stats)."""
     if static.scheme == "compaction":
         return compaction_append(clas, task.load_rid, task.load_group, task.load_count, tables.clas)
     return jax.lax.cond(

@@ -35,7 +35,7 @@ def view_of(
     culled_error_scale: float = 2.0,
     cull_camera: Camera | None = None,
 ) -> View:
-    """The per-frame traversal inputs of a camera (SPEC section 4's threshold). With `culling`
+    """The per-frame traversal inputs of a camera (docs/design.md). With `culling`
     on, the frustum planes of `cull_camera` (default: `camera`) and, for "error_scale", the
     error scale of out-of-view instances."""
     return View.make(

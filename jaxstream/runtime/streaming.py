@@ -1,4 +1,4 @@
-"""Streaming on the device (SPEC 6.1-6.3; docs/streaming_model.md fixes every detail).
+"""Streaming on the device (docs/streaming_model.md fixes every detail).
 
 The state is an immutable pytree; each pass is a pure function named after the sample's
 shader: `stream_update_scene` -> `update_scene`, `traversal_run` (with residency),
@@ -128,11 +128,11 @@ class StreamingConfig:
     latency_frames: int = 2  # a request is read by the host this many frames after it was made
     async_transfer: bool = False  # upload on a transfer queue: updates wait for their bytes
     transfer_bandwidth: int = 64 << 20  # bytes per frame of the asynchronous transfer queue
-    adaptive_error: bool = False  # raise the pixel error under memory pressure (SPEC 6.4)
+    adaptive_error: bool = False  # raise the pixel error under memory pressure (docs/streaming_model.md)
     adaptive_timing: str = "before_host"  # when its load factor is read (ADAPTIVE_TIMINGS)
     max_tasks: int = 3  # update tasks in flight (queued, not yet applied); the sample keeps 3
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
-    ray_tracing: bool = False  # simulate CLAS memory (SPEC 7); off: no CLAS state or pass exists
+    ray_tracing: bool = False  # simulate CLAS memory (docs/design.md); off: no CLAS state or pass exists
     clas_scheme: str = "allocator"  # "allocator" (persistent bitmap allocator) or "compaction"
     clas_unit_shift: int = 0  # allocator unit = 128 bytes << shift
     clas_sector_shift: int = 10  # allocator sector = 32 << shift units (allocations never cross one)
@@ -206,7 +206,7 @@ class StreamingConfig:
 
     def static(self, tables: "SceneTables | None" = None) -> "StreamingStatic":
         """The static settings; with a scene's tables, the table capacities are grown to hold
-        its persistent groups (SPEC 6.2)."""
+        its persistent groups (docs/streaming_model.md)."""
         groups, clusters = self.max_groups, self.max_clusters
         if clusters is None:
             clusters = groups * group_size(tables)
@@ -404,7 +404,7 @@ def device_tables(tables: SceneTables) -> SceneTables:
 
 @pytree_dataclass
 class StreamingState:
-    """The device's streaming state (SPEC 6.1). R = resident table capacity.
+    """The device's streaming state (docs/streaming_model.md). R = resident table capacity.
 
       address              (G,) int32  >= 0 resident id; -1 never requested; -(f+2) requested in f
       request_scratch      (G,) int32  scratch of the traversal's request deduplication
@@ -434,7 +434,7 @@ class StreamingState:
 
 @pytree_dataclass
 class Request:
-    """What a frame asks of the host (SPEC 6.1): lists clamped, counters unclamped."""
+    """What a frame asks of the host (docs/streaming_model.md): lists clamped, counters unclamped."""
 
     load_list: jax.Array  # (max_loads,) group ids
     load_count: jax.Array
@@ -558,7 +558,7 @@ def device_frame(
     static: StreamingStatic,
     shape: SceneShape,
 ):
-    """One frame on the device (SPEC 6.3 steps 2-7): update, CLAS work, traversal, age
+    """One frame on the device (docs/streaming_model.md steps 2-7): update, CLAS work, traversal, age
     filter, CLAS work, request.
 
     Returns (state, workspace, request, traversal result, CLAS stats (None without ray tracing))."""

@@ -1,4 +1,4 @@
-"""The LoD traversal (SPEC section 5; the sample's `traversal_run`) as a pure JAX pass.
+"""The LoD traversal (docs/design.md; the sample's `traversal_run`) as a pure JAX pass.
 
 Two work lists, each walked by a `lax.while_loop` that takes a fixed chunk per iteration, so
 the cost follows the work actually done (the number of iterations), not the capacity:

@@ -35,7 +35,7 @@ def pytree_dataclass(cls):
     return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
 
 
-# Error / overflow bits of a readback (SPEC section 8: overflow is data).
+# Error / overflow bits of a readback (docs/design.md: overflow is data).
 ERROR_BITS = {
     "traversal_overflow": 1 << 0,  # more node items than max_traversal_items
     "group_overflow": 1 << 1,  # more traversed groups than max_traversal_items

@@ -1,4 +1,4 @@
-"""Scenes, cameras and camera paths (SPEC section 4). Plain NumPy: no JAX in this package."""
+"""Scenes, cameras and camera paths (docs/design.md). Plain NumPy: no JAX in this package."""
 
 from .camera import FRUSTUM_PLANE_NAMES, Camera
 from .path import CameraPath, CameraPathError, CameraPathWarning, Keyframe

@@ -1,4 +1,4 @@
-"""The camera: where the eye is, and how big an object-space error looks from there (SPEC 4, 5).
+"""The camera: where the eye is, and how big an object-space error looks from there (docs/design.md).
 
 Plain NumPy (no JAX): the runtime receives a camera as a few per-frame numbers (eye position,
 threshold, near plane, optionally the frustum planes), produced here on the host.
@@ -55,7 +55,7 @@ class Camera:
       up             (3,) floats  up hint; must not be parallel to the view direction
       fov_y_degrees  float        vertical field of view, in (0, 180)
       height, width  int          viewport size in pixels; the LoD threshold uses `height`
-      near           float        near plane distance; also the smallest LoD distance (SPEC 5)
+      near           float        near plane distance; also the smallest LoD distance (docs/design.md)
       far            float        far plane distance for culling; inf means no far plane
     Vectors are stored as tuples of Python floats so that cameras compare and hash by value.
     """
@@ -135,7 +135,7 @@ class Camera:
 
     # ---------------------------------------------------------------- LoD metric
     def threshold(self, pixel_error: float = 1.0) -> float:
-        """The LoD threshold of SPEC 4: tan(fov_y / 2) * pixel_error / height.
+        """The LoD threshold of docs/design.md: tan(fov_y / 2) * pixel_error / height.
 
         A cluster is fine enough when its projected error e * s / distance is below this; the
         error counts as a radius, so an error at the threshold spans `pixel_error` pixels
@@ -149,7 +149,7 @@ class Camera:
     def pixel_error_of(self, world_error, distance):
         """The inverse of `threshold`: the pixel error that a world-space error (e * s) shows at
         `distance`, so that `pixel_error_of(threshold(p) * d, d) == p`. Distances are clamped to
-        `near`, as in the traversal metric (SPEC 5). Scalars in, float out; arrays in, array out.
+        `near`, as in the traversal metric (docs/design.md). Scalars in, float out; arrays in, array out.
         """
         error = np.asarray(world_error, dtype=np.float64)
         dist = np.maximum(np.asarray(distance, dtype=np.float64), self.near)
@@ -157,7 +157,7 @@ class Camera:
         return float(pixels) if pixels.ndim == 0 else pixels
 
     def lod_distance(self, centers, radii):
-        """SPEC 5's distance max(near, |eye - c| - r) for world-space spheres: centers (..., 3), radii (...)."""
+        """The traversal distance max(near, |eye - c| - r) for world-space spheres: centers (..., 3), radii (...)."""
         centers = np.asarray(centers, dtype=np.float64)
         gap = np.linalg.norm(centers - self.position, axis=-1) - np.asarray(radii, dtype=np.float64)
         dist = np.maximum(gap, self.near)

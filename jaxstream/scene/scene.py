@@ -1,4 +1,4 @@
-"""A scene: geometry assets and their instances (SPEC sections 2 and 4). Plain NumPy.
+"""A scene: geometry assets and their instances (docs/design.md). Plain NumPy.
 
 Streaming is per geometry (one entry of `assets`), traversal per instance. Several geometry
 entries may hold the same `LodAsset` object: that is the sample's "grid unique" layout, where
@@ -268,7 +268,7 @@ class Scene:
 
     @property
     def instance_scale(self) -> np.ndarray:
-        """(I,) float32: the largest column length of each R, the uniform scale s of SPEC 5.
+        """(I,) float32: the largest column length of each R, the uniform scale s of docs/design.md.
 
         NOTE: evaluated in float32 in the order of `jaxstream.lod.select.instance_scale`,
         so the NumPy cut and the runtime see bit-identical scales.
