@@ -15,3 +15,21 @@ def moving_cameras(n, near=3.0, far=60.0):
         d = near * (far / near) ** (0.5 - 0.5 * math.cos(2.0 * math.pi * f / (n / 2)))
         out.append(js.Camera(eye=(d * math.cos(a), 0.3 * d, d * math.sin(a)), target=(0.0, 0.0, 0.0)))
     return out
+
+
+def assert_same_frame(got: dict, want: dict, jx, ref, frame: int) -> None:
+    """One frame of a JAX `Streamer` against the NumPy oracle: every stat (the float readbacks
+    of the delivered error to 1e-5, as XLA may order their last roundings differently; every
+    decision and integer exactly), the resident table and the host's in-table flags."""
+    import numpy as np
+    import pytest
+
+    for k, v in want.items():
+        if k.startswith("delivered_error"):
+            assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-9), (frame, k)
+        else:
+            assert got[k] == v, (frame, k, got[k], v)
+    st = jx.state
+    for name in ("address", "resident_group", "resident_age", "resident_active_pos"):
+        assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (frame, name)
+    assert np.array_equal(np.asarray(jx.host.in_table), ref.in_table), frame

@@ -28,7 +28,7 @@ from jaxstream.runtime.clas import (
     clas_before_traversal,
 )
 from jaxstream.runtime.streaming import StreamingConfig, UpdateTask
-from streaming_paths import moving_cameras
+from streaming_paths import moving_cameras, assert_same_frame
 
 CAPS = dict(max_groups=1024, max_clusters=1 << 14)
 RT = dict(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
@@ -99,15 +99,7 @@ def run_both(scene, n, scheme, *, sector_shift, sectors, unit_shift=0, model=WID
         jx.check()
         ref.check()
         assert set(want) == set(STATS_KEYS) | set(CLAS_STATS_KEYS) | set(BLOCK_STATS_KEYS) | set(RANGE_STATS_KEYS)
-        for k, v in want.items():
-            if k.startswith("delivered_error"):  # float readbacks (see test_streaming_oracle.py)
-                assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-9), (f, k)
-            else:
-                assert got[k] == v, (f, k, got[k], v)
-        st = jx.state
-        for name in ("address", "resident_group", "resident_age", "resident_active_pos"):
-            assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (f, name)
-        assert np.array_equal(np.asarray(jx.host.in_table), ref.in_table), f
+        assert_same_frame(got, want, jx, ref, f)
         assert_same_clas(jx, ref, f)
     h = jx.history
     assert h["clas_alloc_failures"].sum() == 0  # the host's guarantee held

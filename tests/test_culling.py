@@ -19,6 +19,7 @@ from jaxstream.reference import traverse_vectorized
 from jaxstream.reference.streaming import ReferenceStreamer
 from jaxstream.runtime import PreloadedRenderer, RuntimeConfig, readback, scene_arrays
 from jaxstream.runtime.streaming import StreamingConfig
+from streaming_paths import assert_same_frame
 
 SMALL = RuntimeConfig(max_traversal_items=1 << 12, max_render_clusters=1 << 12)
 CAPS = dict(max_groups=1024, max_clusters=1 << 14)
@@ -188,15 +189,7 @@ def run_both(scene, cams, static: dict, budgets: dict, px=1.0):
         want = ref.step(cam.position, cam.threshold(1.0), px, cam.near, frustum=cam.frustum_planes())
         jx.check()
         ref.check()
-        for k, v in want.items():
-            if k.startswith("delivered_error"):  # float readbacks (see test_streaming_oracle.py)
-                assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-9), (f, k)
-            else:
-                assert got[k] == v, (f, k, got[k], v)
-        st = jx.state
-        for name in ("address", "resident_group", "resident_age", "resident_active_pos"):
-            assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (f, name)
-        assert np.array_equal(np.asarray(jx.host.in_table), ref.in_table), f
+        assert_same_frame(got, want, jx, ref, f)
         rl = jx.rendered()
         assert np.array_equal(rl.instance_ids, ref.render_instance), f
         offsets = np.concatenate([[0], np.cumsum([a.num_clusters for a in scene.assets])])

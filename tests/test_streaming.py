@@ -100,40 +100,6 @@ def test_defaults_are_the_samples(scene):
         StreamingConfig.sample(device_memory_gib=0)
 
 
-def test_defaults_are_the_samples(scene):
-    """The sample's streaming defaults (docs/design.md), and its start-up preset."""
-    c = StreamingConfig()
-    assert (c.max_loads, c.max_unloads, c.max_groups, c.max_tasks, c.age_threshold) == (128, 1024, 65536, 3, 16)
-    assert (c.transfer_bytes_per_frame, c.geometry_bytes, c.clas_max_bytes) == (32 << 20, 2048 << 20, 2048 << 20)
-    assert (c.clas_initial_bytes, c.clas_grow_bytes, c.clas_unit_shift, c.clas_sector_shift) == (128 << 20, 128 << 20, 0, 10)
-    rt = RuntimeConfig()
-    assert (rt.max_traversal_items, rt.max_render_clusters) == (1 << 20, 1 << 20)
-    tables = scene_tables(scene, to_device=False)
-    assert tables.group_size == 32  # every asset built with LodConfig's groups of up to 32 clusters
-    static = c.static(tables)
-    assert (static.max_groups, static.max_clusters) == (65536, 65536 * 32)  # resident clusters 2^21
-    assert StreamingConfig(max_groups=1000).static(tables).max_clusters == 1000 * 32
-    # Raised to hold the persistent groups (at least one per geometry) and their clusters.
-    persistent = tables.group_persistent
-    tiny = StreamingConfig(max_groups=1).static(tables)
-    assert tiny.max_groups == persistent.sum() >= scene.num_geometries
-    assert tiny.max_clusters == max(32, tables.group_clusters[persistent].sum())
-    # The oracle's defaults are the same.
-    ref = ReferenceStreamer(scene)
-    assert (ref.R, ref.CS, ref.max_tasks) == (static.max_groups, static.max_clusters, c.max_tasks)
-    # The sample at start-up: ray tracing with the allocator, culling, budgets by device memory.
-    assert c.culled_error_scale == 2.0 and not c.culling
-    for gib, mib in ((8, 2048), (24, 2048), (4, 1024)):
-        s = StreamingConfig.sample(device_memory_gib=gib)
-        assert s.ray_tracing and s.clas_scheme == "allocator" and s.culling
-        assert s.geometry_bytes == s.clas_max_bytes == mib << 20
-        back = dict(ray_tracing=False, culling=False, geometry_bytes=c.geometry_bytes, clas_max_bytes=c.clas_max_bytes)
-        assert dataclasses.replace(s, **back) == c  # nothing else differs
-    assert StreamingConfig.sample(4, geometry_bytes=1 << 20).geometry_bytes == 1 << 20
-    with pytest.raises(ValueError, match="device_memory_gib"):
-        StreamingConfig.sample(device_memory_gib=0)
-
-
 def test_convergence_to_the_preloaded_cut(scene):
     """Unlimited budgets, still camera: the cut equals the preloaded one after a few frames.
 
