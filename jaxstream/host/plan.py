@@ -17,6 +17,7 @@ import numpy as np
 from ..runtime.clas import CLAS_HEADROOM_TASKS, ClasRequest
 from ..runtime.metric import exact_product
 from ..runtime.streaming import (
+    TASK_SLOTS,
     Request,
     SceneTables,
     StreamingBudgets,
@@ -26,27 +27,35 @@ from ..runtime.streaming import (
 from ..runtime.types import pytree_dataclass
 from . import storage as S
 
-__all__ = ["HostState", "HostClas", "init_host", "host_begin", "empty_request", "FAIL_CAUSES"]
+__all__ = ["HostState", "HostClas", "HostSlots", "init_host", "host_begin", "empty_request", "FAIL_CAUSES",
+           "SAMPLE_COUNTERS"]  # fmt: skip
 
 FAIL_CAUSES = ("transfer", "storage", "groups", "clusters", "clas")  # "clas": ray tracing only
+# The sample's failure counters (its `couldNot...` and `uncompletedLoadCount` statistics): every
+# check of a failing load is evaluated and each one that failed counts; "group" is a free group
+# id and a free cluster range together. `could_not_allocate_clas` exists with ray tracing only.
+SAMPLE_COUNTERS = ("could_not_transfer", "could_not_store", "could_not_allocate_group", "could_not_allocate_clas",
+                   "uncompleted_load_count")  # fmt: skip
 STOP_BELOW_CLUSTERS = 8  # a load that does not fit stops the request when smaller than this
 
 
 @pytree_dataclass
 class HostState:
-    """The host's bookkeeping (Q = max_tasks queued update tasks, L = latency).
+    """The host's bookkeeping (Q = static.max_tasks made tasks not yet applied, L = latency).
 
       in_table (G,) bool, host_rid (G,) int32   loaded or being loaded, and its resident id
       id_free (R,) bool                         free resident ids
       storage_units, clusters_used, groups_used ()  (the last two include persistent groups)
-      q_* (Q, ...)                              the FIFO of update tasks with apply frames
-      free_frame, free_units (L + 1,)           storage freed when an applied task completes
-      requests                                  the L requests in flight (Request, batched)
+      q_* (Q, ...)                              the FIFO of made update tasks not yet applied
+      q_apply_frame (Q,), last_apply ()         "queue": their apply frames (None with "slots")
+      free_frame, free_units (L + 1,)           "queue": storage freed when an applied task completes
+      requests                                  the request ring (Request, batched; static.request_ring)
       ema, pixel_error ()  float32              adaptive error (constant when off; the
                                                 pixel error starts at 0, as the sample's)
       clas                                      HostClas (ray tracing) or None
       storage                                   storage.BlockStorage (storage_model "blocks") or None
       ranges                                    storage.ClusterRanges (cluster_ids "ranges") or None
+      slots                                     HostSlots (task_model "slots") or None
     """
 
     in_table: jax.Array
@@ -74,6 +83,36 @@ class HostState:
     clas: object = None  # HostClas (ray tracing)
     storage: object = None  # BlockStorage (the sample's storage blocks)
     ranges: object = None  # ClusterRanges (the sample's cluster id ranges)
+    slots: object = None  # HostSlots (task_model "slots")
+
+
+@pytree_dataclass
+class HostSlots:
+    """The sample's task slots and its clock (task_model "slots", docs/streaming_model.md).
+
+    Times are ticks from now: one tick is one 16-byte unit of transfer bandwidth with
+    asynchronous transfer (a frame is `bandwidth_units` ticks), one frame without. A time
+    <= 0 has passed (times never go below 0, so they stay small).
+
+    S = TASK_SLOTS:
+      q_end (S,)            transfer end of each made task not yet applied (the q_* FIFO)
+      link_end ()           end of the transfer queue's last transfer (serial bandwidth)
+      applied (S,) bool     update slots holding an applied update, until its frame completes:
+      done (S,)             ... ticks until then
+      done_units (S,)       ... storage of its unloads, freed then
+      applied_at (S,)       ... the frame it was applied in (the order its storage is freed in)
+      req_due (S,)          ticks until each request of the ring is complete
+      last_read ()          frame of the latest request popped (-1: none); older ones are gone
+    """
+
+    q_end: jax.Array
+    link_end: jax.Array
+    applied: jax.Array
+    done: jax.Array
+    done_units: jax.Array
+    applied_at: jax.Array
+    req_due: jax.Array
+    last_read: jax.Array
 
 
 @pytree_dataclass
@@ -131,6 +170,8 @@ def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float =
     Q, L = static.max_tasks, static.latency_frames
     zq = lambda *shape: jnp.zeros((Q,) + shape, jnp.int32)  # noqa: E731
     req = empty_request(static)
+    slots = static.task_model == "slots"
+    TS = TASK_SLOTS
     return HostState(
         in_table=jnp.asarray(persistent),
         host_rid=jnp.asarray(rid),
@@ -145,20 +186,30 @@ def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float =
         q_load_group=zq(static.max_loads),
         q_load_rid=zq(static.max_loads),
         q_load_count=zq(),
-        q_apply_frame=zq(),
+        q_apply_frame=None if slots else zq(),
         q_head=jnp.int32(0),
         q_size=jnp.int32(0),
-        last_apply=jnp.int32(-1),
-        free_frame=jnp.full(L + 1, -1, jnp.int32),
-        free_units=jnp.zeros(L + 1, jnp.int32),
-        requests=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (L,) + x.shape), req),
+        last_apply=None if slots else jnp.int32(-1),
+        free_frame=None if slots else jnp.full(L + 1, -1, jnp.int32),
+        free_units=None if slots else jnp.zeros(L + 1, jnp.int32),
+        requests=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (static.request_ring,) + x.shape), req),
         ema=jnp.float32(0.0),
         pixel_error=jnp.float32(pixel_error),
         clas=None if static.clas is None else init_host_clas(static),
         storage=None if static.storage_model != "blocks" else S.init_block_storage(
-            static.storage_regions, R, Q, L, static.max_unloads),
+            static.storage_regions, R, Q, TS - 1 if slots else L, static.max_unloads),  # applied tasks: TS or L + 1
         ranges=None if static.cluster_ids != "ranges" else S.init_cluster_ranges(
             static.cluster_runs, R, static.max_clusters, clusters[persistent]),
+        slots=None if not slots else HostSlots(
+            q_end=jnp.zeros(TS, jnp.int32),
+            link_end=jnp.int32(0),
+            applied=jnp.zeros(TS, bool),
+            done=jnp.zeros(TS, jnp.int32),
+            done_units=jnp.zeros(TS, jnp.int32),
+            applied_at=jnp.zeros(TS, jnp.int32),
+            req_due=jnp.zeros(TS, jnp.int32),
+            last_read=jnp.int32(-1),
+        ),
     )  # fmt: skip
 
 
@@ -266,6 +317,64 @@ def _adaptive(load, ema, previous, configured, zero):
     return ema, jnp.maximum(pixel_error, configured)
 
 
+def _elapse(sl: HostSlots, d: jax.Array) -> HostSlots:
+    """The clock moves `d` >= 0 ticks: every time left shrinks, never below 0 (0: has passed)."""
+
+    def m(x):
+        return jnp.maximum(x - d, 0)
+
+    return dataclasses.replace(sl, q_end=m(sl.q_end), link_end=m(sl.link_end), done=m(sl.done), req_due=m(sl.req_due))
+
+
+def _release_updates(sl: HostSlots, storage: jax.Array, released: jax.Array):
+    """Updates whose frame completed give their slot back and free their unloads' storage
+    units; `released` collects their slots (their allocations are freed by the caller)."""
+    rel = sl.applied & (sl.done <= 0)
+    storage = storage - jnp.sum(jnp.where(rel, sl.done_units, 0), dtype=jnp.int32)
+    sl = dataclasses.replace(sl, applied=sl.applied & ~rel, done_units=jnp.where(rel, 0, sl.done_units))
+    return sl, storage, released | rel
+
+
+def _slots_begin(host: HostState, tick: jax.Array, static: StreamingStatic):
+    """Steps 0-3 of the sample's host begin ("slots"): the clock, completed updates (waiting
+    for the oldest applied one when no update slot is free), at most one completed transfer
+    (waiting for the front one when no storage slot is free), the latest completed request.
+
+    Returns (slots, storage units, released update slots, popped (a transfer ended: its
+    update applies this frame), request, valid, skipped count, skipped requests' error bits,
+    waits, waited ticks)."""
+    i32 = jnp.int32
+    TS = TASK_SLOTS
+    sl = _elapse(host.slots, tick)  # one frame of time
+    released = jnp.zeros(TS, bool)
+    sl, storage, released = _release_updates(sl, host.storage_units, released)
+    n_applied = jnp.sum(sl.applied, dtype=i32)
+    wait1 = (host.q_size + n_applied >= TS) & (n_applied > 0)
+    d1 = jnp.where(wait1, jnp.min(jnp.where(sl.applied, sl.done, jnp.iinfo(jnp.int32).max)), 0)
+    sl = _elapse(sl, d1)
+    sl, storage, released = _release_updates(sl, storage, released)
+    popped = jnp.bool_(False)
+    d2 = i32(0)
+    if static.async_transfer:  # the storage queue (main-queue transfers never bind: see the docs)
+        head = host.q_head
+        d2 = jnp.where(host.q_size >= TS, sl.q_end[head], 0)
+        sl = _elapse(sl, d2)
+        popped = (host.q_size > 0) & (sl.q_end[head] <= 0)
+    # Pop to the latest completed request; older completed ones are released unread.
+    ring = host.requests
+    out = (ring.frame >= 0) & (ring.frame > sl.last_read)
+    ready = out & (sl.req_due <= 0)
+    valid = jnp.any(ready)
+    latest = jnp.argmax(jnp.where(ready, ring.frame, -1))
+    skipped = jnp.sum(ready, dtype=i32) - valid.astype(i32)
+    others = ready & (jnp.arange(TS) != latest)
+    skipped_bits = jax.lax.reduce(jnp.where(others, ring.error_bits, 0), i32(0), jax.lax.bitwise_or, (0,))
+    req = jax.tree_util.tree_map(lambda x: x[latest], ring)
+    sl = dataclasses.replace(sl, last_read=jnp.where(valid, req.frame, sl.last_read))
+    waits = (d1 > 0).astype(i32) + (d2 > 0).astype(i32)
+    return sl, storage, released, popped, req, valid, skipped, skipped_bits, waits, d1 + d2
+
+
 def host_begin(
     host: HostState,
     tables: SceneTables,
@@ -284,6 +393,8 @@ def host_begin(
     R = host.id_free.shape[0]
     f = frame
     cs = static.clas
+    slots = static.task_model == "slots"
+    TS = TASK_SLOTS
 
     # 0. Adaptive error at the sample's time (traced only when on): from the state the host
     # steps of the previous frames left, the configured error applied first.
@@ -293,15 +404,41 @@ def host_begin(
         load = _load_factor(host.storage_units, host.clas, budgets, static, host.storage)
         ema, pixel_error = _adaptive(load, host.ema, previous, configured_pixel_error, zero)
 
-    # a. Completed updates free the storage of the groups they unloaded.
-    done = (host.free_frame >= 0) & (host.free_frame <= f)
-    storage = host.storage_units - jnp.sum(jnp.where(done, host.free_units, 0), dtype=i32)
-    free_frame = jnp.where(done, -1, host.free_frame)
-    free_units = jnp.where(done, 0, host.free_units)
+    if slots:
+        # a-b. The clock, completed updates and transfers, the latest completed request.
+        tick = budgets.bandwidth_units if static.async_transfer else i32(1)
+        (sl, storage, done, popped, req, valid, skipped, skipped_bits, waits,
+         waited) = _slots_begin(host, tick, static)  # fmt: skip
+        done_key = host.slots.applied_at  # storage is freed in apply order
+        nl_req = jnp.minimum(req.load_count, static.max_loads)
+        nu_req = jnp.minimum(req.unload_count, static.max_unloads)
+        work = (nl_req > 0) | (nu_req > 0)  # an empty request is released, not dropped
+        # A popped transfer's update still holds its slot (it is applied below).
+        updates_held = host.q_size + jnp.sum(sl.applied, dtype=i32)
+        storage_held = host.q_size - popped.astype(i32) if static.async_transfer else i32(0)
+        room = (updates_held < TS) & (storage_held < TS)
+        handle = valid & work & room
+        dropped = valid & work & ~room
+    else:
+        # a. Completed updates free the storage of the groups they unloaded.
+        done = (host.free_frame >= 0) & (host.free_frame <= f)
+        done_key = host.free_frame
+        storage = host.storage_units - jnp.sum(jnp.where(done, host.free_units, 0), dtype=i32)
+        free_frame = jnp.where(done, -1, host.free_frame)
+        free_units = jnp.where(done, 0, host.free_units)
+
+        # b. The request made L frames ago (the latest completed one).
+        slot = f % L
+        req = jax.tree_util.tree_map(lambda x: x[slot], host.requests)
+        valid = (f >= L) & (req.frame == f - L)
+        room = host.q_size < Q
+        handle = valid & room
+        dropped = valid & ~room
+        skipped = waits = waited = skipped_bits = i32(0)
     st = host.storage
     if st is not None:  # the sample's blocks: the completed tasks' unloads, in apply order
         st = S.storage_begin(st, budgets.geometry_units)
-        order = jnp.argsort(jnp.where(done, host.free_frame, jnp.iinfo(jnp.int32).max), stable=True)
+        order = jnp.argsort(jnp.where(done, done_key, jnp.iinfo(jnp.int32).max), stable=True)
         flat = lambda x: x[order].reshape(-1)  # noqa: E731
         freeing = jnp.broadcast_to(done[order][:, None], st.f_size.shape).reshape(-1)
         st = jax.lax.cond(
@@ -311,14 +448,6 @@ def host_begin(
             st,
         )
         st = dataclasses.replace(st, f_size=jnp.where(done[:, None], 0, st.f_size))
-
-    # b. The request made L frames ago (the latest completed one).
-    slot = f % L
-    req = jax.tree_util.tree_map(lambda x: x[slot], host.requests)
-    valid = (f >= L) & (req.frame == f - L)
-    room = host.q_size < Q
-    handle = valid & room
-    dropped = valid & ~room
 
     # The CLAS buffer: the unseen tasks' loads; the allocator's growth ahead of need.
     pending_loads = pending_worst = grew_ahead = i32(0)
@@ -375,8 +504,8 @@ def host_begin(
         return ok | (grow & fits(room)), room, reserved, grow.astype(i32)
 
     def load_one(k, c):
-        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, lg, lr, worst, room, reserved, grew, st, rs,
-         ideal) = c  # fmt: skip
+        (in_tab, rid, transfer, stor, groups, clusters, n, stop, fails, sample, lg, lr, worst, room, reserved, grew,
+         st, rs, ideal) = c  # fmt: skip
         g = req.load_list[k]
         units = tables.group_units[g]
         ncl = tables.group_clusters[g]
@@ -407,9 +536,15 @@ def host_begin(
         ]).astype(i32)  # fmt: skip
         cause = jnp.where(~ok_t, 0, jnp.where(~ok_s, 1, jnp.where(~ok_g, 2, jnp.where(~ok_c, 3, 4))))
         fails = fails.at[cause].add(fail.astype(i32))
+        # The sample's counters: every check that failed; a small group's failure leaves the
+        # rest of the list (this entry included) uncompleted, a big one only itself.
+        small = ncl < STOP_BELOW_CLUSTERS
+        missed = jnp.stack([~ok_t, ~ok_s, ~(ok_g & ok_c), ~ok_x]).astype(i32)
+        sample = sample.at[:4].add(jnp.where(fail, missed, 0))
+        sample = sample.at[4].add(jnp.where(fail, jnp.where(small, nl - k, 1), 0))
         if cs is not None:
             worst = worst + jnp.where(serve, tables.clas.worst_blocks[g], 0)
-        stop = stop | (fail & (ncl < STOP_BELOW_CLUSTERS)) | (n + serve >= budgets.loads_per_frame)
+        stop = stop | (fail & small) | (n + serve >= budgets.loads_per_frame)
         r = free_ids[n]
         lg = lg.at[n].set(jnp.where(serve, g, lg[n]))
         lr = lr.at[n].set(jnp.where(serve, r, lr[n]))
@@ -426,6 +561,7 @@ def host_begin(
             n + s,
             stop,
             fails,
+            sample,
             lg,
             lr,
             worst,
@@ -439,10 +575,10 @@ def host_begin(
 
     zeros_l = jnp.zeros(static.max_loads, i32)
     c = (in_table, host.host_rid, i32(0), storage, host.groups_used, host.clusters_used, i32(0),
-         budgets.loads_per_frame <= 0, jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0, reserved0, i32(0), st, rs,
-         jnp.zeros(3, i32))  # fmt: skip
-    (in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, l_group, l_rid, l_worst, _, reserved,
-     grew, st, rs, ideal) = jax.lax.fori_loop(0, nl, load_one, c)  # fmt: skip
+         budgets.loads_per_frame <= 0, jnp.zeros(5, i32), jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0,
+         reserved0, i32(0), st, rs, jnp.zeros(3, i32))  # fmt: skip
+    (in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, sample, l_group, l_rid, l_worst, _,
+     reserved, grew, st, rs, ideal) = jax.lax.fori_loop(0, nl, load_one, c)  # fmt: skip
     if rs is not None:  # the unloads' cluster ids go back after the loads (the sample's flush)
         rs = S.ranges_release(rs, u_first, u_n, served_u)
     # The unloads' ids and clusters are released only now, after this task's loads.
@@ -451,87 +587,115 @@ def host_begin(
     groups = groups - n_unload
     clusters = clusters - u_clusters
 
-    # Queue the task (if it has any patch).
     make = handle & (n_unload + n_load > 0)
-    if static.async_transfer:
-        delay = jnp.maximum(1, (transfer + budgets.bandwidth_units - 1) // budgets.bandwidth_units)
-    else:
-        delay = i32(0)
-    apply_at = jnp.maximum(f + delay, host.last_apply + 1)
-    tail = (host.q_head + host.q_size) % Q
-
-    def put(qarr, value):
-        return qarr.at[tail].set(jnp.where(make, value, qarr[tail]))
-
     hclas = host.clas
     if cs is not None:
-        hclas = dataclasses.replace(
-            hclas,
-            reserved_blocks=reserved,
-            q_worst=put(hclas.q_worst, l_worst),
-            q_reserved=put(hclas.q_reserved, reserved),
-        )
+        hclas = dataclasses.replace(hclas, reserved_blocks=reserved)
+    made = dict(ug=u_group, ur=u_rid, nu=n_unload, uu=u_units, lg=l_group, lr=l_rid, nl=n_load,
+                worst=l_worst, reserved=reserved)  # fmt: skip
     if st is not None:
-        st = dataclasses.replace(st, q_block=put(st.q_block, u_block), q_off=put(st.q_off, u_off))
-    host = dataclasses.replace(
-        host,
-        clas=hclas,
-        storage=st,
-        ranges=rs,
-        q_unload_group=put(host.q_unload_group, u_group),
-        q_unload_rid=put(host.q_unload_rid, u_rid),
-        q_unload_count=put(host.q_unload_count, n_unload),
-        q_unload_units=put(host.q_unload_units, u_units),
-        q_load_group=put(host.q_load_group, l_group),
-        q_load_rid=put(host.q_load_rid, l_rid),
-        q_load_count=put(host.q_load_count, n_load),
-        q_apply_frame=put(host.q_apply_frame, apply_at),
-        q_size=host.q_size + make.astype(i32),
-        last_apply=jnp.where(make, apply_at, host.last_apply),
-    )
+        made.update(ub=u_block, uo=u_off)
+    host = dataclasses.replace(host, ranges=rs)
 
-    # c. Apply the head of the queue when its transfer is done.
-    h = host.q_head
-    apply = (host.q_size > 0) & (host.q_apply_frame[h] <= f)
+    def queued(h, host, hclas, st):
+        """The task at FIFO position h."""
+        t = dict(ug=host.q_unload_group[h], ur=host.q_unload_rid[h], nu=host.q_unload_count[h],
+                 uu=host.q_unload_units[h], lg=host.q_load_group[h], lr=host.q_load_rid[h], nl=host.q_load_count[h],
+                 worst=None if cs is None else hclas.q_worst[h], reserved=None if cs is None else hclas.q_reserved[h])  # fmt: skip
+        if st is not None:
+            t.update(ub=st.q_block[h], uo=st.q_off[h])
+        return t
+
+    if slots:
+        # c. The task to apply: a popped transfer's (asynchronous) or the one just made (main
+        # queue). A made asynchronous task joins the transfer queue behind the last transfer.
+        h0 = host.q_head
+        if static.async_transfer:
+            apply = popped
+            a = queued(h0, host, hclas, st)
+            q_head = jnp.where(popped, (h0 + 1) % Q, h0)
+            q_size = host.q_size - popped.astype(i32)
+            tail = (q_head + q_size) % Q
+            end = sl.link_end + transfer
+            sl = dataclasses.replace(
+                sl,
+                q_end=sl.q_end.at[tail].set(jnp.where(make, end, sl.q_end[tail])),
+                link_end=jnp.where(make, end, sl.link_end),
+            )
+            host, hclas, st = _push(host, hclas, st, tail, make, made, cs)
+            q_size = q_size + make.astype(i32)
+        else:
+            apply = make
+            a = made
+            q_head, q_size = h0, host.q_size
+        # The applied update holds a free update slot until its frame's device work completes.
+        row = jnp.argmin(sl.applied)
+        sl = dataclasses.replace(
+            sl,
+            applied=sl.applied.at[row].set(sl.applied[row] | apply),
+            done=sl.done.at[row].set(jnp.where(apply, L * tick, sl.done[row])),
+            done_units=sl.done_units.at[row].set(jnp.where(apply, a["uu"], sl.done_units[row])),
+            applied_at=sl.applied_at.at[row].set(jnp.where(apply, f, sl.applied_at[row])),
+            # This frame's request takes its slot: complete once its frame's work is.
+            req_due=sl.req_due.at[f % TS].set(L * tick),
+        )
+        host = dataclasses.replace(host, slots=sl)
+    else:
+        # Queue the task (if it has any patch).
+        if static.async_transfer:
+            delay = jnp.maximum(1, (transfer + budgets.bandwidth_units - 1) // budgets.bandwidth_units)
+        else:
+            delay = i32(0)
+        apply_at = jnp.maximum(f + delay, host.last_apply + 1)
+        tail = (host.q_head + host.q_size) % Q
+        host, hclas, st = _push(host, hclas, st, tail, make, made, cs)
+        host = dataclasses.replace(
+            host,
+            q_apply_frame=host.q_apply_frame.at[tail].set(jnp.where(make, apply_at, host.q_apply_frame[tail])),
+            q_size=host.q_size + make.astype(i32),
+            last_apply=jnp.where(make, apply_at, host.last_apply),
+        )
+        # c. Apply the head of the queue when its transfer is done.
+        h = host.q_head
+        apply = (host.q_size > 0) & (host.q_apply_frame[h] <= f)
+        a = queued(h, host, hclas, st)
+        row = f % (L + 1)
+        free_frame = free_frame.at[row].set(jnp.where(apply, f + L, free_frame[row]))
+        free_units = free_units.at[row].set(jnp.where(apply, a["uu"], free_units[row]))
+        q_head = jnp.where(apply, (h + 1) % Q, h)
+        q_size = host.q_size - apply.astype(i32)
+        host = dataclasses.replace(host, free_frame=free_frame, free_units=free_units)
+    if st is not None:  # the applied task's unloads keep their allocations until it completes
+        held = jnp.arange(static.max_unloads) < a["nu"]
+        sizes = jnp.where(held, tables.group_units[a["ug"]], 0)
+        st = dataclasses.replace(
+            st,
+            f_block=st.f_block.at[row].set(jnp.where(apply, a["ub"], st.f_block[row])),
+            f_off=st.f_off.at[row].set(jnp.where(apply, a["uo"], st.f_off[row])),
+            f_size=st.f_size.at[row].set(jnp.where(apply, sizes, st.f_size[row])),
+        )
+    host = dataclasses.replace(host, storage=st)
+
     task = UpdateTask(
-        unload_group=host.q_unload_group[h],
-        unload_rid=host.q_unload_rid[h],
-        unload_count=jnp.where(apply, host.q_unload_count[h], 0),
-        load_group=host.q_load_group[h],
-        load_rid=host.q_load_rid[h],
-        load_count=jnp.where(apply, host.q_load_count[h], 0),
-        clas_reserved_blocks=None if cs is None else _task_reserved(host.clas, apply, h, cs),
+        unload_group=a["ug"],
+        unload_rid=a["ur"],
+        unload_count=jnp.where(apply, a["nu"], 0),
+        load_group=a["lg"],
+        load_rid=a["lr"],
+        load_count=jnp.where(apply, a["nl"], 0),
+        clas_reserved_blocks=None if cs is None else _task_reserved(hclas, apply, a["reserved"], cs),
     )
     if cs is not None:
         aslot = f % (L + 1)
-        c_ = host.clas
-        host = dataclasses.replace(
-            host,
-            clas=dataclasses.replace(
-                c_,
-                applied_frame=c_.applied_frame.at[aslot].set(jnp.where(apply, f, -1)),
-                applied_loads=c_.applied_loads.at[aslot].set(jnp.where(apply, host.q_load_count[h], 0)),
-                applied_worst=c_.applied_worst.at[aslot].set(jnp.where(apply, c_.q_worst[h], 0)),
-                seen_alloc=jnp.where(valid, req.clas.alloc_blocks, c_.seen_alloc),
-                seen_max_sized_left=jnp.where(valid, req.clas.max_sized_left, c_.seen_max_sized_left),
-            ),
+        hclas = dataclasses.replace(
+            hclas,
+            applied_frame=hclas.applied_frame.at[aslot].set(jnp.where(apply, f, -1)),
+            applied_loads=hclas.applied_loads.at[aslot].set(jnp.where(apply, a["nl"], 0)),
+            applied_worst=hclas.applied_worst.at[aslot].set(jnp.where(apply, a["worst"], 0)),
+            seen_alloc=jnp.where(valid, req.clas.alloc_blocks, hclas.seen_alloc),
+            seen_max_sized_left=jnp.where(valid, req.clas.max_sized_left, hclas.seen_max_sized_left),
         )
-    fslot = f % (L + 1)
-    free_frame = free_frame.at[fslot].set(jnp.where(apply, f + L, free_frame[fslot]))
-    free_units = free_units.at[fslot].set(jnp.where(apply, host.q_unload_units[h], free_units[fslot]))
-    if st is not None:
-        held = jnp.arange(static.max_unloads) < host.q_unload_count[h]
-        sizes = jnp.where(held, tables.group_units[host.q_unload_group[h]], 0)
-        st = host.storage
-        st = dataclasses.replace(
-            st,
-            f_block=st.f_block.at[fslot].set(jnp.where(apply, st.q_block[h], st.f_block[fslot])),
-            f_off=st.f_off.at[fslot].set(jnp.where(apply, st.q_off[h], st.f_off[fslot])),
-            f_size=st.f_size.at[fslot].set(jnp.where(apply, sizes, st.f_size[fslot])),
-        )
-        host = dataclasses.replace(host, storage=st)
-    q_head = jnp.where(apply, (h + 1) % Q, h)
-    q_size = host.q_size - apply.astype(i32)
+    host = dataclasses.replace(host, clas=hclas)
     idx = (q_head + jnp.arange(Q)) % Q
     pending = jnp.sum(jnp.where(jnp.arange(Q) < q_size, host.q_load_count[idx], 0), dtype=i32)
 
@@ -553,8 +717,6 @@ def host_begin(
         groups_used=groups,
         q_head=q_head,
         q_size=q_size,
-        free_frame=free_frame,
-        free_units=free_units,
         ema=ema,
         pixel_error=pixel_error,
     )
@@ -565,8 +727,16 @@ def host_begin(
         "load_fail_storage": fails[1],
         "load_fail_groups": fails[2],
         "load_fail_clusters": fails[3],
+        "could_not_transfer": sample[0],
+        "could_not_store": sample[1],
+        "could_not_allocate_group": sample[2],
+        "uncompleted_load_count": sample[4],
         "requests_dropped": dropped.astype(i32),
-        "request_error_bits": jnp.where(valid, req.error_bits, 0),
+        "requests_skipped": skipped,
+        "host_waits": waits,
+        "host_wait_ticks": waited,
+        "clock_ticks_per_frame": tick if slots else i32(1),
+        "request_error_bits": jnp.where(valid, req.error_bits, 0) | skipped_bits,
         "transfer_units": jnp.where(make, transfer, 0),
         "geometry_units": storage,
         # The budget as the sample's panel counts it: with its blocks, the whole blocks the
@@ -583,6 +753,7 @@ def host_begin(
     }
     if cs is not None:
         stats["load_fail_clas"] = fails[4]
+        stats["could_not_allocate_clas"] = sample[3]
         stats["clas_grow_events"] = grew + grew_ahead
     if st is not None:
         stats["geometry_requested_units"] = st.requested
@@ -596,13 +767,37 @@ def host_begin(
     return host, task, stats
 
 
-def _task_reserved(c, apply, h, cs):
+def _task_reserved(c, apply, task_reserved, cs):
     """The buffer size the device takes this frame (as a floor): with "ahead" growth the
     host's, every frame (a step is effective on the device the frame it is made); with
     "on_demand" growth the size decided with the applied task (0 without one)."""
     if cs.growth == "ahead":
         return c.reserved_blocks
-    return jnp.where(apply, c.q_reserved[h], 0)
+    return jnp.where(apply, task_reserved, 0)
+
+
+def _push(host: HostState, hclas, st, tail, make, t: dict, cs):
+    """Put the made task `t` at FIFO position `tail` when `make`."""
+
+    def put(qarr, value):
+        return qarr.at[tail].set(jnp.where(make, value, qarr[tail]))
+
+    if cs is not None:
+        hclas = dataclasses.replace(hclas, q_worst=put(hclas.q_worst, t["worst"]),
+                                    q_reserved=put(hclas.q_reserved, t["reserved"]))  # fmt: skip
+    if st is not None:
+        st = dataclasses.replace(st, q_block=put(st.q_block, t["ub"]), q_off=put(st.q_off, t["uo"]))
+    host = dataclasses.replace(
+        host,
+        q_unload_group=put(host.q_unload_group, t["ug"]),
+        q_unload_rid=put(host.q_unload_rid, t["ur"]),
+        q_unload_count=put(host.q_unload_count, t["nu"]),
+        q_unload_units=put(host.q_unload_units, t["uu"]),
+        q_load_group=put(host.q_load_group, t["lg"]),
+        q_load_rid=put(host.q_load_rid, t["lr"]),
+        q_load_count=put(host.q_load_count, t["nl"]),
+    )
+    return host, hclas, st
 
 
 def in_table_size(host: HostState) -> int:

@@ -19,6 +19,7 @@ from ..runtime.frame import RenderList
 from ..runtime.metric import exact_product
 from ..runtime.scene_arrays import geometry_offsets, scene_arrays, scene_shape
 from ..runtime.streaming import (
+    TASK_SLOTS,
     UNIT_BYTES,
     StreamingBudgets,
     StreamingConfig,
@@ -131,8 +132,7 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
     state, work, request, result, clas_stats = device_frame(
         scene, tables, carry.state, carry.work, task, view, budgets, static, shape
     )
-    L = static.latency_frames
-    slot = request.frame % L
+    slot = request.frame % static.request_ring
     requests = jax.tree_util.tree_map(lambda ring, x: ring.at[slot].set(x), carry.host.requests, request)
     host = dataclasses.replace(carry.host, requests=requests)
     rg = state.resident_group
@@ -146,6 +146,9 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         unloads_requested=request.unload_count,
         error_bits=request.error_bits,
         load_list_overflow=(request.load_count > static.max_loads).astype(jnp.int32),
+        request_candidates_overflow=(request.load_count > static.max_request_candidates).astype(jnp.int32)
+        if static.request_order == "chunks"
+        else jnp.int32(0),
         unload_list_overflow=(request.unload_count > static.max_unloads).astype(jnp.int32),
         resident_groups=jnp.sum(rg >= 0, dtype=jnp.int32),
         active_groups=state.active_count,
@@ -234,12 +237,17 @@ def finish_stats(raw: dict) -> dict:
         v = np.asarray(v)
         if k.endswith("_units"):
             out[k[: -len("_units")] + "_bytes"] = v.astype(np.int64) * UNIT_BYTES
+        elif k in ("host_wait_ticks", "clock_ticks_per_frame"):
+            continue
         elif k == "delivered_error_sum_px":
             n = np.asarray(raw["rendered_clusters"]).astype(np.float32)
             v32 = np.asarray(v, np.float32)
             out["delivered_error_mean_px"] = np.where(n > 0, v32 / np.maximum(n, np.float32(1)), np.float32(0))
         else:
             out[k] = v
+    if "host_wait_ticks" in raw:  # the clock's ticks (bandwidth units, or frames) as frames
+        ticks = np.asarray(raw["host_wait_ticks"]).astype(np.float64)
+        out["host_wait_frames"] = ticks / np.asarray(raw["clock_ticks_per_frame"]).astype(np.float64)
     out["load_failures"] = sum(out[f"load_fail_{c}"] for c in FAIL_CAUSES if f"load_fail_{c}" in out)
     # A budget of 0 counts as 1 (no division by zero), as the sample's percentages do. With the
     # sample's storage blocks, its panel shows the requested bytes (refusals included).
@@ -339,6 +347,15 @@ def _check_budgets(b: StreamingBudgets, static) -> None:
         )
     if int(b.loads_per_frame) < 0 or int(b.geometry_units) < 0 or int(b.transfer_units) < 0:
         raise ValueError("budgets must not be negative")
+    if static.task_model == "slots" and static.async_transfer:
+        # The clock counts 16-byte units of bandwidth: its furthest time ahead (a request's
+        # L frames, a wait, three serial transfers) must stay in int32.
+        horizon = (static.latency_frames + 1) * int(b.bandwidth_units) + TASK_SLOTS * int(b.transfer_units)
+        if horizon >= 1 << 31:
+            raise ValueError(
+                f"budgets: with task_model='slots' and async_transfer, (latency_frames + 1) x transfer_bandwidth "
+                f"+ {TASK_SLOTS} x transfer_bytes_per_frame must stay below 32 GiB (got {horizon * UNIT_BYTES} bytes)"
+            )
 
 
 class _Setup(NamedTuple):
@@ -503,7 +520,16 @@ def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | 
     in_t = h.in_table & ~t.group_persistent
     queued = (h.q_head + np.arange(static.max_tasks)) % static.max_tasks
     q_live = np.arange(static.max_tasks) < int(h.q_size)
-    pending_free = int(h.q_unload_units[queued][q_live].sum()) + int(h.free_units[h.free_frame >= 0].sum())
+    pending_free = int(h.q_unload_units[queued][q_live].sum())
+    if h.slots is not None:
+        sl = h.slots
+        pending_free += int(sl.done_units[sl.applied].sum())
+        if int(sl.applied.sum()) + int(h.q_size) > TASK_SLOTS:
+            fail("more update tasks hold a slot than there are slots")
+        if np.any(sl.done_units[~sl.applied]):
+            fail("a free update slot still holds storage to free")
+    else:
+        pending_free += int(h.free_units[h.free_frame >= 0].sum())
     if int(h.storage_units) != int(t.group_units[in_t].sum()) + pending_free:
         fail(
             f"storage used {int(h.storage_units)} units is not the sum of resident active groups "

@@ -141,6 +141,7 @@ CLAS_STATS_KEYS = (
     "clas_alloc_failures",
     "clas_persistent_bytes",
     "load_fail_clas",
+    "could_not_allocate_clas",
     "clas_grow_events",
 )
 
@@ -612,7 +613,8 @@ class ClasHost:
         else:
             self._room = self.reserved_blocks - c.alloc_blocks - pending_worst
 
-    def _holds(self, g, served, served_worst) -> bool:
+    def holds(self, g, served, served_worst) -> bool:
+        """The guarantee for one more load without growing the buffer (no side effect)."""
         if self.s.scheme == "allocator":
             return served < self._room  # one maximum-size piece per load at most
         return served_worst + self.s.group_worst[g] <= self._room
@@ -620,7 +622,7 @@ class ClasHost:
     def admit(self, g, served, served_worst) -> bool:
         """The guarantee for one more load (that fits everything else); with "on_demand"
         growth, grows the buffer by one step when that is what it takes."""
-        if self._holds(g, served, served_worst):
+        if self.holds(g, served, served_worst):
             return True
         s = self.s
         if s.growth == "ahead" or self.reserved_blocks + s.grow_blocks > s.max_blocks:
@@ -631,7 +633,7 @@ class ClasHost:
             self._room += (s.grow_blocks // s.sector_blocks) * s.pieces_per_sector
         else:
             self._room += s.grow_blocks
-        return self._holds(g, served, served_worst)
+        return self.holds(g, served, served_worst)
 
     def load_factor(self) -> np.float32:
         """The CLAS part of the adaptive load factor (float32): allocator "pieces": the

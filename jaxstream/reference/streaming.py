@@ -108,6 +108,7 @@ The scene's global tables come from `jaxstream.runtime.scene_arrays(scene, to_de
 from __future__ import annotations
 
 import heapq
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -133,6 +134,9 @@ f32 = np.float32
 UNIT_BYTES = 16
 AGE_MAX = 65535
 STOP_BELOW_CLUSTERS = 8  # a failing load of a group with fewer clusters stops the request's loads
+TASK_SLOTS = 3  # the sample's STREAMING_MAX_ACTIVE_TASKS: slots per task kind (request, storage, update)
+CHUNK_ITEMS = 32  # node items a warp of the sample's persistent traversal takes at once
+M32 = 0xFFFFFFFF
 
 # The traversal's bits (as jaxstream.runtime.types.ERROR_BITS) and the request lists' overflows.
 STREAMING_ERROR_BITS = {
@@ -150,7 +154,14 @@ STATS_KEYS = (
     "load_fail_storage",
     "load_fail_groups",
     "load_fail_clusters",
+    "could_not_transfer",
+    "could_not_store",
+    "could_not_allocate_group",
+    "uncompleted_load_count",
     "requests_dropped",
+    "requests_skipped",
+    "host_waits",
+    "host_wait_frames",
     "transfer_bytes",
     "geometry_bytes",
     "resident_groups",
@@ -170,6 +181,7 @@ STATS_KEYS = (
     "delivered_error_mean_px",
     "load_list_overflow",
     "unload_list_overflow",
+    "request_candidates_overflow",
     "pixel_error",
     "error_bits",
 )
@@ -215,6 +227,58 @@ class Task:
     clas_reserved: int = 0  # ray tracing: the CLAS buffer size (blocks) the host decided with it
 
 
+class TaskQueue:
+    """The sample's `StreamingTaskQueue`: TASK_SLOTS slot bits (the lowest free one is taken)
+    and a FIFO of pushed tasks, each with the clock time at which it is complete and an
+    optional dependent (an update to apply once a transfer is done)."""
+
+    def __init__(self):
+        self.free = [True] * TASK_SLOTS
+        self.fifo: deque = deque()  # [slot, complete time, payload, dependent]
+
+    def acquire(self):
+        for i in range(TASK_SLOTS):
+            if self.free[i]:
+                self.free[i] = False
+                return i
+        return None
+
+    def release(self, i: int) -> None:
+        assert not self.free[i], "released a free slot"
+        self.free[i] = True
+
+    def held(self) -> int:
+        return TASK_SLOTS - sum(self.free)
+
+    def can_pop(self, clock: "Clock", ensure: bool) -> bool:
+        """With `ensure` and no free slot, the host blocks until the front is complete."""
+        if ensure and not any(self.free) and self.fifo:
+            clock.wait_until(self.fifo[0][1])
+        return bool(self.fifo) and self.fifo[0][1] <= clock.now
+
+    def push(self, slot, complete, payload=None, dependent=None) -> None:
+        self.fifo.append([slot, complete, payload, dependent])
+
+    def pop(self):
+        return self.fifo.popleft()
+
+
+class Clock:
+    """The host's time in ticks (16-byte units of transfer bandwidth with asynchronous transfer,
+    frames without); waits move it on and are counted."""
+
+    def __init__(self):
+        self.now = 0
+        self.waits = 0
+        self.waited = 0
+
+    def wait_until(self, t: int) -> None:
+        if t > self.now:
+            self.waits += 1
+            self.waited += t - self.now
+            self.now = t
+
+
 def _units_ceil(nbytes: int) -> int:
     return -(-int(nbytes) // UNIT_BYTES)
 
@@ -244,6 +308,16 @@ def _persistent_of(asset, rule) -> list:
     if rule == "root" and len(last) == 1 and int(asset.group_cluster_count[last[0]]) == 1:
         return [g == last[0] for g in range(len(levels))]
     return [bool(x) for x in asset.group_terminal]
+
+
+def _chunk_hash(frame: int, chunk: int) -> int:
+    """murmur3's 32-bit finaliser of (frame * 0x9E3779B1) XOR chunk, modulo 2^32."""
+    h = ((frame * 0x9E3779B1) & M32) ^ chunk
+    h ^= h >> 16
+    h = (h * 0x85EBCA6B) & M32
+    h ^= h >> 13
+    h = (h * 0xC2B2AE35) & M32
+    return h ^ (h >> 16)
 
 
 def _check_int(name, value, low):
@@ -282,6 +356,9 @@ class ReferenceStreamer:
         adaptive_error=False,
         adaptive_timing="before_host",
         max_tasks=3,
+        task_model="slots",
+        request_order="chunks",
+        max_request_candidates=4096,
         max_traversal_items=1 << 20,
         max_render_clusters=1 << 20,
         loads_per_frame=128,
@@ -321,6 +398,14 @@ class ReferenceStreamer:
         self.max_unloads = _check_int("max_unloads", max_unloads, 1)
         self.latency_frames = _check_int("latency_frames", latency_frames, 1)
         self.max_tasks = _check_int("max_tasks", max_tasks, 1)
+        if task_model not in ("slots", "queue"):
+            raise ValueError(f"ReferenceStreamer: task_model must be 'slots' or 'queue', got {task_model!r}")
+        if task_model == "slots" and self.latency_frames > TASK_SLOTS:
+            raise ValueError(f"ReferenceStreamer: task_model 'slots' allows latency_frames 1..{TASK_SLOTS}")
+        if request_order not in ("chunks", "bfs"):
+            raise ValueError(f"ReferenceStreamer: request_order must be 'chunks' or 'bfs', got {request_order!r}")
+        self.task_model, self.request_order = task_model, request_order
+        self.max_request_candidates = _check_int("max_request_candidates", max_request_candidates, self.max_loads)
         self.max_traversal_items = _check_int("max_traversal_items", max_traversal_items, 1)
         self.max_render_clusters = _check_int("max_render_clusters", max_render_clusters, 1)
         self.async_transfer = bool(async_transfer)
@@ -450,6 +535,11 @@ class ReferenceStreamer:
         self.pending_frees: list[tuple[int, int, list]] = []  # (complete frame, units, allocations)
         self._last_apply = None  # apply frame of the last task queued
         self._requests: dict[int, Request] = {}
+        # task_model "slots": the sample's three task queues and the host's clock
+        self.clock = Clock()
+        self.request_queue, self.storage_queue, self.update_queue = TaskQueue(), TaskQueue(), TaskQueue()
+        self._link_end = 0  # when the transfer queue's last transfer ends
+        self._request_slot = None  # (slot, frame time) acquired for this frame's request
         self.load_factor_ema = f32(0.0)
         self.pixel_error = f32(0.0)  # the current pixel error (0 at first, as the sample's)
         # ---- this frame's outputs
@@ -493,9 +583,7 @@ class ReferenceStreamer:
             this = np.asarray(frustum, dtype=f32).reshape(6, 4)
             planes = this if self._cull_planes is None else self._cull_planes
             self._cull_planes = this
-        keys = STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())
-        keys += (BLOCK_STATS_KEYS if self.storage is not None else ()) + (RANGE_STATS_KEYS if self.cluster_pool else ())
-        stats = dict.fromkeys(keys, 0)
+        stats = dict.fromkeys(self._stats_keys(), 0)
 
         # 1. Host begin.
         self.applied_task = self._host_begin(f, f32(pixel_error), stats)
@@ -541,17 +629,42 @@ class ReferenceStreamer:
 
         # 5. End: the request of frame f.
         stats["load_list_overflow"] = int(self.load_count > self.max_loads)
+        if self.request_order == "chunks":
+            stats["request_candidates_overflow"] = int(self.load_count > self.max_request_candidates)
         stats["unload_list_overflow"] = int(unload_count > self.max_unloads)
         self.unload_list = np.array(unloads, dtype=np.int32)
         self.unload_count = unload_count
         self.request_error_bits = bits
-        self._requests[f] = Request(
-            f, [int(g) for g in self.load_list], unloads, self.load_count, unload_count, bits, clas_status
+        self._end_frame(
+            Request(f, [int(g) for g in self.load_list], unloads, self.load_count, unload_count, bits, clas_status)
         )
         stats["loads_requested"] = self.load_count
         stats["unloads_requested"] = unload_count
         self._sample_warnings(stats)
-        self.frame = f + 1
+        return stats
+
+    def _stats_keys(self) -> tuple:
+        keys = STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())
+        return keys + (BLOCK_STATS_KEYS if self.storage is not None else ()) + (
+            RANGE_STATS_KEYS if self.cluster_pool else ())
+
+    def _end_frame(self, request: Request) -> None:
+        """5. The frame's request is handed to the host (read once complete); `frame += 1`."""
+        self._requests[request.frame] = request
+        if self.task_model == "slots":  # complete once this frame's device work is
+            slot, complete = self._request_slot
+            self.request_queue.push(slot, complete, request.frame)
+        self.frame = request.frame + 1
+
+    def step_host(self, loads=(), unloads=(), pixel_error=1.0) -> dict:
+        """A frame of the host alone (raster; no device work, for tests of the host's rules):
+        host begin, then the frame ends with a request of the given load and unload lists.
+        Returns the host's stats; `applied_task` is the task the device would have applied."""
+        f = self.frame
+        stats = dict.fromkeys(self._stats_keys(), 0)
+        self.applied_task = self._host_begin(f, f32(pixel_error), stats)
+        loads, unloads = [int(g) for g in loads], [int(g) for g in unloads]
+        self._end_frame(Request(f, loads, unloads, len(loads), len(unloads), 0))
         return stats
 
     @staticmethod
@@ -574,10 +687,54 @@ class ReferenceStreamer:
 
     # ------------------------------------------------------------------ host
     def _host_begin(self, f: int, configured: np.float32, stats: dict) -> Task | None:
-        L = self.latency_frames
         # 0. Adaptive error at the sample's time: from the state the previous host steps left.
         if self.adaptive_error and self.adaptive_timing == "before_host":
             self._adapt(configured, max(configured, self.pixel_error))
+        self.last_task = None
+        clas = self.clas_host
+        if clas is not None:
+            clas.grew = 0
+        if self.task_model == "slots":
+            applied = self._host_slots(f, stats)
+        else:
+            applied = self._host_queue(f, stats)
+        stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
+        if clas is not None:
+            stats["clas_grow_events"] = clas.grew
+        budget = _units_floor(self.geometry_bytes)
+        if self.storage is not None:  # the sample's maxDataBytes: the whole blocks of the budget
+            budget = budget // self.storage.block_units * self.storage.block_units
+        stats["geometry_budget_bytes"] = budget * UNIT_BYTES
+        stats["host_resident_groups"] = self.groups_used
+        stats["resident_groups_budget"] = self._budget_groups()
+        if self.storage is not None:
+            stats["geometry_requested_bytes"] = self.storage.requested * UNIT_BYTES
+            stats["geometry_leaked_bytes"] = (self.storage.requested - self.storage_units) * UNIT_BYTES
+            stats["geometry_reserved_bytes"] = len(self.storage.active) * self.storage.block_units * UNIT_BYTES
+        stats["pending_loads"] = sum(len(t.loads) for t in self.task_queue)
+
+        # d. Adaptive error at the "after_host" time: from this frame's host state.
+        if self.adaptive_error and self.adaptive_timing == "after_host":
+            self._adapt(configured, self.pixel_error)
+        elif not self.adaptive_error:
+            self.pixel_error = configured
+        stats["pixel_error"] = float(self.pixel_error)
+        return applied
+
+    def _read_request(self, request: Request, f: int, stats: dict) -> None:
+        """The host reads a completed request: its error bits, its CLAS status, and (allocator,
+        "ahead") the buffer's growth ahead of need, whether or not the request is then served."""
+        stats["error_bits"] = request.error_bits
+        clas = self.clas_host
+        if clas is not None:
+            clas.seen_alloc = request.clas.alloc_blocks
+            clas.seen_max_sized_left = request.clas.max_sized_left
+            if clas.s.growth == "ahead" and clas.s.scheme == "allocator":
+                clas.grow_ahead(request, self.task_queue, f, self.max_loads)
+
+    def _host_queue(self, f: int, stats: dict) -> Task | None:
+        """Steps a-c with task_model "queue": a FIFO of at most `max_tasks` tasks with apply frames."""
+        L = self.latency_frames
         # a. Completed updates free their unloaded storage.
         still = []
         for complete, units, handles in self.pending_frees:
@@ -590,18 +747,9 @@ class ReferenceStreamer:
         self.pending_frees = still
 
         # b. The request of frame f - L.
-        self.last_task = None
-        clas = self.clas_host
-        if clas is not None:
-            clas.grew = 0
         if f >= L:
             request = self._requests.pop(f - L)
-            stats["error_bits"] = request.error_bits
-            if clas is not None:
-                clas.seen_alloc = request.clas.alloc_blocks
-                clas.seen_max_sized_left = request.clas.max_sized_left
-                if clas.s.growth == "ahead" and clas.s.scheme == "allocator":
-                    clas.grow_ahead(request, self.task_queue, f, self.max_loads)
+            self._read_request(request, f, stats)
             if len(self.task_queue) >= self.max_tasks:
                 stats["requests_dropped"] = 1
             else:
@@ -622,19 +770,6 @@ class ReferenceStreamer:
                     if task.free_units:
                         self.pending_frees.append((task.apply + L, task.free_units, task.free_handles))
                     self.last_task = task
-        stats["geometry_bytes"] = self.storage_units * UNIT_BYTES
-        if clas is not None:
-            stats["clas_grow_events"] = clas.grew
-        budget = _units_floor(self.geometry_bytes)
-        if self.storage is not None:  # the sample's maxDataBytes: the whole blocks of the budget
-            budget = budget // self.storage.block_units * self.storage.block_units
-        stats["geometry_budget_bytes"] = budget * UNIT_BYTES
-        stats["host_resident_groups"] = self.groups_used
-        stats["resident_groups_budget"] = self._budget_groups()
-        if self.storage is not None:
-            stats["geometry_requested_bytes"] = self.storage.requested * UNIT_BYTES
-            stats["geometry_leaked_bytes"] = (self.storage.requested - self.storage_units) * UNIT_BYTES
-            stats["geometry_reserved_bytes"] = len(self.storage.active) * self.storage.block_units * UNIT_BYTES
 
         # c. Apply the head of the queue when due.
         applied = None
@@ -642,15 +777,96 @@ class ReferenceStreamer:
             applied = self.task_queue.pop(0)
             if self.clas_host is not None:
                 self.clas_host.applied.append((f, len(applied.loads), applied.clas_worst))
-        stats["pending_loads"] = sum(len(t.loads) for t in self.task_queue)
-
-        # d. Adaptive error at the "after_host" time: from this frame's host state.
-        if self.adaptive_error and self.adaptive_timing == "after_host":
-            self._adapt(configured, self.pixel_error)
-        elif not self.adaptive_error:
-            self.pixel_error = configured
-        stats["pixel_error"] = float(self.pixel_error)
         return applied
+
+    def _host_slots(self, f: int, stats: dict) -> Task | None:
+        """Steps a-c with task_model "slots": the sample's `cmdBeginFrame` with its three task
+        queues (request, storage, update) of TASK_SLOTS slots each, on the host's clock."""
+        L, clock = self.latency_frames, self.clock
+        tick = _units_floor(self.transfer_bandwidth) if self.async_transfer else 1
+        if f > 0:
+            clock.now += tick  # one frame of time
+        waits, waited = clock.waits, clock.waited
+        # 1. Every completed update (waiting for the oldest applied one if no slot is free)
+        # gives its slot back and frees the storage of its unloads.
+        while self.update_queue.can_pop(clock, True):
+            slot, _, task, _ = self.update_queue.pop()
+            self.storage_units -= task.free_units
+            for handle in task.free_handles:
+                self.storage.free(handle)
+            self.update_queue.release(slot)
+        # 2. At most one completed transfer (waiting for the front one if no slot is free);
+        # with asynchronous transfer its update is this frame's.
+        apply = None
+        if self.storage_queue.can_pop(clock, True):
+            slot, _, _, dependent = self.storage_queue.pop()
+            self.storage_queue.release(slot)
+            if dependent is not None:
+                apply = dependent
+        # 3. The latest completed request; older completed ones are released unread.
+        if self.request_queue.can_pop(clock, True):
+            slot, _, frame, _ = self.request_queue.pop()
+            request = self._requests.pop(frame)
+            bits = 0
+            while self.request_queue.can_pop(clock, False):
+                self.request_queue.release(slot)
+                stats["requests_skipped"] += 1
+                bits |= request.error_bits
+                slot, _, frame, _ = self.request_queue.pop()
+                request = self._requests.pop(frame)
+            self._read_request(request, f, stats)
+            stats["error_bits"] |= bits
+            apply = self._handle_slots(request, slot, f, apply, stats) or apply
+        # 4. Apply the update (a popped transfer's, or the one just made on the main queue).
+        if apply is not None:
+            slot, task = apply
+            task.apply = f
+            self.task_queue.remove(task)
+            self.update_queue.push(slot, clock.now + L * tick, task)
+            if self.clas_host is not None:
+                self.clas_host.applied.append((f, len(task.loads), task.clas_worst))
+        # 5. This frame's request takes a slot (there always is one: latency_frames <= 3).
+        slot = self.request_queue.acquire()
+        assert slot is not None, "no request slot"
+        self._request_slot = (slot, clock.now + L * tick)
+        stats["host_waits"] = clock.waits - waits
+        stats["host_wait_frames"] = (clock.waited - waited) / tick
+        return None if apply is None else apply[1]
+
+    def _handle_slots(self, request: Request, request_slot: int, f: int, popped, stats: dict):
+        """`handleCompletedRequest`: returns (update slot, task) to apply now (main queue), or None."""
+        L, clock = self.latency_frames, self.clock
+        tick = _units_floor(self.transfer_bandwidth) if self.async_transfer else 1
+        rq, sq, uq = self.request_queue, self.storage_queue, self.update_queue
+        if min(request.load_count, self.max_loads) == 0 and min(request.unload_count, self.max_unloads) == 0:
+            rq.release(request_slot)  # nothing to do: not a drop
+            return None
+        s_slot, u_slot = sq.acquire(), uq.acquire()
+        if s_slot is None or u_slot is None:
+            for q, i in ((sq, s_slot), (uq, u_slot)):
+                if i is not None:
+                    q.release(i)
+            rq.release(request_slot)
+            stats["requests_dropped"] = 1
+            return None
+        task, counts = self.plan(request, f)
+        stats.update(counts)
+        stats["transfer_bytes"] = task.transfer_units * UNIT_BYTES
+        if not (task.unloads or task.loads):
+            rq.release(request_slot)
+            uq.release(u_slot)
+            sq.release(s_slot)
+            return None
+        self.task_queue.append(task)
+        self.last_task = task
+        rq.release(request_slot)
+        if self.async_transfer:  # the transfer queue runs one transfer after the other
+            end = max(clock.now, self._link_end) + task.transfer_units
+            self._link_end = end
+            sq.push(s_slot, end, task, dependent=(u_slot, task))
+            return None
+        sq.push(s_slot, clock.now + L * tick, task)  # complete with this frame's device work
+        return (u_slot, task)
 
     def _adapt(self, configured: np.float32, current: np.float32) -> None:
         """One step of the adaptive error from the host state as it is now, `current` the
@@ -679,10 +895,15 @@ class ReferenceStreamer:
             load_fail_storage=0,
             load_fail_groups=0,
             load_fail_clusters=0,
+            could_not_transfer=0,
+            could_not_store=0,
+            could_not_allocate_group=0,
+            uncompleted_load_count=0,
         )
         clas = self.clas_host
         if clas is not None:
             counts["load_fail_clas"] = 0
+            counts["could_not_allocate_clas"] = 0
         task = Task(made=f, apply=f)
 
         # Unloads first.
@@ -708,7 +929,8 @@ class ReferenceStreamer:
             counts["storage_refused_ideal_fits"] = counts["refused_ideal_fits"] = 0
         if pool is not None:
             counts["clusters_refused_ideal_fits"] = counts["refused_ideal_fits"] = 0
-        for g in request.loads[: min(request.load_count, self.max_loads)]:
+        entries = request.loads[: min(request.load_count, self.max_loads)]
+        for k, g in enumerate(entries):
             if len(task.loads) >= self.loads_per_frame:
                 break
             if self.in_table[g]:
@@ -732,7 +954,7 @@ class ReferenceStreamer:
             if clas is not None and ok_t and ok_s and ok_g and ok_c:
                 ok_x = clas.admit(g, len(task.loads), task.clas_worst)
             elif clas is not None:  # as it stands (no growth for a load refused before it)
-                ok_x = clas._holds(g, len(task.loads), task.clas_worst)
+                ok_x = clas.holds(g, len(task.loads), task.clas_worst)
             cause = None
             for name, ok in (("transfer", ok_t), ("storage", ok_s), ("groups", ok_g), ("clusters", ok_c),
                              ("clas", ok_x)):  # fmt: skip
@@ -740,7 +962,13 @@ class ReferenceStreamer:
                     cause = "load_fail_" + name
                     break
             if cause is not None:
-                counts[cause] += 1
+                counts[cause] += 1  # the first failing check, in the order above
+                # The sample's counters: each failed check.
+                counts["could_not_transfer"] += not ok_t
+                counts["could_not_store"] += not ok_s
+                counts["could_not_allocate_group"] += not (ok_g and ok_c)
+                if clas is not None:
+                    counts["could_not_allocate_clas"] += not ok_x
                 others = ok_t and ok_g and ok_x
                 if storage is not None:
                     counts["storage_refused_ideal_fits"] += int(not ok_s and sum_s and ok_c and others)
@@ -750,8 +978,10 @@ class ReferenceStreamer:
                     counts["clusters_refused_ideal_fits"] += int(not ok_c and count_c and ok_s and others)
                 if storage is not None or pool is not None:
                     counts["refused_ideal_fits"] += int(sum_s and count_c and others)
-                if n < STOP_BELOW_CLUSTERS:
+                if n < STOP_BELOW_CLUSTERS:  # the rest of the list stays undone, this entry included
+                    counts["uncompleted_load_count"] += len(entries) - k
                     break
+                counts["uncompleted_load_count"] += 1
                 continue
             r = heapq.heappop(self._free)
             self.in_table[g] = True
@@ -824,19 +1054,23 @@ class ReferenceStreamer:
                 if inst_out[i] and self.ray_tracing:
                     inst_es[i] = self.culled_error_scale
 
-        # Node items: a FIFO seeded with every instance's root, in instance order.
+        # Node items: a FIFO seeded with every instance's root, in instance order; each item
+        # knows its depth below the root.
         node_items, n_write = [], 0
         for i in range(self.num_instances):
             if drop and inst_out[i]:
                 continue
             if n_write < cap:
-                node_items.append((i, int(a.geometry_root[a.instance_geometry[i]])))
+                node_items.append((i, int(a.geometry_root[a.instance_geometry[i]]), 0))
             n_write += 1
         group_items, g_count = [], 0
-        loads, load_count = [], 0
+        chunks = self.request_order == "chunks"
+        loads, load_count = [], 0  # "chunks": the candidates (group, item depth, item position)
+        list_cap = self.max_request_candidates if chunks else self.max_loads
         read = 0
         while read < min(n_write, cap):
-            i, n = node_items[read]
+            i, n, depth = node_items[read]
+            q = read
             read += 1
             first, count = int(nl[n, 0]), int(nl[n, 1])
             w, s = a.instance_transform[i], a.instance_scale[i]
@@ -850,7 +1084,7 @@ class ReferenceStreamer:
                 g = int(nl[child, 2])
                 if g < 0:  # inner node
                     if n_write < cap:
-                        node_items.append((i, child))
+                        node_items.append((i, child, depth + 1))
                     n_write += 1
                 elif self.address[g] >= 0:  # resident group leaf: traversed
                     self.resident_age[self.address[g]] = 0
@@ -859,9 +1093,15 @@ class ReferenceStreamer:
                     g_count += 1
                 elif self.address[g] != requested:  # not resident: requested once per frame
                     self.address[g] = requested
-                    if load_count < self.max_loads:
-                        loads.append(g)
+                    if load_count < list_cap:
+                        loads.append((g, depth, q) if chunks else g)
                     load_count += 1
+        if chunks:
+            # The sample's warps take 32-item chunks of the FIFO in an order of their own: here
+            # shallower items first, then the chunks in this frame's hashed order, then
+            # traversal order (a stable sort).
+            loads.sort(key=lambda c: (c[1], _chunk_hash(f, c[2] // CHUNK_ITEMS)))
+            loads = [g for g, _, _ in loads[: self.max_loads]]
 
         # Traversed groups: their clusters, in group-list order then cluster order.
         gm, gl, cl = a.group_metric, a.group_link, a.cluster_link
@@ -963,7 +1203,11 @@ class ReferenceStreamer:
         need(bool(np.all((self.resident_age >= 0) & (self.resident_age <= AGE_MAX))), "age outside 0..65535")
         # Storage.
         active_units = int(self.group_units[self.in_table & ~self.group_persistent].sum())
-        pending = sum(u for _, u, _ in self.pending_frees)
+        if self.task_model == "slots":  # made tasks, and applied ones until their frame completes
+            pending = sum(t.free_units for t in self.task_queue)
+            pending += sum(e[2].free_units for e in self.update_queue.fifo)
+        else:
+            pending = sum(u for _, u, _ in self.pending_frees)
         need(
             self.storage_units == active_units + pending,
             f"storage_units {self.storage_units} != in-table units {active_units} + pending frees {pending}",
@@ -979,7 +1223,12 @@ class ReferenceStreamer:
         used_clusters = int(self.group_clusters[self.in_table].sum())
         need(self.clusters_used == used_clusters, f"clusters_used {self.clusters_used} != {used_clusters}")
         need(self.clusters_used <= self.CS, f"clusters_used {self.clusters_used} > CS {self.CS}")
-        need(len(self.task_queue) <= self.max_tasks, "task queue longer than max_tasks")
+        if self.task_model == "slots":
+            uq, sq, rq = self.update_queue, self.storage_queue, self.request_queue
+            need(uq.held() == len(self.task_queue) + len(uq.fifo), "update slots != made + applied updates")
+            need(sq.held() == len(sq.fifo) and rq.held() == len(rq.fifo), "a slot is held by no task")
+        else:
+            need(len(self.task_queue) <= self.max_tasks, "task queue longer than max_tasks")
         need(self.load_list.size <= self.max_loads, "load list longer than max_loads")
         need(self.unload_list.size <= self.max_unloads, "unload list longer than max_unloads")
         need(self.render_cluster.size <= self.max_render_clusters, "render list too long")
@@ -994,7 +1243,11 @@ class ReferenceStreamer:
         # The sample's storage blocks: each block is its free regions and live allocations.
         if self.storage is not None:
             st = self.storage
-            held = [h for _, _, hs in self.pending_frees for h in hs]  # queued tasks' too (recorded when queued)
+            if self.task_model == "slots":  # made tasks' and applied ones' until their frame completes
+                held = [h for t in self.task_queue for h in t.free_handles]
+                held += [h for e in self.update_queue.fifo for h in e[2].free_handles]
+            else:
+                held = [h for _, _, hs in self.pending_frees for h in hs]  # queued tasks' too (recorded when queued)
             need(sorted(self.storage_handles) == [int(g) for g in np.flatnonzero(self.in_table & ~self.group_persistent)],
                  "storage: the groups with an allocation are not the in-table active ones")  # fmt: skip
             held += list(self.storage_handles.values())

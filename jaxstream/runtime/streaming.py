@@ -33,7 +33,7 @@ from .clas import (
     device_clas_tables,
     init_clas,
 )
-from .traversal import Residency, SceneShape, Workspace, _append, traversal_run
+from .traversal import RequestOrder, Residency, SceneShape, Workspace, _append, traversal_run
 from .types import (
     ERROR_BITS,
     RuntimeConfig,
@@ -63,6 +63,10 @@ __all__ = [
     "UNIT_BYTES",
     "REQUEST_BITS",
     "ADAPTIVE_TIMINGS",
+    "TASK_SLOTS",
+    "TASK_MODELS",
+    "REQUEST_ORDERS",
+    "node_depths",
 ]
 
 AGE_MAX = 65535  # 16-bit saturating age
@@ -81,6 +85,10 @@ CLUSTER_IDS = ("ranges", "count")
 PERSISTENT_RULES = ("root", "terminal")
 SAMPLE_BLOCK_UNITS = (128 << 20) // 16  # the sample's storage block, in 16-byte units
 MAX_BLOCKS = 256  # storage blocks at most (32 GiB of 128 MiB blocks): the block table's size
+# The sample's task slots per kind (request, storage, update): STREAMING_MAX_ACTIVE_TASKS.
+TASK_SLOTS = 3
+TASK_MODELS = ("slots", "queue")  # the sample's task slots and clock, or a FIFO of `max_tasks` tasks
+REQUEST_ORDERS = ("chunks", "bfs")  # the load list's order (docs/streaming_model.md, step 3)
 # A newly loaded group's CLAS found no place: the host's guarantee failed (must never happen).
 CLAS_ERROR_BIT = ERROR_BITS["clas_alloc_failed"]
 
@@ -130,7 +138,10 @@ class StreamingConfig:
     transfer_bandwidth: int = 64 << 20  # bytes per frame of the asynchronous transfer queue
     adaptive_error: bool = False  # raise the pixel error under memory pressure (SPEC 6.4)
     adaptive_timing: str = "before_host"  # when its load factor is read (ADAPTIVE_TIMINGS)
-    max_tasks: int = 3  # update tasks in flight (queued, not yet applied); the sample keeps 3
+    max_tasks: int = 3  # task_model "queue": update tasks in flight (queued, not yet applied); the sample keeps 3
+    task_model: str = "slots"  # "slots": the sample's 3 task slots per kind and its clock; "queue": a FIFO
+    request_order: str = "chunks"  # load list order: "chunks" (the sample's warp chunks, modelled) or "bfs"
+    max_request_candidates: int = 4096  # "chunks": distinct requests per frame that take part in the order
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
     ray_tracing: bool = False  # simulate CLAS memory (SPEC 7); off: no CLAS state or pass exists
     clas_scheme: str = "allocator"  # "allocator" (persistent bitmap allocator) or "compaction"
@@ -155,7 +166,8 @@ class StreamingConfig:
     persistent: str = "root"  # "root": the last level's single cluster (the sample) | "terminal"
 
     def __post_init__(self) -> None:
-        for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks"):
+        for name in ("max_groups", "max_clusters", "max_loads", "max_unloads", "latency_frames", "max_tasks",
+                     "max_request_candidates"):  # fmt: skip
             v = getattr(self, name)
             if name == "max_clusters" and v is None:
                 continue
@@ -167,6 +179,20 @@ class StreamingConfig:
                 raise ValueError(f"StreamingConfig: {name} must be 0..32 GiB in bytes, got {v!r}")
         if not 0 <= self.age_threshold < AGE_MAX:
             raise ValueError(f"StreamingConfig: age_threshold must lie in [0, {AGE_MAX}), got {self.age_threshold}")
+        if self.task_model not in TASK_MODELS:
+            raise ValueError(f"StreamingConfig: task_model must be one of {TASK_MODELS}, got {self.task_model!r}")
+        if self.task_model == "slots" and self.latency_frames > TASK_SLOTS:
+            raise ValueError(
+                f"StreamingConfig: task_model='slots' allows latency_frames 1..{TASK_SLOTS} (the sample has "
+                f"{TASK_SLOTS} request slots), got {self.latency_frames}; task_model='queue' takes any latency"
+            )
+        if self.request_order not in REQUEST_ORDERS:
+            raise ValueError(f"StreamingConfig: request_order must be one of {REQUEST_ORDERS}, got {self.request_order!r}")
+        if self.max_request_candidates < self.max_loads:
+            raise ValueError(
+                f"StreamingConfig: max_request_candidates ({self.max_request_candidates}) must be at least "
+                f"max_loads ({self.max_loads})"
+            )
         if self.transfer_bandwidth == 0 and self.async_transfer:
             raise ValueError("StreamingConfig: async_transfer needs transfer_bandwidth > 0")
         Effects(self.ray_tracing, self.clas_scheme)  # validates the scheme
@@ -242,7 +268,10 @@ class StreamingConfig:
             latency_frames=self.latency_frames,
             async_transfer=self.async_transfer,
             adaptive_error=self.adaptive_error,
-            max_tasks=self.max_tasks,
+            max_tasks=TASK_SLOTS if self.task_model == "slots" else self.max_tasks,
+            task_model=self.task_model,
+            request_order=self.request_order,
+            max_request_candidates=self.max_request_candidates if self.request_order == "chunks" else 0,
             runtime=self.runtime.resolved(),
             clas=clas,
             culling=self.culling_mode,
@@ -284,7 +313,7 @@ class StreamingStatic:
     latency_frames: int
     async_transfer: bool
     adaptive_error: bool
-    max_tasks: int
+    max_tasks: int  # made tasks not yet applied, at most (TASK_SLOTS with "slots")
     runtime: RuntimeConfig
     clas: ClasStatic | None = None  # ray tracing only
     culling: str = "off"  # the traversal's culling mode (types.CULLING_MODES)
@@ -293,6 +322,14 @@ class StreamingStatic:
     cluster_ids: str = "count"
     storage_regions: int = 0  # "blocks": free-region slots (a bound: never overflows)
     cluster_runs: int = 0  # "ranges": free-run slots (a bound likewise)
+    task_model: str = "queue"  # TASK_MODELS (the defaults here keep the earlier rules; see StreamingConfig)
+    request_order: str = "bfs"  # REQUEST_ORDERS
+    max_request_candidates: int = 0  # 0 unless request_order is "chunks"
+
+    @property
+    def request_ring(self) -> int:
+        """Requests the host keeps: one per request slot ("slots"), or the L in flight ("queue")."""
+        return TASK_SLOTS if self.task_model == "slots" else self.latency_frames
 
 
 @pytree_dataclass
@@ -349,6 +386,7 @@ class SceneTables:
       group_size       int, NumPy tables only (None on the device): the most clusters a group
                        may have (see `group_size`); the default cluster-slot capacity is
                        max_groups times this
+      node_depth       (N,) int32  depth of each node below its root (request_order "chunks"), or None
     """
 
     group_units: jax.Array
@@ -358,6 +396,7 @@ class SceneTables:
     group_persistent: jax.Array
     clas: object = None
     group_size: object = None
+    node_depth: object = None
 
 
 def group_size(tables: "SceneTables | None") -> int:
@@ -386,8 +425,30 @@ def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None"
     )
     if config is not None and config.ray_tracing:
         arrays["clas"] = clas_tables(scene, config.clas_model, config.clas_unit_shift)
+    if (config or StreamingConfig()).request_order == "chunks":
+        arrays["node_depth"] = node_depths(scene)
     tables = SceneTables(**arrays)
     return device_tables(tables) if to_device else tables
+
+
+def node_depths(scene) -> np.ndarray:
+    """Depth of every global node below its geometry's root (node 0 of each asset), int32."""
+    out, cache = [], {}
+    for a in scene.assets:
+        if id(a) not in cache:
+            depth = np.zeros(a.num_nodes, np.int32)
+            frontier = np.zeros(1, np.int64)
+            d = 0
+            while frontier.size:
+                inner = frontier[a.node_group[frontier] < 0]
+                first, count = a.node_child_offset[inner].astype(np.int64), a.node_child_count[inner].astype(np.int64)
+                children = np.repeat(first, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
+                d += 1
+                depth[children] = d
+                frontier = children
+            cache[id(a)] = depth
+        out.append(cache[id(a)])
+    return np.concatenate(out)
 
 
 def device_tables(tables: SceneTables) -> SceneTables:
@@ -399,6 +460,7 @@ def device_tables(tables: SceneTables) -> SceneTables:
         group_level=jnp.asarray(tables.group_level),
         group_persistent=jnp.asarray(tables.group_persistent),
         clas=None if tables.clas is None else device_clas_tables(tables.clas),
+        node_depth=None if tables.node_depth is None else jnp.asarray(tables.node_depth),
     )
 
 
@@ -578,6 +640,13 @@ def device_frame(
         load_list=jnp.zeros(static.max_loads, jnp.int32),
         load_count=jnp.int32(0),
         frame=state.frame,
+        order=None
+        if static.request_order != "chunks"
+        else RequestOrder(
+            node_depth=tables.node_depth,
+            group=jnp.zeros(static.max_request_candidates, jnp.int32),
+            item=jnp.zeros(static.max_request_candidates, jnp.int32),
+        ),
     )
     result, work, residency = traversal_run(scene, view, work, static.runtime, shape, residency, static.culling)
     state = dataclasses.replace(

@@ -36,7 +36,9 @@ import jax.numpy as jnp
 from .metric import FLT_MAX, coarse_enough, metric_distance, sphere_visible
 from .types import CULLING_MODES, ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View
 
-__all__ = ["Residency", "SceneShape", "Workspace", "traversal_run", "make_workspace"]
+__all__ = ["Residency", "RequestOrder", "SceneShape", "Workspace", "traversal_run", "make_workspace", "chunk_hash"]
+
+CHUNK_ITEMS = 32  # the sample's persistent traversal: a warp takes 32 consecutive node items at a time
 
 
 @dataclass(frozen=True)
@@ -107,6 +109,47 @@ def make_workspace(scene: SceneArrays, config: RuntimeConfig) -> "Workspace":
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
+class RequestOrder:
+    """The "chunks" load-list order (docs/streaming_model.md, step 3): the frame's distinct
+    requests in traversal order, each with the FIFO position of the node item that made it,
+    sorted once the traversal is done.
+
+      node_depth  (N,) int32  depth of each node below its root
+      group, item (Q,) int32  candidate requests (capacity Q = max_request_candidates)
+    """
+
+    node_depth: jax.Array
+    group: jax.Array
+    item: jax.Array
+
+
+def chunk_hash(frame: jax.Array, chunk: jax.Array) -> jax.Array:
+    """The frame's order of 32-item chunks: murmur3's 32-bit finaliser of
+    (frame * 0x9E3779B1) XOR chunk, in uint32 arithmetic (wrapping)."""
+    u = jnp.uint32
+    h = (frame.astype(u) * u(0x9E3779B1)) ^ chunk.astype(u)
+    h = h ^ (h >> u(16))
+    h = h * u(0x85EBCA6B)
+    h = h ^ (h >> u(13))
+    h = h * u(0xC2B2AE35)
+    return h ^ (h >> u(16))
+
+
+def _chunk_order(order: RequestOrder, count, node_node, frame, load_cap: int):
+    """The first `load_cap` candidates by (item depth, chunk hash), traversal order among equals
+    (one stable sort over the candidate list)."""
+    cap = order.group.shape[0]
+    live = jnp.arange(cap, dtype=jnp.int32) < jnp.minimum(count, cap)
+    depth = order.node_depth[node_node[order.item]]
+    h = chunk_hash(frame, order.item // CHUNK_ITEMS)
+    depth = jnp.where(live, depth, jnp.iinfo(jnp.int32).max)
+    h = jnp.where(live, h, jnp.uint32(0xFFFFFFFF))
+    _, _, group = jax.lax.sort((depth, h, order.group), num_keys=2, is_stable=True)
+    return group[:load_cap]
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
 class Residency:
     """What the streaming traversal reads and writes (a view of the streaming state).
 
@@ -115,6 +158,7 @@ class Residency:
       scratch    (G,) int32  per-group scratch for deduplicating requests within an iteration
       load_list  (max_loads,) int32, load_count () int32 (unclamped)
       frame      () int32
+      order      RequestOrder ("chunks" order) or None (traversal order)
     """
 
     address: jax.Array
@@ -123,6 +167,7 @@ class Residency:
     load_list: jax.Array
     load_count: jax.Array
     frame: jax.Array
+    order: RequestOrder | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -248,10 +293,16 @@ def traversal_run(
                 scratch = res.scratch.at[tgt].set(K * W, mode="drop").at[tgt].min(flat, mode="drop")
                 first = want & (scratch[gsafe] == flat)
                 address = res.address.at[jnp.where(first, group, G)].set(marker, mode="drop")
-                (loads,), n_loads = _append((res.load_list,), (group,), first, res.load_count, load_cap)
-                res = dataclasses.replace(
-                    res, address=address, age=age, scratch=scratch, load_list=loads, load_count=n_loads
-                )
+                o = res.order
+                if o is None:  # traversal order: the list fills as requests are met
+                    (loads,), n_loads = _append((res.load_list,), (group,), first, res.load_count, load_cap)
+                    res = dataclasses.replace(res, load_list=loads)
+                else:  # "chunks": every candidate with its item's FIFO position, ordered afterwards
+                    item = jnp.broadcast_to((read + jnp.arange(K, dtype=i32))[:, None], (K, W))
+                    cand = o.group.shape[0]
+                    (cg, ci), n_loads = _append((o.group, o.item), (group, item), first, res.load_count, cand)
+                    res = dataclasses.replace(res, order=dataclasses.replace(o, group=cg, item=ci))
+                res = dataclasses.replace(res, address=address, age=age, scratch=scratch, load_count=n_loads)
                 hit = hit & present
             (g_inst, g_grp), g_count = _append((g_inst, g_grp), (inst, group), hit, g_count, cap)
             out = (jnp.minimum(read + K, end), write, q_inst, q_node, g_count, g_inst, g_grp)
@@ -268,6 +319,9 @@ def traversal_run(
     if streaming:
         residency = carry[7]
         resident = residency.address >= 0
+        if residency.order is not None:
+            loads = _chunk_order(residency.order, residency.load_count, node_node, residency.frame, load_cap)
+            residency = dataclasses.replace(residency, load_list=loads)
 
     # 2. Traversed groups: their clusters.
     inv_pixel = jnp.float32(1.0) / view.pixel_scale
