@@ -155,6 +155,20 @@ def test_main_queue_transfers_never_drop(scene, L):
     assert max(held) == L
 
 
+@pytest.mark.parametrize("kind", HOSTS)
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_unloaded_storage_is_freed_when_the_update_completes(scene, kind, asynchronous):
+    """The sample frees an unload's storage when the update that applied it is popped as
+    complete: L frames after it was applied. Group 0 is asked for in frame 0 and to be
+    unloaded in frame 2; with L = 2 the unload is handled in frame 4 and applied then (main
+    queue) or, after its (empty) transfer, in frame 5; its storage goes in frame 6 or 7."""
+    kw = dict(async_transfer=True, transfer_bandwidth=B * 16) if asynchronous else {}
+    h = HOSTS[kind](scene, units=B, clusters=8, latency_frames=2, **kw)
+    requests = {0: ([0], []), 2: ([], [0])}
+    used = [h.step(*requests.get(f, ([], [])))[0]["geometry_bytes"] // 16 for f in range(9)]
+    assert used == ([0, 0, B, B, B, B, B, 0, 0] if asynchronous else [0, 0, B, B, B, B, 0, 0, 0])
+
+
 def test_slots_need_a_latency_of_at_most_3():
     with pytest.raises(ValueError, match="latency_frames 1..3"):
         StreamingConfig(latency_frames=4)

@@ -96,28 +96,34 @@ def expected_cut(scene, eye, threshold):
 @pytest.mark.parametrize("layout", ["shared", "unique"])
 def test_convergence_still_camera(layout, request):
     """Still camera, unlimited budgets: the cut equals the all-resident `select_clusters` from
-    frame L on (shared, every passing group is requested in frame 0), or L + 2 when the 244
-    requests of the unique grid overflow the 128-entry load list once; then it stays."""
+    frame L on (shared, every passing group is requested in frame 0), or, in traversal order,
+    L + 2 when the requests of the unique grid overflow the 128-entry load list once (the
+    first 128 in flight lead the list again in frame 1); then it stays. In chunk order the
+    second frame's list holds other groups, so it is no later."""
     scene = request.getfixturevalue(layout)
     cam = camera((120.0, 40.0, 90.0))
     eye, ps = cam.position, cam.threshold(1.0)
     want = expected_cut(scene, eye, ps)
-    s = ReferenceStreamer(scene, **SMALL)  # default loads: 128 per frame, 128 list entries
-    converged = None
-    for f in range(40):
-        st = s.step(eye, ps)
-        s.check()
-        same = all(np.array_equal(a, b) for a, b in zip(per_instance_cut(s, scene), want))
-        if same and converged is None:
-            converged = f
-        if converged is not None:
-            assert same, f"cut changed again at frame {f}"
-            assert st["forced_clusters"] == 0 and st["loads_requested"] == 0 and st["unloads_requested"] == 0
-            assert st["delivered_error_max_px"] < 1.0
-    assert converged == (2 if layout == "shared" else 4), converged
-    tris = sum(int(scene.assets[g].cluster_triangle_count[w].sum()) for g, w in zip(scene.instance_geometry, want))
-    assert st["rendered_triangles"] == tris
-    assert 0 < st["delivered_error_mean_px"] <= st["delivered_error_max_px"]
+    for order in ("bfs", "chunks"):
+        s = ReferenceStreamer(scene, **SMALL, request_order=order)  # default loads: 128 per frame, 128 entries
+        converged = None
+        for f in range(40):
+            st = s.step(eye, ps)
+            s.check()
+            same = all(np.array_equal(a, b) for a, b in zip(per_instance_cut(s, scene), want))
+            if same and converged is None:
+                converged = f
+            if converged is not None:
+                assert same, f"cut changed again at frame {f}"
+                assert st["forced_clusters"] == 0 and st["loads_requested"] == 0 and st["unloads_requested"] == 0
+                assert st["delivered_error_max_px"] < 1.0
+        if order == "bfs":
+            assert converged == (2 if layout == "shared" else 4), converged
+        else:
+            assert converged is not None and converged <= (2 if layout == "shared" else 4), converged
+        tris = sum(int(scene.assets[g].cluster_triangle_count[w].sum()) for g, w in zip(scene.instance_geometry, want))
+        assert st["rendered_triangles"] == tris
+        assert 0 < st["delivered_error_mean_px"] <= st["delivered_error_max_px"]
 
 
 def test_moving_camera_determinism_and_render_residency(unique):
@@ -193,7 +199,7 @@ def test_latency(shared, L):
 
 
 def test_async_transfer_bandwidth(unique):
-    """With asynchronous transfer a task made in frame f applies at
+    """task_model "queue": with asynchronous transfer a task made in frame f applies at
     max(f + max(1, ceil(units / bandwidth units)), previous apply + 1), and its groups become
     resident exactly then; a full task queue drops requests."""
     bandwidth = 4096  # bytes per frame: 256 units, smaller than most tasks
@@ -211,7 +217,7 @@ def test_async_transfer_bandwidth(unique):
 
     _, stats = run(
         unique, moving(60), on_frame=track, async_transfer=True, transfer_bandwidth=bandwidth, max_tasks=3,
-        **dict(UNLIMITED, loads_per_frame=6, age_threshold=1 << 16),
+        task_model="queue", **dict(UNLIMITED, loads_per_frame=6, age_threshold=1 << 16),
     )
     prev = None
     delays = []
@@ -231,12 +237,13 @@ def test_async_transfer_bandwidth(unique):
 
     # The main queue applies every task in the frame that made it.
     tasks.clear()
-    run(unique, moving(30), on_frame=track, **UNLIMITED)
+    run(unique, moving(30), on_frame=track, task_model="queue", **UNLIMITED)
     assert tasks and all(t.apply == t.made for t in tasks)
 
 
 def test_unloaded_storage_freed_after_latency(unique):
-    """A task applied at frame fa keeps its unloaded storage until the start of fa + L."""
+    """task_model "queue": a task applied at frame fa keeps its unloaded storage until the
+    start of fa + L."""
     seen = []
 
     def track(s, st, _a):
@@ -245,7 +252,7 @@ def test_unloaded_storage_freed_after_latency(unique):
             seen.append(t)
             assert (t.apply + s.latency_frames, t.free_units) in [(c, u) for c, u, _ in s.pending_frees]
 
-    run(unique, moving(60), on_frame=track, latency_frames=3, **dict(SMALL, age_threshold=4))
+    run(unique, moving(60), on_frame=track, latency_frames=3, task_model="queue", **dict(SMALL, age_threshold=4))
     assert seen
 
 

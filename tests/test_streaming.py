@@ -316,16 +316,32 @@ def test_only_the_effects_the_scene_calls_for(scene):
     exact = dict(storage_model="sum", cluster_ids="count")
     off = host_hlo(cfg(**exact))
     adaptive = host_hlo(cfg(adaptive_error=True, **exact))
-    asynchronous = host_hlo(cfg(async_transfer=True, **exact))
+    asynchronous = host_hlo(cfg(async_transfer=True, task_model="queue", **exact))
     assert "1.02" in adaptive and "1.02" not in off
     assert "0.995" in adaptive and "0.995" not in off
-    assert asynchronous.count("divide(") > off.count("divide(")
+    assert asynchronous.count("divide(") > off.count("divide(")  # the queue's ceil(transfer / bandwidth)
     # The sample's storage blocks (bins: leading zeros; frees: a sort) and cluster id ranges
     # (their release: a sort) exist only when configured.
     blocks = host_hlo(cfg(storage_model="blocks", cluster_ids="count"))
     ranges = host_hlo(cfg(storage_model="sum", cluster_ids="ranges"))
     assert "count-leading-zeros" in blocks and "count-leading-zeros" not in off + ranges
     assert " sort(" in blocks and " sort(" in ranges and " sort(" not in off
+    # The task models carry only their own state: slots and clock, or apply frames.
+    assert st.host.slots is not None and st.host.q_apply_frame is None and st.host.free_frame is None
+    queue = js.Streamer(scene, cfg(task_model="queue")).host
+    assert queue.slots is None and queue.q_apply_frame is not None
+
+    # The "chunks" request order is one sort after the traversal; "bfs" has none.
+    def traversal_text(config):
+        s = js.Streamer(scene, config)
+        task = jax.eval_shape(lambda c: host_step(c, s.tables, s.budgets, inp, s.static)[1], s.carry)
+        lowered = jax.jit(device_step_packed, static_argnames=("static", "shape")).lower(
+            s.arrays, s.tables, s.carry, task, inp, s.budgets, {}, static=s.static, shape=s.shape
+        )
+        return lowered.as_text()
+
+    assert "stablehlo.sort" in traversal_text(cfg())
+    assert "stablehlo.sort" not in traversal_text(cfg(request_order="bfs"))
 
 
 def test_the_fma_guard_survives_compilation(scene):
