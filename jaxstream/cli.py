@@ -159,8 +159,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             f"--clas-mb must be a multiple of 4 (one allocator sector, MiB) and at least 128 (the CLAS "
             f"buffer's first size), got {args.clas_mb:g}"
         )
-    scene = _load_scene(args.scene)
-    path = path if path is not None else _scene_path(scene)
+    if args.task_model == "slots" and not 1 <= args.latency <= 3:
+        raise ValueError(f"--latency {args.latency}: --task-model slots (the sample's 3 request slots) takes 1 to 3 "
+                         "frames; --task-model queue takes any latency")  # fmt: skip
     config = StreamingConfig(
         geometry_bytes=int(args.geometry_mb * (1 << 20)),
         transfer_bytes_per_frame=int(args.transfer_mb * (1 << 20)),
@@ -169,11 +170,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         latency_frames=args.latency,
         async_transfer=args.async_transfer,
         adaptive_error=args.adaptive_error,
+        task_model=args.task_model,
+        request_order=args.request_order,
         runtime=RuntimeConfig(),
         ray_tracing=args.ray_tracing is not None,
         clas_scheme=args.ray_tracing or "allocator",
         clas_max_bytes=int(args.clas_mb * (1 << 20)),
     )
+    scene = _load_scene(args.scene)
+    path = path if path is not None else _scene_path(scene)
     cams = path.cameras(args.frames, height=args.height, width=args.width)
     print(
         f"jaxstream replay: {scene.num_instances} instances of {scene.num_geometries} geometries "
@@ -302,6 +307,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--age-threshold", type=int, default=16)
     r.add_argument("--latency", type=int, default=2, help="frames between a request and the host reading it")
     r.add_argument("--async-transfer", action="store_true")
+    r.add_argument("--task-model", choices=("slots", "queue"), default="slots",
+                   help="update tasks: the sample's 3 slots per kind and its stalls (default), or a FIFO of 3")  # fmt: skip
+    r.add_argument("--request-order", choices=("chunks", "bfs"), default="chunks",
+                   help="load list order: the sample's warp chunks, modelled (default), or traversal order")  # fmt: skip
     r.add_argument("--adaptive-error", action="store_true")
     r.add_argument("--ray-tracing", choices=("allocator", "compaction"),
                    help="also simulate the CLAS memory of ray tracing, with this scheme (default: raster only)")  # fmt: skip

@@ -171,3 +171,12 @@ def test_replay_bad_clas_budget_is_one_line_error(capsys):
     code = main(["replay", "--ray-tracing", "allocator", "--clas-mb", "100", "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and "--clas-mb" in err and err.count("\n") == 1
+
+
+def test_replay_checks_the_latency_against_the_task_model_first(tmp_path, capsys):
+    missing_scene = str(tmp_path / "no-such-scene.obj")  # the check comes before the scene is read
+    assert main(["replay", missing_scene, "--latency", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "--latency 4: --task-model slots" in err and "no-such-scene" not in err, err
+    assert main(["replay", missing_scene, "--latency", "4", "--task-model", "queue"]) == 2
+    assert "no-such-scene" in capsys.readouterr().err  # accepted: it got as far as the scene

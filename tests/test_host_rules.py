@@ -146,12 +146,14 @@ def test_main_queue_transfers_never_drop(scene, L):
     slot until that frame completes, L frames later: at most L slots are ever held, so with
     L <= 3 no request is dropped, nothing waits, and the latest request is always f - L."""
     o = OracleHost(scene, units=B, clusters=8, latency_frames=L, loads_per_frame=1)
+    q = OracleHost(scene, units=B, clusters=8, latency_frames=L, loads_per_frame=1, task_model="queue")
     held = []
     for f in range(16):
-        st, applied = o.step([f], [])
+        st, applied = o.step([f], [f - 3] if f >= 3 else [])
         held.append(o.s.update_queue.held())
         assert st["requests_dropped"] == st["host_waits"] == st["requests_skipped"] == 0
         assert applied == ([f - L] if f >= L else [])
+        assert (st, applied) == q.step([f], [f - 3] if f >= 3 else [])  # the queue model decides the same
     assert max(held) == L
 
 

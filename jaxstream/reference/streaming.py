@@ -35,11 +35,20 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   2 group list, 4 render list). Request lists past their capacity are not errors (the
   counters tell the true demand): `load_list_overflow` / `unload_list_overflow` say so for
   this frame's request. This frame's own bits are the attribute `request_error_bits`.
-- `requests_dropped` is 1 in a frame whose request was dropped because the task queue was full
-  at the start of step b (before step c applies a task), else 0. All stats are per frame.
+- `requests_dropped` is 1 in a frame whose request was dropped: with `task_model="queue"`
+  because the task queue was full at the start of step b (before step c applies a task); with
+  `"slots"` because no storage or update slot was free for a request with work. All stats are
+  per frame; the sample's failure counters are 0 in a frame that handled no request.
+- `task_model="slots"` is a literal transcription of the sample's three `StreamingTaskQueue`s
+  (`TaskQueue`: slot bits, a FIFO with completion times, `can_pop` blocking when no slot is
+  free) on the host's `Clock` (Python ints, absolute ticks). The request of frame f is pushed
+  at the end of the frame and completes `L * tick` after the frame's host step; a transfer of
+  `u` units ends `u` ticks after the later of its handling and the previous transfer's end;
+  an applied update completes `L * tick` after its frame's host step. Skipped requests' error
+  bits are ORed into `error_bits`. `host_wait_frames` is waited ticks / tick as a Python float.
 - `unloads_per_frame` / `loads_per_frame` limit *served* entries; skipped entries do not count,
   and reaching the limit is not a failure cause.
-- A task's unloaded storage is freed at the start of frame `apply + L`, where `apply` is its
+- `"queue"`: a task's unloaded storage is freed at the start of frame `apply + L`, where `apply` is its
   apply frame. (Tasks are applied exactly at their apply frame: apply frames strictly increase
   and one task is applied per frame.) The pending free is recorded when the task is queued.
 - "The previous queued task" is the last task ever queued (applied or not); before the first,
@@ -77,8 +86,12 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   the CLAS one as it stands (without growth) when an earlier check failed.
 - Persistent groups (`persistent`): "root" keeps the highest level's group of an asset when
   that level is one group of one cluster, else (and with "terminal") every terminal group.
-- `latency_frames` must be at least 1 (a request is made at the end of its frame), `max_tasks`
-  at least 1, and with `async_transfer` the bandwidth at least one 16-byte unit per frame.
+- `latency_frames` must be at least 1 (a request is made at the end of its frame) and at most
+  3 with `"slots"`, `max_tasks` at least 1, and with `async_transfer` the bandwidth at least
+  one 16-byte unit per frame.
+- `request_order="chunks"`: the FIFO's items carry their depth below the root; the first
+  `max_request_candidates` requests (in traversal order, each with its item's FIFO position)
+  are sorted by (depth, chunk hash) with Python's stable sort, and the first `max_loads` kept.
 
 Ray tracing (`ray_tracing=True`, SPEC 7): the CLAS memory of either scheme ("allocator" or
 "compaction"), device passes and host guarantee, lives in `jaxstream.reference.clas`, whose
