@@ -36,7 +36,10 @@ def order(depth_of_item, items, frame, load_cap):
     o = RequestOrder(jnp.asarray(depth_of_item, jnp.int32), jnp.arange(n, dtype=jnp.int32),
                      jnp.asarray(items, jnp.int32))  # fmt: skip
     fifo = jnp.arange(len(depth_of_item), dtype=jnp.int32)  # item q holds node q
-    return np.asarray(_chunk_order(o, jnp.int32(n), fifo, jnp.int32(frame), load_cap))
+    return np.asarray(_chunk_order_jit(o, jnp.int32(n), fifo, jnp.int32(frame), load_cap))
+
+
+_chunk_order_jit = jax.jit(_chunk_order, static_argnums=(4,))
 
 
 def test_chunks_keep_depth_and_traversal_order_within_a_chunk():
@@ -108,12 +111,13 @@ def test_breadth_first_order_starves_new_groups(crowd):
 
 def test_chunk_order_jax_equals_oracle(crowd):
     """The JAX traversal's sorted load list is the oracle's, frame by frame, on a scene whose
-    node FIFO spans several chunks per depth."""
+    node FIFO spans several chunks per depth (and more requests than candidates)."""
     scene, cam = crowd
-    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **SLOW)
+    small = dict(max_loads=32, max_request_candidates=64)
+    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **SLOW, **small)
     jx = js.Streamer(scene, config)
-    ref = ReferenceStreamer(scene, **CAPS, **RT, **SLOW)
-    chunks_seen = 0
+    ref = ReferenceStreamer(scene, **CAPS, **RT, **SLOW, **small, loads_per_frame=32)
+    chunks_seen = overflows = 0
     for f in range(12):
         got = jx.step(cam)
         want = ref.step(cam.position, cam.threshold(1.0))
@@ -125,4 +129,5 @@ def test_chunk_order_jax_equals_oracle(crowd):
         n = min(int(ring.load_count[slot]), jx.static.max_loads)
         assert ring.load_list[slot][:n].tolist() == ref.load_list.tolist(), f
         chunks_seen = max(chunks_seen, ref.node_items // 32)
-    assert chunks_seen >= 4
+        overflows += want["request_candidates_overflow"]
+    assert chunks_seen >= 4 and overflows > 0
