@@ -140,7 +140,8 @@ def test_allocator_matches_oracle(scene):
     headroom, grows again, and at its maximum loads fail for CLAS memory."""
     h, ref = run_both(
         scene, 120, "allocator", sector_shift=5, sectors=(1, 1, 13),
-        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True, max_loads=12),
+        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True, max_loads=12,
+                    task_model="queue"),  # the compaction test runs the task slots
         budgets=dict(transfer_bandwidth=8192, loads_per_frame=12),
     )  # fmt: skip
     assert_buffer_events(h)
@@ -158,8 +159,7 @@ def test_allocator_matches_oracle(scene):
 def test_compaction_matches_oracle(scene):
     h, ref = run_both(
         scene, 120, "compaction", sector_shift=4, sectors=(1, 1, 10), unit_shift=1,
-        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, max_tasks=3, adaptive_error=True,
-                    task_model="queue"),  # the allocator test runs the task slots
+        static=dict(age_threshold=2, latency_frames=3, async_transfer=True, adaptive_error=True),
         budgets=dict(transfer_bandwidth=8192, loads_per_frame=12),
     )  # fmt: skip
     assert_buffer_events(h, grows=False)  # compaction reserves the whole maximum at the start

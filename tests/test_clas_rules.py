@@ -45,6 +45,7 @@ def streaming_static(cs, max_loads=2, adaptive=False, timing="before_host"):
     return StreamingStatic(
         max_groups=32, max_clusters=1024, max_loads=max_loads, max_unloads=4, latency_frames=L, async_transfer=False,
         adaptive_error=adaptive, max_tasks=3, runtime=RuntimeConfig().resolved(), clas=cs, adaptive_timing=timing,
+        task_model="queue", request_order="bfs", max_request_candidates=0,  # states below are the queue's
     )  # fmt: skip
 
 
