@@ -97,13 +97,11 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 import bench_traversal as bt  # noqa: E402  (the asset cache, grid scenes, the CPU's name)
 import jaxstream as js  # noqa: E402
-from jaxstream.host.sharding import batch_call, resolve_devices  # noqa: E402
-from jaxstream.host.streamer import _sweep, _sweep_batch, finish_stats, frame_inputs, initial_carry  # noqa: E402
-from jaxstream.runtime import RuntimeConfig, scene_arrays, scene_shape  # noqa: E402
+from jaxstream.host.streamer import finish_stats, sweep_call  # noqa: E402
+from jaxstream.runtime import RuntimeConfig  # noqa: E402
 from jaxstream.runtime.streaming import UNIT_BYTES, StreamingConfig, scene_tables  # noqa: E402
 
 SPACING = 2.2 * 1.45  # the traversal and streaming benchmarks' grid spacing
@@ -191,17 +189,10 @@ def measure(args) -> dict:
     static = config.static(tables_np)
     settings = settings_grid(args.settings, tables_np, static)
     info.update(instances=scene.num_instances, groups=int(tables_np.group_units.shape[0]), settings_grid=settings)
-    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=config), scene_shape(scene)
-    carry = initial_carry(arrays, tables, static)
-    inputs = frame_inputs(cams)
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[config.budgets(**s) for s in settings])
     local = jax.local_devices()
     rows, base = [], None
     for d in device_counts(args.devices, len(local)):
-        devs = resolve_devices(local[:d])
-        call = batch_call(
-            _sweep_batch, _sweep, (arrays, tables, carry, inputs), stacked, devices=devs, static=static, shape=shape
-        )
+        call = sweep_call(scene, settings, cams, config, devices=local[:d])
         t = time.perf_counter()
         compiled = call.lower().compile()
         compile_s = time.perf_counter() - t
@@ -213,7 +204,7 @@ def measure(args) -> dict:
         raw = call.results(out)
         stats = [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(len(settings))]
         t = time.perf_counter()
-        js.sweep(scene, settings, cams, config=config, devices=list(devs))
+        js.sweep(scene, settings, cams, config=config, devices=local[:d])
         end_to_end = time.perf_counter() - t
         run_s = float(np.median(runs))
         row = {

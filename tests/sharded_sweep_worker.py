@@ -13,7 +13,7 @@ import numpy as np
 
 import jaxstream as js
 from jaxstream.host import sharding
-from jaxstream.host.streamer import _sweep, _sweep_batch
+from jaxstream.host.streamer import _sweep, _sweep_batch, sweep_call
 from jaxstream.lod import build_lod
 from jaxstream.lod import procedural as P
 from jaxstream.runtime import RuntimeConfig
@@ -88,18 +88,7 @@ def main() -> None:
     case(2, 4, ref, settings)  # the same compile
 
     # The compiled sharded program: no collectives, outputs split along the batch axis.
-    from jaxstream.host.streamer import frame_inputs, initial_carry
-    from jaxstream.runtime import scene_arrays, scene_shape
-    from jaxstream.runtime.streaming import scene_tables
-
-    static = config.static(scene_tables(scene, to_device=False, config=config))
-    arrays, tables = scene_arrays(scene), scene_tables(scene, config=config)
-    carry = initial_carry(arrays, tables, static)
-    stacked = jax.tree_util.tree_map(lambda *x: np.stack(x), *[config.budgets(**s) for s in settings[:3]])
-    call = sharding.batch_call(
-        _sweep_batch, _sweep, (arrays, tables, carry, frame_inputs(cams)), stacked,
-        devices=devs, static=static, shape=scene_shape(scene),
-    )  # fmt: skip
+    call = sweep_call(scene, settings[:3], cams, config, devices=devs)
     t = time.perf_counter()
     text = call.lower().compile().as_text()
     report["lower_compile_seconds"] = round(time.perf_counter() - t, 2)

@@ -41,6 +41,7 @@ __all__ = [
     "replay",
     "replay_chunked",
     "sweep",
+    "sweep_call",
     "FrameInputs",
     "frame_inputs",
     "StreamingError",
@@ -435,60 +436,91 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
     return finish_stats(raw)
 
 
-def _sweep_batch(arrays, tables, carry, inputs, budgets, static, shape):
-    """The replay `vmap`ped over the leading axis of `budgets` (one device's whole batch,
-    or its slice of a sharded one)."""
+def _sweep_batch(arrays, tables, carry, inputs, batch, static, shape):
+    """The replay `vmap`ped over the leading axis of `batch` = (budgets, pixel errors (S, F)):
+    one device's whole batch, or its slice of a sharded one. Each setting's pixel errors
+    replace the frame inputs' own, so that pixel error is traced like a budget."""
+    budgets, pixel_error = batch
 
-    def one(b):
-        return _replay_scan(arrays, tables, carry, inputs, b, static, shape)[1]
+    def one(b, pe):
+        inp = dataclasses.replace(inputs, pixel_error=pe)
+        return _replay_scan(arrays, tables, carry, inp, b, static, shape)[1]
 
-    return jax.vmap(one)(budgets)
+    return jax.vmap(one)(budgets, pixel_error)
 
 
 _sweep = jax.jit(_sweep_batch, static_argnames=("static", "shape"))
 
 
+def _pixel_errors(value, frames: int, where: str) -> np.ndarray:
+    """One setting's pixel error as (frames,) float32: a number, or one per frame; finite
+    and > 0 (a threshold of 0 or less, or NaN, selects nothing meaningful)."""
+    pe = np.asarray(value, np.float64)
+    if pe.ndim > 1 or (pe.ndim == 1 and pe.shape[0] != frames):
+        raise ValueError(f"sweep: {where}: pixel_error must be a number or one per frame ({frames}), got shape {pe.shape}")
+    if not np.all(np.isfinite(pe)) or np.any(pe <= 0):
+        raise ValueError(f"sweep: {where}: pixel_error must be finite and > 0, got {value!r}")
+    return np.broadcast_to(pe.astype(np.float32), (frames,))
+
+
 def sweep(
     scene, configs_or_budgets, cameras, config: StreamingConfig | None = None, pixel_error=1.0, devices=None
 ) -> list[dict]:
-    """Replays under several budget settings at once (`vmap`); one stats dict per setting.
+    """Replays under several settings at once (`vmap`); one stats dict per setting, equal bit
+    for bit to `replay` of that setting.
 
     `configs_or_budgets`: StreamingBudgets, StreamingConfig (their budgets are used; their
-    static parts must equal `config`'s), or dicts of `StreamingBudgets.make` arguments. New
-    budget values never recompile.
+    static parts must equal `config`'s), or dicts of `StreamingBudgets.make` arguments that
+    may also hold `pixel_error` (a number or one per frame; default the `pixel_error`
+    argument). Budgets and pixel errors are traced: new values never recompile, so a grid of
+    pixel errors x budgets (`jaxstream.grid`) compiles once per grid size.
 
     Sharding (`host/sharding.py`): the settings are split over `devices` (a list of devices;
     default all of `jax.local_devices()`) along a one-axis `Mesh` ("batch"): the stacked
-    budgets carry `NamedSharding(mesh, PartitionSpec("batch"))`, the scene arrays, tables,
+    settings carry `NamedSharding(mesh, PartitionSpec("batch"))`, the scene arrays, tables,
     initial carry and frame inputs are replicated, and each device runs the plain `vmap` over
     its slice (`jax.shard_map`, no collectives): the unsharded results bit for bit, floats
-    included (the frame's one float32 sum has a fixed order, `traversal._halving_sum`). The batch is padded to a multiple of the device count with copies of the
-    last setting and the padding dropped. One compile per (padded batch size, device set); with
-    one device there is no mesh and no padding (the plain jitted `vmap`)."""
+    included (the frame's one float32 sum has a fixed order, `traversal._halving_sum`). The
+    batch is padded to a multiple of the device count with copies of the last setting and the
+    padding dropped. One compile per (padded batch size, device set); with one device there is
+    no mesh and no padding (the plain jitted `vmap`)."""
+    call = sweep_call(scene, configs_or_budgets, cameras, config, pixel_error, devices)
+    if call is None:
+        return []
+    raw = call.results(call())
+    return [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(call.n)]
+
+
+def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0, devices=None):
+    """`sweep`'s batched call, prepared and not yet run (for benchmarks that time the compiled
+    call): a `sharding.BatchCall`, or None when there are no settings. Every setting is checked
+    here, before anything compiles."""
+    cameras = list(cameras)
     s = _setup(scene, config, check_budgets=False)
     config, tables_np, static = s.config, s.tables_np, s.static
-    items = []
-    for b in configs_or_budgets:
+    items, errors = [], []
+    default_pe = _pixel_errors(pixel_error, len(cameras), "the pixel_error argument")
+    for i, b in enumerate(configs_or_budgets):
+        pe = default_pe
         if isinstance(b, StreamingConfig):
             if b.static(tables_np) != static:
                 raise ValueError("sweep: every StreamingConfig must share the static settings of `config`")
             b = b.budgets()
         elif isinstance(b, dict):
+            b = dict(b)
+            if "pixel_error" in b:
+                pe = _pixel_errors(b.pop("pixel_error"), len(cameras), f"setting {i}")
             b = config.budgets(**b)
+        elif not isinstance(b, StreamingBudgets):
+            raise ValueError(f"sweep: setting {i} must be StreamingBudgets, a StreamingConfig or a dict, got {type(b).__name__}")
         _check_budgets(b, static)
         items.append(b)
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)
-    call = batch_call(
-        _sweep_batch,
-        _sweep,
-        (s.arrays, s.tables, s.carry, frame_inputs(list(cameras), pixel_error, config)),
-        stacked,
-        devices=devices,
-        static=static,
-        shape=s.shape,
-    )
-    raw = call.results(call())
-    return [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(len(items))]
+        errors.append(pe)
+    if not items:
+        return None
+    stacked = (jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items), np.stack(errors))
+    replicated = (s.arrays, s.tables, s.carry, frame_inputs(cameras, default_pe, config))
+    return batch_call(_sweep_batch, _sweep, replicated, stacked, devices=devices, static=static, shape=s.shape)
 
 
 def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | None) -> None:
