@@ -5,6 +5,7 @@ only; names that need JAX (the runtime) load lazily on first use, so `import jax
 never imports JAX.
 """
 
+from .analysis import grid, summarize, table
 from .lod import LodAsset, LodConfig, build_lod, select_clusters
 from .scene import Camera, CameraPath, Scene, demo_path, demo_scene
 
@@ -41,7 +42,10 @@ __all__ = [
     "build_lod",
     "demo_path",
     "demo_scene",
+    "grid",
     "select_clusters",
+    "summarize",
+    "table",
     "__version__",
     *_LAZY,
 ]

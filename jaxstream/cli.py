@@ -1,4 +1,4 @@
-"""The `jaxstream` command line: build (and later preview, replay, sweep)."""
+"""The `jaxstream` command line: build, preview, replay and sweep (`sweep_cli.py`)."""
 
 from __future__ import annotations
 
@@ -319,6 +319,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--width", type=int, default=1920)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(run=_cmd_replay)
+
+    from .sweep_cli import add_parser as add_sweep
+
+    add_sweep(sub, _path_options)
     return parser
 
 

@@ -211,6 +211,10 @@ class CameraPath:
                                   playback (`cameras`) ignores it
       near       float | None     the near plane of the path's cameras when the caller of
                                   `cameras` gives none (set by the camera widget's string)
+      cuts       tuple            camera cuts, ((at, keyframe), ...) sorted by `at`: when
+                                  playback reaches position `at` (0 < at < 1) it jumps to
+                                  keyframe `keyframe` and plays on from there at the same
+                                  speed (`cut`); not part of the sample's text format
     """
 
     keyframes: tuple[Keyframe, ...] = ()
@@ -218,6 +222,7 @@ class CameraPath:
     loop: bool = _DEFAULT_LOOP
     duration: float = _DEFAULT_DURATION
     near: float | None = None
+    cuts: tuple[tuple[float, int], ...] = ()
     _controls: np.ndarray = field(init=False, repr=False, compare=False)
     _wraps: bool = field(init=False, repr=False, compare=False)
 
@@ -238,6 +243,22 @@ class CameraPath:
             if not (math.isfinite(near) and near > 0.0):
                 raise ValueError(f"CameraPath: near must be a positive finite distance or None, got {self.near!r}")
             object.__setattr__(self, "near", near)
+        cuts = []
+        for item in self.cuts:
+            try:
+                at, key = item
+            except (TypeError, ValueError):
+                raise ValueError(f"CameraPath: each cut must be (at, keyframe), got {item!r}") from None
+            at = float(at)
+            if not (math.isfinite(at) and 0.0 < at < 1.0):
+                raise ValueError(f"CameraPath: a cut's position must lie strictly between 0 and 1, got {at!r}")
+            if isinstance(key, bool) or not isinstance(key, (int, np.integer)) or not 0 <= key < len(keys):
+                raise ValueError(f"CameraPath: a cut's keyframe must be an index below {len(keys)}, got {key!r}")
+            cuts.append((at, int(key)))
+        cuts.sort()
+        if len({at for at, _ in cuts}) != len(cuts):
+            raise ValueError("CameraPath: two cuts at the same position")
+        object.__setattr__(self, "cuts", tuple(cuts))
         # Control points, one row per key: eye (3), center (3), up (3), fov (1).
         controls = np.array([[*k.eye, *k.center, *k.up, k.fov] for k in keys], dtype=np.float64).reshape(-1, 10)
         controls.setflags(write=False)
@@ -299,6 +320,33 @@ class CameraPath:
         out[:, 9] = _mix(k1[:, 9], k2[:, 9], t[:, 0])
         return out
 
+    def cut(self, at: float, keyframe: int) -> "CameraPath":
+        """This path with one more camera cut: when playback reaches position `at` (0 < at <
+        1, a fraction of the playback as `positions` gives it) the camera jumps to keyframe
+        `keyframe` and plays on from there, so that what streaming does after a teleport can
+        be measured (`cut_frames` gives the frames). Playback past the path's end stays at
+        its end."""
+        return dataclasses.replace(self, cuts=(*self.cuts, (at, keyframe)))
+
+    def played(self, u) -> np.ndarray:
+        """Playback positions -> path positions, through the cuts (the identity without
+        any): from the cut at `a` to keyframe k on, position u plays at k / (n - 1) + (u - a),
+        at most 1."""
+        us = np.asarray(u, dtype=np.float64)
+        if not self.cuts:
+            return us
+        n = max(len(self.keyframes) - 1, 1)
+        out = us.copy()
+        for at, key in self.cuts:  # later cuts override earlier ones
+            out = np.where(us >= at, np.minimum(key / n + (us - at), 1.0), out)
+        return out
+
+    def cut_frames(self, n_frames: int) -> list[int]:
+        """The frames of n_frames (fixed-frame playback) that each cut lands on: the first
+        frame at or past the cut's position."""
+        us = self.positions(n_frames)
+        return [int(np.searchsorted(us, at, side="left")) for at, _ in self.cuts if us[-1] >= at]
+
     @staticmethod
     def _as_positions(u) -> np.ndarray:
         us = np.atleast_1d(np.asarray(u, dtype=np.float64))
@@ -312,8 +360,8 @@ class CameraPath:
         return self.near if self.near is not None else _CAMERA_NEAR
 
     def camera_at(self, u: float, height: int = 1080, width: int = 1920, near: float | None = None) -> Camera:
-        """The camera at path position u (clamped to [0, 1], as the sample does). `near`
-        None: the path's `near`, else the Camera default."""
+        """The camera at path position u (clamped to [0, 1], as the sample does; cuts do not
+        apply here, see `played`). `near` None: the path's `near`, else the Camera default."""
         row = self._evaluate(self._as_positions(u))[0]
         return self._camera(row, float(u), height, width, self._near(near))
 
@@ -327,7 +375,7 @@ class CameraPath:
         u = seconds / self.duration if self.duration > 0.0 else 0.0
         if u >= 1.0:
             u = math.fmod(u, 1.0) if self.loop else 1.0
-        return self.camera_at(u, height, width, near)
+        return self.camera_at(float(self.played(u)), height, width, near)
 
     @staticmethod
     def positions(n_frames: int) -> np.ndarray:
@@ -339,13 +387,13 @@ class CameraPath:
 
     def sample(self, n_frames: int) -> dict[str, np.ndarray]:
         """Fixed-frame playback as arrays: eye, target, up (N, 3) and fov_y_degrees (N,), float64."""
-        rows = self._evaluate(self.positions(n_frames))
+        rows = self._evaluate(self.played(self.positions(n_frames)))
         return {"eye": rows[:, 0:3], "target": rows[:, 3:6], "up": rows[:, 6:9], "fov_y_degrees": rows[:, 9]}
 
     def cameras(self, n_frames: int, height: int = 1080, width: int = 1920, near: float | None = None) -> list[Camera]:
         """Fixed-frame playback: the camera of every frame f of n_frames (see `positions`).
         `near` None: the path's `near`, else the Camera default."""
-        us = self.positions(n_frames)
+        us = self.played(self.positions(n_frames))
         rows = self._evaluate(us)
         near = self._near(near)
         return [self._camera(row, float(u), height, width, near) for row, u in zip(rows, us)]
@@ -390,7 +438,10 @@ class CameraPath:
         path's header line, one keyframe per line, always with fov). Otherwise the one-line
         form of its Copy button: `smooth 1 loop 0 dur 10 ; {eye}, {center}, {up}, {fov} ; ...`.
         Numbers are written in their shortest round-trip form, so `parse(to_text())` gives back
-        an equal path (`near` is not written, as in the sample)."""
+        an equal path (`near` is not written, as in the sample). Cuts have no place in the
+        format: a path with cuts is refused rather than saved without them."""
+        if self.cuts:
+            raise ValueError("CameraPath: the sample's text format has no camera cuts; save path.replace(cuts=()) instead")
         if multiline:
             return self.format_all([self])
         return self.header_text() + "".join(" ; " + k.to_text() for k in self.keyframes)
@@ -402,6 +453,8 @@ class CameraPath:
         for path in paths:
             if not isinstance(path, CameraPath):
                 raise ValueError(f"CameraPath.format_all: expected CameraPath items, got {type(path).__name__}")
+            if path.cuts:
+                raise ValueError("CameraPath: the sample's text format has no camera cuts; save path.replace(cuts=()) instead")
             body.append("\n" + path.header_text() + "".join(" ;\n  " + k.to_text() for k in path.keyframes) + "\n")
         return _SAVE_COMMENT + "".join(body)
 

@@ -1,0 +1,109 @@
+"""What accuracy costs in time: a sweep of settings, each also timed on its own.
+
+`timed_sweep` runs the settings in one vmapped `sweep` (the statistics, one compile), then
+replays each setting alone, compiled once for all of them, to time its frames: a vmapped
+batch runs as long as its slowest member, so only a replay of its own gives a setting's
+milliseconds per frame. The timed replays' statistics must equal the sweep's rows bit for
+bit; `TimedSweep.mismatched` lists any that do not (none, by construction).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import jax
+import numpy as np
+
+from ..runtime.streaming import StreamingBudgets, StreamingConfig
+from .streamer import _check_budgets, _pixel_errors, _replay, _setup, finish_stats, frame_inputs, sweep
+
+__all__ = ["TimedSweep", "timed_sweep"]
+
+
+@dataclass
+class TimedSweep:
+    """The result of `timed_sweep`.
+
+      runs           list[dict]   one stats dict per setting (as `sweep` returns them)
+      ms_per_frame   list[float]  per setting: the median over `repeat` timed replays of its
+                                  compiled replay's wall time, over the frames (NaN untimed)
+      sweep_seconds  float        the vmapped sweep's wall time, its compile included
+      compile_seconds float       the one compile of the timed replay
+      mismatched     list[int]    settings whose timed replay differed from the sweep's row
+      backend        str          the JAX backend and device the times are from
+    """
+
+    runs: list
+    ms_per_frame: list
+    sweep_seconds: float
+    compile_seconds: float
+    mismatched: list = field(default_factory=list)
+    backend: str = ""
+
+
+def _setting_budgets(config: StreamingConfig, setting) -> tuple[StreamingBudgets, object]:
+    if isinstance(setting, dict):
+        s = dict(setting)
+        pe = s.pop("pixel_error", None)
+        return config.budgets(**s), pe
+    if isinstance(setting, StreamingConfig):
+        return setting.budgets(), None
+    return setting, None
+
+
+def timed_sweep(
+    scene,
+    settings,
+    cameras,
+    config: StreamingConfig | None = None,
+    pixel_error=1.0,
+    repeat: int = 1,
+    timing: bool = True,
+    progress: bool = False,
+) -> TimedSweep:
+    """`sweep(scene, settings, cameras, config, pixel_error)` and, with `timing`, each
+    setting's own compiled replay timed `repeat` times (see the module docstring)."""
+    if repeat < 1:
+        raise ValueError(f"timed_sweep: repeat must be >= 1, got {repeat}")
+    settings, cameras = list(settings), list(cameras)
+    config = config or StreamingConfig()
+    t = time.perf_counter()
+    runs = sweep(scene, settings, cameras, config=config, pixel_error=pixel_error)
+    sweep_seconds = time.perf_counter() - t
+    dev = jax.devices()[0]
+    backend = f"{jax.default_backend()} ({dev.device_kind})"
+    if not timing or not runs:
+        return TimedSweep(runs, [float("nan")] * len(runs), sweep_seconds, 0.0, [], backend)
+    s = _setup(scene, config, check_budgets=False)
+    frames = len(cameras)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(settings), unit="setting", desc="timing")
+    ms, mismatched, compile_s = [], [], 0.0
+    for i, setting in enumerate(settings):
+        budgets, pe = _setting_budgets(config, setting)
+        _check_budgets(budgets, s.static)
+        pe = _pixel_errors(pixel_error if pe is None else pe, frames, f"setting {i}")
+        inputs = frame_inputs(cameras, pe, config)
+        args = (s.arrays, s.tables, s.carry, inputs, budgets)
+        if i == 0:
+            t = time.perf_counter()
+            jax.block_until_ready(_replay(*args, s.static, s.shape))  # compiles (once for all)
+            compile_s = time.perf_counter() - t
+        times, raw = [], None
+        for _ in range(repeat):
+            t = time.perf_counter()
+            raw = jax.block_until_ready(_replay(*args, s.static, s.shape)[1])
+            times.append(time.perf_counter() - t)
+        got = finish_stats(jax.device_get(raw))
+        if set(got) != set(runs[i]) or any(not np.array_equal(got[k], runs[i][k]) for k in got):
+            mismatched.append(i)
+        ms.append(1000.0 * float(np.median(times)) / max(frames, 1))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return TimedSweep(runs, ms, sweep_seconds, compile_s, mismatched, backend)
