@@ -26,6 +26,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -44,45 +45,11 @@ from jaxstream.runtime import (  # noqa: E402
 )
 from jaxstream.runtime.metric import coarse_enough  # noqa: E402
 
+from benchpage import code_version, mixed_runs_note  # noqa: E402,F401  (shared by the bench scripts)
+from benchpage import cpu_name as _cpu_name  # noqa: E402,F401
+from benchpage import lod_metric as _lod_metric  # noqa: E402,F401
+
 CACHE = ROOT / ".bench_cache"
-
-
-def code_version() -> str:
-    """The git commit measured (JAXSTREAM_COMMIT where the checkout has no .git, as on a
-    device machine), with '+' when the tree had uncommitted changes."""
-    import os
-    import subprocess
-
-    if os.environ.get("JAXSTREAM_COMMIT"):
-        return os.environ["JAXSTREAM_COMMIT"]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        return head + ("+" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def mixed_runs_note(runs: list[dict]) -> list[str]:
-    """A warning for a page whose runs measured different code or LoD error metrics (each
-    machine's section names its own), so no one compares them as if they were alike."""
-    kinds = sorted({(r["info"].get("code", "unrecorded"), r["info"].get("lod_error_metric", "unrecorded")) for r in runs})
-    if len(kinds) < 2:
-        return []
-    listed = "; ".join(f"code {c}, LoD error {m}" for c, m in kinds)
-    return [
-        f"**These runs measured different code** ({listed}). The LoD error metric changes every cut, so "
-        "figures of different metrics are not comparable: a target that sets one machine against another "
-        "compares different work until both are rerun on the same code.",
-        "",
-    ]
-
-
-def _lod_metric() -> str:
-    from jaxstream.lod import LodConfig
-
-    c = LodConfig()
-    return f"{c.error_metric} (agg {c.simplify_aggressiveness:g})"
 
 
 def asset(name: str, triangles: int, build: bool = True):
@@ -318,16 +285,6 @@ def run(args) -> dict:
             )
             print(flat["views"][-1])
     return {"info": info, "scenes": rows, "scaling": scaling, "far_instance": per_far, "flat_rule": flat, "radius": r}
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def _targets(cpu: dict, gpus: list[dict]) -> list[str]:

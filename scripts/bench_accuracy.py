@@ -1,0 +1,432 @@
+"""What accuracy costs in time: pixel error x budget on the benchmark scenes and a real mesh,
+each fidelity switch on its own, adaptive error under a tight budget.
+
+    python scripts/bench_accuracy.py            # measure on the default JAX backend
+    python scripts/bench_accuracy.py --quick    # a short smoke run (two scenes, few frames)
+    python scripts/bench_accuracy.py --report   # only re-render docs/accuracy.md and its PNGs
+
+Each run writes docs/accuracy_<backend>.json (the CPU's and a GPU's sit side by side); the
+page docs/accuracy.md and its PNGs are rendered from every such file present.
+
+Every setting runs in one vmapped `sweep` for its statistics and is then timed alone, its
+own compiled replay (`jaxstream.host.study.timed_sweep`): a vmapped batch runs as long as
+its slowest member. Each path is the scene's flythrough with a camera cut halfway (a jump
+back to its first keyframe), so the frames to settle are measured after the start and
+after a cut.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import benchpage as bp  # noqa: E402
+import bench_traversal as bt  # noqa: E402  (the asset cache and grid scenes)
+import jaxstream as js  # noqa: E402
+from jaxstream.host.study import timed_sweep  # noqa: E402
+from jaxstream.runtime import RuntimeConfig  # noqa: E402
+from jaxstream.runtime.streaming import UNIT_BYTES, StreamingConfig, scene_tables  # noqa: E402
+
+PIXEL_ERRORS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+TIGHT = 0.125  # the tight budget: this fraction of the scene's streamable bytes
+SPACING = 2.2 * 1.45  # the traversal and streaming benchmarks' grid spacing
+MESH = "nefertiti-lowres.obj"  # the real mesh (a scan, 2.5 MB OBJ), if the mesh folder has it
+SWITCH_SCENE = "b"
+MIB = float(1 << 20)
+
+SCENE_NAMES = {
+    "a": "(a) 1 instance",
+    "b": "(b) 64 unique copies",
+    "c": "(c) 4096 instances of 16",
+    "mesh": f"real mesh: {MESH}",
+}
+
+# The fidelity switches, each on its own against the default StreamingConfig(): (name,
+# StreamingConfig changes, what it simulates). "metric" rebuilds the asset.
+SWITCHES = [
+    ("latency 1 frame", dict(latency_frames=1), "requests read one frame after they are made (default 2)"),
+    ("latency 3 frames", dict(latency_frames=3), "three frames (the sample's most)"),
+    ("async transfer", dict(async_transfer=True), "uploads take transfer-bandwidth time (64 MiB a frame)"),
+    ("culling", dict(culling=True), "frustum culling of nodes and clusters (the sample culls by default)"),
+    ("task queue, not slots", dict(task_model="queue"), "a FIFO of 3 update tasks instead of the sample's slots"),
+    ("request order bfs", dict(request_order="bfs"), "traversal order instead of the sample's warp chunks"),
+    ("storage by sum", dict(storage_model="sum", cluster_ids="count"), "exact sums instead of 128 MiB blocks and id ranges"),
+    ("ray tracing, allocator", dict(ray_tracing=True, clas_scheme="allocator"), "CLAS memory: the bitmap allocator"),
+    ("ray tracing, compaction", dict(ray_tracing=True, clas_scheme="compaction"), "CLAS memory: compaction"),
+    ("error metric bound", "metric", "the conservative deviation bound instead of the sample's quadric error"),
+]
+
+
+def base_config() -> StreamingConfig:
+    return StreamingConfig(runtime=RuntimeConfig())
+
+
+def make_scenes(keys, meshes: Path) -> dict:
+    big = bt.asset("demo100k", 100_000)
+    out = {}
+    for k in keys:
+        if k == "a":
+            out[k] = js.Scene.from_assets([big])
+        elif k == "b":
+            out[k] = bt.grid_scene([big] * 64, 64, SPACING)
+        elif k == "c":
+            out[k] = bt.grid_scene([big] * 16, 4096, SPACING)
+        elif k == "mesh":
+            from jaxstream.lod.assetio import build_lod_file, load_asset, save_asset
+
+            cached, f = bt.CACHE / f"{MESH}.lod.npz", meshes / MESH
+            if cached.exists():  # carried to a GPU machine, which has no mesh folder
+                out[k] = js.Scene.from_assets([load_asset(cached)])
+                continue
+            if not f.exists():
+                print(f"skipping the real mesh: {f} not found", flush=True)
+                continue
+            a = build_lod_file(f, progress=False)
+            bt.CACHE.mkdir(exist_ok=True)
+            save_asset(a, cached)
+            out[k] = js.Scene.from_assets([a])
+    return out
+
+
+def bound_scene(key: str):
+    """Scene (b) (or (a)) of the 100k asset built with the conservative bound."""
+    from jaxstream.lod import LodConfig, build_lod
+    from jaxstream.lod.assetio import load_asset, save_asset
+    from jaxstream.lod.procedural import demo_mesh
+
+    path = bt.CACHE / "demo100k_bound.lod.npz"
+    if path.exists():
+        a = load_asset(path)
+    else:
+        a = build_lod(*demo_mesh(100_000), config=LodConfig(error_metric="bound"))
+        bt.CACHE.mkdir(exist_ok=True)
+        save_asset(a, path)
+    return js.Scene.from_assets([a]) if key == "a" else bt.grid_scene([a] * 64, 64, SPACING)
+
+
+def streamable_bytes(scene, config) -> int:
+    t = scene_tables(scene, to_device=False, config=config)
+    return int(np.sum(t.group_units[~t.group_persistent], dtype=np.int64)) * UNIT_BYTES
+
+
+def path_of(scene) -> js.CameraPath:
+    return js.CameraPath.flythrough(*scene.bounds()).cut(0.5, 0)
+
+
+def budgets_of(scene, config) -> dict:
+    """The ample budget (the default, 2 GiB: nothing binds) and the tight one."""
+    tight = max(UNIT_BYTES, int(streamable_bytes(scene, config) * TIGHT))
+    return {"ample": config.geometry_bytes, "tight": tight}
+
+
+def measure_scene(key, scene, frames, repeat) -> dict:
+    config = base_config()
+    path = path_of(scene)
+    cams = path.cameras(frames)
+    cuts = path.cut_frames(frames)
+    budgets = budgets_of(scene, config)
+    settings = js.grid(pixel_error=list(PIXEL_ERRORS), geometry_bytes=list(budgets.values()))
+    names = {v: k for k, v in budgets.items()}
+    t = time.perf_counter()
+    r = timed_sweep(scene, settings, cams, config, repeat=repeat)
+    rows = []
+    for s, run, ms in zip(settings, r.runs, r.ms_per_frame):
+        row = {"pixel_error": s["pixel_error"], "budget": names[s["geometry_bytes"]], "budget_mib": s["geometry_bytes"] / MIB}
+        row.update(js.summarize(run, cuts, ms))
+        rows.append(row)
+    print(f"{SCENE_NAMES[key]}: {len(settings)} settings in {time.perf_counter() - t:.1f} s", flush=True)
+    return {
+        "scene": SCENE_NAMES[key], "key": key, "instances": scene.num_instances, "triangles": int(scene.total_triangles),
+        "frames": frames, "cuts": cuts, "budgets_mib": {k: v / MIB for k, v in budgets.items()},
+        "sweep_s": r.sweep_seconds, "compile_s": r.compile_seconds, "mismatched": r.mismatched, "rows": rows,
+    }  # fmt: skip
+
+
+def measure_switches(scene, key, frames, repeat, which=None) -> dict:
+    """Each switch at 1 px under both budgets, beside the default, plus adaptive error."""
+    path = path_of(scene)
+    cams = path.cameras(frames)
+    cuts = path.cut_frames(frames)
+    base = base_config()
+    budgets = budgets_of(scene, base)
+    settings = js.grid(pixel_error=[1.0], geometry_bytes=list(budgets.values()))
+
+    def one(name, sc, cfg, note):
+        t = time.perf_counter()
+        r = timed_sweep(sc, settings, cams, cfg, repeat=repeat)
+        out = {"switch": name, "note": note, "compile_s": r.compile_seconds, "mismatched": r.mismatched}
+        for b, run, ms in zip(budgets, r.runs, r.ms_per_frame):
+            out[b] = js.summarize(run, cuts, ms)
+            out[b]["load_failures"] = int(np.sum(run["load_failures"]))
+            out[b]["pending_loads_mean"] = float(np.mean(run["pending_loads"]))
+            out[b]["requests_dropped"] = int(np.sum(run.get("requests_dropped", 0)))
+        print(f"  switch {name}: {time.perf_counter() - t:.1f} s", flush=True)
+        return out
+
+    rows = [one("default", scene, base, "StreamingConfig(): the sample's rules, culling off")]
+    for name, change, note in SWITCHES:
+        if which is not None and name not in which:
+            continue
+        if change == "metric":
+            rows.append(one(name, bound_scene(key), base, note))
+        else:
+            rows.append(one(name, scene, dataclasses.replace(base, **change), note))
+    adaptive = one("adaptive error", scene, dataclasses.replace(base, adaptive_error=True), "raise the pixel error under memory pressure")
+    return {"scene": SCENE_NAMES[key], "frames": frames, "budgets_mib": {k: v / MIB for k, v in budgets.items()},
+            "rows": rows, "adaptive": adaptive}  # fmt: skip
+
+
+def run(args) -> dict:
+    info = bp.machine()
+    keys = args.scenes.split(",") if args.scenes else (["a", "b"] if args.quick else ["a", "b", "c", "mesh"])
+    info.update(frames=args.frames, repeat=args.repeat, quick=args.quick, pixel_errors=list(PIXEL_ERRORS), tight_fraction=TIGHT)
+    print(info, flush=True)
+    t0 = time.perf_counter()
+    scenes = make_scenes(keys, Path(args.meshes))
+    out = {"info": info, "scenes": []}
+    for k, sc in scenes.items():
+        out["scenes"].append(measure_scene(k, sc, args.frames, args.repeat))
+    if not args.no_switches:
+        key = "a" if args.quick else SWITCH_SCENE
+        which = ["latency 1 frame", "culling", "error metric bound"] if args.quick else None
+        sc = scenes[key] if key in scenes else make_scenes([key], Path(args.meshes))[key]
+        out["switches"] = measure_switches(sc, key, args.frames, args.repeat, which)
+    info["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+# ----------------------------------------------------------------------------- the page
+
+
+def _f(x, fmt="{:.2f}") -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return fmt.format(x)
+
+
+def _ratio(a, b) -> float:
+    return a / b if b else math.nan
+
+
+def _rows_at(scene: dict, budget: str) -> dict[float, dict]:
+    return {r["pixel_error"]: r for r in scene["rows"] if r["budget"] == budget}
+
+
+def halving(scene: dict, budget: str = "ample", lo: float = 0.5, hi: float = 1.0) -> dict:
+    """What going from `hi` to `lo` pixels costs: ratios of lo's figures over hi's."""
+    at = _rows_at(scene, budget)
+    a, b = at[lo], at[hi]
+    return {k: _ratio(a[k], b[k]) for k in ("ms_per_frame", "resident_mib_peak", "transfer_mib_per_frame",
+                                             "loads_per_frame", "rendered_triangles")}  # fmt: skip
+
+
+def per_halving(scene: dict, key: str, budget: str = "ample") -> float:
+    """The geometric mean ratio per halving of the pixel error over the whole range."""
+    at = _rows_at(scene, budget)
+    pes = sorted(at)
+    ratios = [_ratio(at[p][key], at[q][key]) for p, q in zip(pes, pes[1:])]
+    ratios = [r for r in ratios if r > 0 and math.isfinite(r)]
+    return float(np.exp(np.mean(np.log(ratios)))) if ratios else math.nan
+
+
+def answer(run_: dict) -> list[str]:
+    lines = []
+    for s in run_["scenes"]:
+        h = halving(s)
+        lines.append(
+            f"- **{s['scene']}**: 0.5 px costs {h['ms_per_frame']:.2f}x the frame time of 1 px, "
+            f"{h['resident_mib_peak']:.2f}x the resident memory, {h['transfer_mib_per_frame']:.2f}x the transfer "
+            f"and {h['rendered_triangles']:.2f}x the rendered triangles (ample budget). Over 0.25 to 16 px each "
+            f"halving costs {per_halving(s, 'ms_per_frame'):.2f}x time, {per_halving(s, 'resident_mib_peak'):.2f}x "
+            f"memory, {per_halving(s, 'transfer_mib_per_frame'):.2f}x transfer."
+        )
+    return lines
+
+
+def scene_table(s: dict) -> list[str]:
+    head = ["px", "budget", "err max", "err mean", "err p99", "missing", "overflow", "settle start", "settle cut",
+            "resident MiB peak", "mean", "MiB/frame", "loads/frame", "triangles", "ms/frame"]  # fmt: skip
+    rows = []
+    for r in sorted(s["rows"], key=lambda r: (r["budget"] != "ample", r["pixel_error"])):
+        unsettled = "" if not r["unsettled_events"] else f" ({r['unsettled_events']} unsettled)"
+        rows.append([
+            f"{r['pixel_error']:g}", f"{r['budget']} ({r['budget_mib']:.1f} MiB)", _f(r["error_max_px"]),
+            _f(r["error_mean_px"], "{:.3f}"), _f(r["error_p99_px"]), r["frames_missing_detail"], r["frames_overflowed"],
+            f"{r['settle_start_frames']}{unsettled}", _f(r["settle_cut_frames_max"], "{:.0f}"),
+            _f(r["resident_mib_peak"]), _f(r["resident_mib_mean"]), _f(r["transfer_mib_per_frame"], "{:.3f}"),
+            _f(r["loads_per_frame"]), f"{r['rendered_triangles']:,.0f}", _f(r["ms_per_frame"], "{:.3f}"),
+        ])  # fmt: skip
+    return bp.md_table(head, rows, right=set(range(2, len(head))))
+
+
+def switch_table(sw: dict) -> list[str]:
+    base = {b: sw["rows"][0][b] for b in ("ample", "tight")}
+    head = ["switch", "budget", "ms/frame", "x default", "err max", "err mean", "missing", "settle start",
+            "resident MiB peak", "MiB/frame", "loads/frame", "load failures", "pending loads", "dropped"]  # fmt: skip
+    rows = []
+    for r in sw["rows"] + [sw["adaptive"]]:
+        for b in ("ample", "tight"):
+            x = r[b]
+            rows.append([
+                r["switch"] if b == "ample" else "", b, _f(x["ms_per_frame"], "{:.3f}"),
+                _f(_ratio(x["ms_per_frame"], base[b]["ms_per_frame"]), "{:.2f}x"), _f(x["error_max_px"]),
+                _f(x["error_mean_px"], "{:.3f}"), x["frames_missing_detail"], x["settle_start_frames"],
+                _f(x["resident_mib_peak"]), _f(x["transfer_mib_per_frame"], "{:.3f}"), _f(x["loads_per_frame"]),
+                x["load_failures"], _f(x["pending_loads_mean"]), x["requests_dropped"],
+            ])  # fmt: skip
+    return bp.md_table(head, rows, right=set(range(2, len(head))))
+
+
+def plots(runs: list[dict], docs: Path) -> list[str]:
+    """accuracy_cost.png and accuracy_pareto.png from the first (CPU) run; the names written."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    run_ = runs[0]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for s in run_["scenes"]:
+        at = _rows_at(s, "ample")
+        pes = sorted(at)
+        for ax, key in zip(axes, ("ms_per_frame", "resident_mib_peak", "transfer_mib_per_frame")):
+            ax.plot(pes, [at[p][key] for p in pes], marker="o", label=s["scene"])
+    for ax, label in zip(axes, ("ms per frame", "peak resident MiB", "transfer MiB per frame")):
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("target pixel error (px)")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("What accuracy costs (ample budget)")
+    fig.tight_layout()
+    fig.savefig(docs / "accuracy_cost.png", dpi=100)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for s in run_["scenes"]:
+        for budget, style in (("ample", "-"), ("tight", "--")):
+            at = _rows_at(s, budget)
+            pes = sorted(at)
+            err = [at[p]["error_p99_px"] for p in pes]
+            for ax, key in zip(axes, ("ms_per_frame", "resident_mib_peak")):
+                line = ax.plot([at[p][key] for p in pes], err, style, marker="o", ms=3,
+                               label=f"{s['scene']}, {budget}")  # fmt: skip
+                ax.annotate(f"{pes[0]:g}", (at[pes[0]][key], err[0]), fontsize=6, color=line[0].get_color())
+    for ax, label in zip(axes, ("ms per frame", "peak resident MiB")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("delivered error p99 (px, per-frame worst)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=6)
+    fig.suptitle("Delivered error against time and memory, pixel error 0.25 (marked) to 16 px")
+    fig.tight_layout()
+    fig.savefig(docs / "accuracy_pareto.png", dpi=100)
+    plt.close(fig)
+    return ["accuracy_cost.png", "accuracy_pareto.png"]
+
+
+def render(docs: Path) -> Path:
+    runs = bp.load_runs(docs, "accuracy")
+    if not runs:
+        raise SystemExit(f"no accuracy_*.json in {docs}")
+    cpu = runs[0]
+    lines = ["# What accuracy costs in time", ""]
+    lines += [
+        "Written by `scripts/bench_accuracy.py` from its JSON (`--report` re-renders it). Every table names the "
+        f"LoD error metric of its assets: **{cpu['info']['lod_error_metric']}** unless the row says otherwise.",
+        "",
+        "## The answer",
+        "",
+        f"On {bp.machine_line(cpu['info'])}:",
+        "",
+        *answer(cpu),
+        "",
+    ]
+    lines += bp.mixed_runs_note(runs)
+    if not any(r["info"]["backend"] != "cpu" for r in runs):
+        lines += ["No GPU run is on this page: the device machine was not lent when this page was written "
+                  "(its run is `scripts/device_accuracy.sh`).", ""]  # fmt: skip
+    pngs = plots(runs, docs)
+    for p in pngs:
+        lines += [f"![{p}]({p})", ""]
+    lines += [
+        "## How it is measured",
+        "",
+        "- Settings: pixel error " + ", ".join(f"{p:g}" for p in cpu["info"]["pixel_errors"]) + " px, each under "
+        f"an *ample* geometry budget (the default 2 GiB, which never binds here) and a *tight* one "
+        f"({cpu['info']['tight_fraction']:g} of the scene's streamable bytes). Default `StreamingConfig()`: the "
+        "sample's rules, its task slots and request order, culling off.",
+        "- Path: the scene's `CameraPath.flythrough` with a camera cut halfway (`CameraPath.cut(0.5, 0)`: a jump "
+        "back to the first keyframe).",
+        "- Statistics: one vmapped `sweep` of all settings; frame time: each setting's own compiled replay, "
+        "timed apart (`jaxstream.host.study.timed_sweep`), its statistics checked equal to the sweep's row.",
+        "- Delivered error: *err max* the worst cluster of the worst frame, *err mean* the mean over frames of "
+        "each frame's mean over rendered clusters, *err p99* the 99th percentile over frames of each frame's worst "
+        "cluster. Stand-ins for missing detail count with their own (coarser) error, so transients show here.",
+        "- *missing*: frames with forced stand-ins; *overflow*: frames whose traversal or render list overflowed; "
+        "*settle*: frames until detail is complete and stays so for 8 frames (or until the next cut), after the "
+        "start and after the cut; *resident MiB*: geometry of the streamed groups; *MiB/frame*: transfer.",
+        "",
+    ]
+    for r in runs:
+        lines += [f"## {r['info']['backend'].upper()}: {bp.machine_line(r['info'])}", ""]
+        lines += [f"{r['info']['frames']} frames per path; {r['info']['repeat']} timed replay(s) per setting "
+                  f"(median); the whole run took {r['info'].get('wall_s', 0) / 60:.1f} min.", ""]  # fmt: skip
+        for s in r["scenes"]:
+            lines += [f"### {s['scene']}", ""]
+            lines += [f"{s['instances']} instances, {s['triangles']:,} triangles at full detail; camera cut at frame "
+                      f"{s['cuts']}; budgets ample {s['budgets_mib']['ample']:.0f} MiB, tight "
+                      f"{s['budgets_mib']['tight']:.1f} MiB. Sweep {s['sweep_s']:.1f} s, timed replay compile "
+                      f"{s['compile_s']:.1f} s; timed replays differing from the sweep: "
+                      f"{s['mismatched'] or 'none'}.", ""]  # fmt: skip
+            lines += scene_table(s)
+        sw = r.get("switches")
+        if sw is None:
+            lines += ["(This run measured no fidelity switches.)", ""]
+            continue
+        lines += [f"### Fidelity switches, one at a time, on {sw['scene']} at 1 px", ""]
+        lines += ["Each row changes one thing against the default (first row); *x default* is its frame time over "
+                  "the default's under the same budget. *pending loads*: mean loads in flight; *dropped*: requests "
+                  "the host dropped with no free task slot. The last row is adaptive error, which raises the pixel "
+                  "error when memory runs short: compare its tight row with the default's.", ""]  # fmt: skip
+        lines += [f"- **{x['switch']}**: {x['note']}" for x in sw["rows"] + [sw["adaptive"]]] + [""]
+        lines += switch_table(sw)
+    return bp.write_page(docs, "accuracy", lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=None, help="frames per path (default 200; --quick 24)")
+    p.add_argument("--repeat", type=int, default=None, help="timed replays per setting (default 1)")
+    p.add_argument("--meshes", default=str(ROOT.parent / "shared" / "data" / "meshes"), help="folder holding the real mesh")
+    p.add_argument("--docs", default=str(ROOT / "docs"))
+    p.add_argument("--report", action="store_true", help="only render docs/accuracy.md from the JSON files")
+    p.add_argument("--quick", action="store_true", help="a short smoke run")
+    p.add_argument("--scenes", default=None, help="scene keys, comma separated (default a,b,c,mesh; --quick a,b)")
+    p.add_argument("--no-switches", action="store_true", help="skip the fidelity switches (a GPU run within its time)")
+    args = p.parse_args()
+    docs = Path(args.docs)
+    if not args.report:
+        args.frames = args.frames or (24 if args.quick else 200)
+        args.repeat = args.repeat or 1
+        data = run(args)
+        print(f"saved {bp.save_run(docs, 'accuracy', data)}")
+    print(f"wrote {render(docs)}")
+
+
+if __name__ == "__main__":
+    main()
