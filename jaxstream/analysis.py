@@ -13,7 +13,9 @@ The summary's figures (`summarize`):
 - delivered error in pixels: `error_max_px` (the worst frame's worst cluster),
   `error_mean_px` (the mean over frames of each frame's mean over rendered clusters),
   `error_p99_px` (the 99th percentile over frames of each frame's worst cluster), against
-  `target_px` (the mean configured or adaptive pixel error the frames ran at);
+  `target_px` (the mean configured or adaptive pixel error the frames ran at); on complete
+  frames (nothing forced, no overflow) only, `error_complete_max_px` and `_mean_px`: what
+  the target delivers once streaming has caught up (NaN when no frame is complete);
 - `frames_missing_detail`: frames that rendered a coarser stand-in for detail not yet
   resident (forced clusters); `frames_overflowed`: frames whose traversal, group or render
   list overflowed (an error bit);
@@ -51,6 +53,8 @@ SUMMARY_COLUMNS = (
     "error_max_px",
     "error_mean_px",
     "error_p99_px",
+    "error_complete_max_px",
+    "error_complete_mean_px",
     "frames_missing_detail",
     "frames_overflowed",
     "settle_start_frames",
@@ -115,6 +119,8 @@ def summarize(hist: Mapping, cuts: Sequence[int] = (), ms_per_frame: float | Non
         raise ValueError("summarize: the replay has no frames")
     emax = np.asarray(hist["delivered_error_max_px"], np.float64)
     emean = np.asarray(hist["delivered_error_mean_px"], np.float64)
+    overflowed = (np.asarray(hist["error_bits"]) & OVERFLOW_BITS) != 0
+    complete = (forced == 0) & ~overflowed
     settle = settle_frames(forced, [0, *cuts], settle_window)
     start, after = settle[0], settle[1:]
     cut_frames = [f for f, _ in after]
@@ -124,8 +130,10 @@ def summarize(hist: Mapping, cuts: Sequence[int] = (), ms_per_frame: float | Non
         "error_max_px": float(emax.max()),
         "error_mean_px": float(emean.mean()),
         "error_p99_px": float(np.percentile(emax, 99)),
+        "error_complete_max_px": float(emax[complete].max()) if complete.any() else math.nan,
+        "error_complete_mean_px": float(emean[complete].mean()) if complete.any() else math.nan,
         "frames_missing_detail": int(np.count_nonzero(forced)),
-        "frames_overflowed": int(np.count_nonzero(np.asarray(hist["error_bits"]) & OVERFLOW_BITS)),
+        "frames_overflowed": int(np.count_nonzero(overflowed)),
         "settle_start_frames": int(start[0]),
         "settle_cut_frames_mean": float(np.mean(cut_frames)) if cut_frames else math.nan,
         "settle_cut_frames_max": float(np.max(cut_frames)) if cut_frames else math.nan,

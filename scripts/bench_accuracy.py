@@ -254,14 +254,15 @@ def answer(run_: dict) -> list[str]:
 
 
 def scene_table(s: dict) -> list[str]:
-    head = ["px", "budget", "err max", "err mean", "err p99", "missing", "overflow", "settle start", "settle cut",
+    head = ["px", "budget", "err max", "err mean", "err p99", "complete: err max", "mean", "missing", "overflow", "settle start", "settle cut",
             "resident MiB peak", "mean", "MiB/frame", "loads/frame", "triangles", "ms/frame"]  # fmt: skip
     rows = []
     for r in sorted(s["rows"], key=lambda r: (r["budget"] != "ample", r["pixel_error"])):
         unsettled = "" if not r["unsettled_events"] else f" ({r['unsettled_events']} unsettled)"
         rows.append([
             f"{r['pixel_error']:g}", f"{r['budget']} ({r['budget_mib']:.1f} MiB)", _f(r["error_max_px"]),
-            _f(r["error_mean_px"], "{:.3f}"), _f(r["error_p99_px"]), r["frames_missing_detail"], r["frames_overflowed"],
+            _f(r["error_mean_px"], "{:.3f}"), _f(r["error_p99_px"]), _f(r.get("error_complete_max_px"), "{:.3f}"),
+            _f(r.get("error_complete_mean_px"), "{:.3f}"), r["frames_missing_detail"], r["frames_overflowed"],
             f"{r['settle_start_frames']}{unsettled}", _f(r["settle_cut_frames_max"], "{:.0f}"),
             _f(r["resident_mib_peak"]), _f(r["resident_mib_mean"]), _f(r["transfer_mib_per_frame"], "{:.3f}"),
             _f(r["loads_per_frame"]), f"{r['rendered_triangles']:,.0f}", _f(r["ms_per_frame"], "{:.3f}"),
@@ -376,7 +377,9 @@ def render(docs: Path) -> Path:
         "timed apart (`jaxstream.host.study.timed_sweep`), its statistics checked equal to the sweep's row.",
         "- Delivered error: *err max* the worst cluster of the worst frame, *err mean* the mean over frames of "
         "each frame's mean over rendered clusters, *err p99* the 99th percentile over frames of each frame's worst "
-        "cluster. Stand-ins for missing detail count with their own (coarser) error, so transients show here.",
+        "cluster. Stand-ins for missing detail count with their own (coarser) error, so transients show here. "
+        "*complete*: the same over complete frames only (nothing forced, no overflow): what the target delivers "
+        "once streaming has caught up.",
         "- *missing*: frames with forced stand-ins; *overflow*: frames whose traversal or render list overflowed; "
         "*settle*: frames until detail is complete and stays so for 8 frames (or until the next cut), after the "
         "start and after the cut; *resident MiB*: geometry of the streamed groups; *MiB/frame*: transfer.",

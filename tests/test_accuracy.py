@@ -119,6 +119,10 @@ def test_summarize_by_hand():
     assert s["error_max_px"] == 10.0 and s["error_mean_px"] == 0.5
     assert s["error_p99_px"] == pytest.approx(np.percentile(np.linspace(1, 10, 10), 99))
     assert s["frames_missing_detail"] == 3 and s["frames_overflowed"] == 1
+    # Complete frames: 3, 5, ..., 9 (not the forced 0-2 nor the overflowed 4).
+    assert s["error_complete_max_px"] == 10.0 and s["error_complete_mean_px"] == 0.5
+    first = analysis.summarize({**_hist(), "delivered_error_max_px": np.arange(10, 0, -1).astype(np.float32)})
+    assert first["error_complete_max_px"] == 7.0
     assert s["settle_start_frames"] == 3 and s["settle_cut_frames_max"] == 0.0 and s["unsettled_events"] == 0
     assert s["resident_mib_peak"] == 10.0 and s["resident_mib_mean"] == 5.5
     assert s["transfer_mib_per_frame"] == 0.5 and s["loads_per_frame"] == 3.0 and s["ms_per_frame"] == 2.5
