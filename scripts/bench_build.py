@@ -765,7 +765,8 @@ def page(data: dict) -> str:
         f"- Python {m['python']}, NumPy {m['numpy']}, fast-simplification {m['fast_simplification']}, "
         f"SciPy {m['scipy']}, trimesh {m['trimesh']} ({m['platform']})",
         f"- Code: git {m['git_commit']}{' with uncommitted changes' if m['git_dirty'] else ''}",
-        f"- Meshes: {data['meshes_dir']}" + ("" if data["meshes_found"] else " (absent: only the procedural mesh was measured)"),
+        "- Meshes: public meshes made by others, named in the tables below"
+        + ("" if data["meshes_found"] else " (none found: only the procedural mesh was measured)"),
         f"- LoD error metric: `{data.get('error_metric', LodConfig().error_metric)}` (the default `LodConfig`, simplify_aggressiveness "
         f"{data.get('aggressiveness', LodConfig().simplify_aggressiveness)}) for every build except where a section names another",
         "",
