@@ -181,6 +181,8 @@ def machine() -> dict:
         "jax": jax.__version__,
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
+        "code": bt.code_version(),
+        "lod_error_metric": bt._lod_metric(),
     }
 
 
@@ -293,7 +295,8 @@ def render(docs: Path) -> str:
         m = r["machine"]
         mname = f"{m['device_kind']} ({m['backend']})"
         body += [
-            f"## {m['backend'].upper()}: {m['device_kind']}, {m['cpu']} ({m['cores']} cores), jax {m['jax']}, {m['date']}",
+            f"## {m['backend'].upper()}: {m['device_kind']}, {m['cpu']} ({m['cores']} cores), jax {m['jax']}, {m['date']}, "
+            f"code {m.get('code', 'unrecorded')}, LoD error {m.get('lod_error_metric', 'unrecorded')}",
             "",
             f"{m['frames']} frames per replay, {m['repeat']} alternated rounds. {_rules_text(m.get('clas_rules'))}",
             "",
