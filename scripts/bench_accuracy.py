@@ -196,6 +196,8 @@ def run(args) -> dict:
     out = {"info": info, "scenes": []}
     for k, sc in scenes.items():
         out["scenes"].append(measure_scene(k, sc, args.frames, args.repeat))
+        info["wall_s"] = time.perf_counter() - t0
+        bp.save_run(Path(args.docs), "accuracy", out)  # after every scene: a run cut short keeps what it measured
     if not args.no_switches:
         key = "a" if args.quick else SWITCH_SCENE
         which = ["latency 1 frame", "culling", "error metric bound"] if args.quick else None
