@@ -233,6 +233,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         f"({scene.total_triangles:,} triangles), {args.frames} frames, {len(settings)} settings"
         + (f", camera cuts at frames {cuts}" if cuts else "")
     )
+    if not args.quiet:
+        print(f"sweeping {len(settings)} settings in one compiled call (compiling takes most of it), "
+              + ("then timing each alone" if not args.no_timing else "untimed (--no-timing)"), flush=True)  # fmt: skip
     t0 = time.perf_counter()
     result = timed_sweep(scene, settings, cams, config, repeat=args.repeat, timing=not args.no_timing, progress=not args.quiet)
     seconds = time.perf_counter() - t0
