@@ -22,6 +22,8 @@ _LAZY = {
     "StreamingError": "jaxstream.host",
     "replay": "jaxstream.host",
     "sweep": "jaxstream.host",
+    "render_frame": "jaxstream.render",
+    "save_png": "jaxstream.render",
 }
 
 

@@ -285,6 +285,7 @@ class Streamer:
         self._device = _device_jit
         self._rows: list[dict] = []
         self._last_camera = None  # culling uses the previous frame's frustum, as the sample does
+        self._last_task = None  # the update applied in the last frame (its loads), for render()
 
     @property
     def state(self) -> StreamingState:
@@ -298,6 +299,7 @@ class Streamer:
         inp = camera_inputs(camera, pixel_error, self.config, self._last_camera or camera)
         self._last_camera = camera
         carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
+        self._last_task = task
         self.carry, ints, floats = self._device(
             self.arrays, self.tables, carry, task, inp, self.budgets, hstats, static=self.static, shape=self.shape
         )
@@ -330,6 +332,15 @@ class Streamer:
         geom = np.asarray(self.scene.instance_geometry)[inst]
         stats = dict(self._rows[-1]) if self._rows else {}
         return RenderList(inst.astype(np.int32), (glob - self._cluster_offset[geom]).astype(np.int32), stats)
+
+    def render(self, mode: str = "lod", camera=None, **kwargs) -> np.ndarray:
+        """A picture of the last frame, (height, width, 3) uint8: its render list's triangles
+        rasterised in JAX, coloured by `mode` (`jaxstream.render.COLOUR_MODES`: "lod",
+        "cluster", "group", "instance", "residency", "error"), with a legend. Keywords as
+        `jaxstream.render_frame` (`width`, `height`, `legend`, ...)."""
+        from ..render import render_streamer
+
+        return render_streamer(self, mode, camera, **kwargs)
 
     def check(self) -> None:
         check_invariants(self.scene, self.carry, self.tables, self.static, self.budgets, self._rows[-1] if self._rows else None)
