@@ -155,8 +155,8 @@ def _tables(scene) -> _Tables:
 
 
 def _padded(n: int) -> int:
-    """Triangle capacity for n triangles: a power of two of at least 1024 (few compiles)."""
-    return max(1024, 1 << max(0, int(n - 1).bit_length()))
+    """Triangle capacity for n triangles: a power of two of at least 2^14 (few compiles)."""
+    return max(1 << 14, 1 << max(0, int(n - 1).bit_length()))
 
 
 @partial(jax.jit, static_argnames=("width", "height", "cull", "chunk"))

@@ -1,0 +1,195 @@
+"""Pictures of a frame: the JAX rasteriser against its NumPy oracle, the fill rule, the
+projection, and the colour modes on small scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jax.numpy as jnp
+
+import jaxstream as js
+from jaxstream.lod import build_lod
+from jaxstream.lod.procedural import demo_mesh
+from jaxstream.reference.raster import project_reference, rasterize_reference
+from jaxstream.render import COLOUR_MODES, RESIDENCY_COLOURS, render_picture, save_png
+from jaxstream.runtime.raster import project, rasterize
+
+W, H = 37, 23
+
+
+def _jax_raster(xy, w, valid, near, cull=False, width=W, height=H):
+    ids, depth, stats = rasterize(jnp.asarray(xy, jnp.float32), jnp.asarray(w, jnp.float32), jnp.asarray(valid),
+                                  jnp.float32(near), jnp.int32(0), width, height, cull, chunk=256)  # fmt: skip
+    return np.asarray(ids), np.asarray(depth), {k: int(v) for k, v in stats.items()}
+
+
+def _random_triangles(seed, snap=None, flat_depth=False, T=60):
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform([-5, -5], [W + 5, H + 5], (T, 1, 2))
+    xy = centre + rng.normal(0, 6, (T, 3, 2))
+    if snap is not None:  # vertices on a coarse grid: many pixel centres exactly on edges
+        xy = np.round(xy * snap) / snap
+    w = np.full((T, 3), 2.0) if flat_depth else rng.uniform(0.5, 5, (T, 3))
+    w[rng.uniform(size=T) < 0.05, 0] = 0.1  # a few cross the near distance
+    xy[rng.uniform(size=T) < 0.03, 1] += 400.0  # a few reach past the guard band
+    return xy.astype(np.float32), w.astype(np.float32), rng.uniform(size=T) > 0.1
+
+
+@pytest.mark.parametrize("cull", [False, True])
+@pytest.mark.parametrize("case", ["random", "half-pixel vertices", "whole-pixel vertices", "equal depths"])
+def test_rasteriser_matches_the_oracle_pixel_for_pixel(case, cull):
+    snap = {"half-pixel vertices": 2, "whole-pixel vertices": 1}.get(case)
+    for seed in range(3):
+        xy, w, valid = _random_triangles(seed, snap=snap, flat_depth=case == "equal depths")
+        ids, depth, stats = _jax_raster(xy, w, valid, 0.6, cull)
+        ref_ids, ref_depth = rasterize_reference(xy, w, valid, 0.6, W, H, cull)
+        assert np.array_equal(ids, ref_ids), f"{case}, seed {seed}: {np.sum(ids != ref_ids)} pixels differ"
+        assert np.array_equal(depth, ref_depth)
+        assert (ids >= 0).sum() > 50
+        dropped = sum(v for k, v in stats.items() if k.startswith("dropped_") or k == "outside")
+        assert stats["drawn"] + dropped == valid.sum()
+        assert stats["dropped_backface"] > 0 if cull else stats["dropped_backface"] == 0
+
+
+def test_top_left_rule_draws_a_shared_edge_once():
+    # A 6 x 4 pixel rectangle whose corners are pixel centres, split along its diagonal, and a
+    # fan of 4 triangles around a centre: every centre inside or on the border of the union is
+    # drawn by at most one triangle, each interior one by exactly one.
+    def centre(i, j):
+        return (i + 0.5, j + 0.5)
+
+    a, b, c, d = centre(2, 2), centre(8, 2), centre(8, 6), centre(2, 6)
+    m = centre(5, 4)
+    for tris in ([(a, b, c), (a, c, d)], [(a, b, m), (b, c, m), (c, d, m), (d, a, m)]):
+        counts = np.zeros((H, W), int)
+        for tri in tris:
+            for order in (tri, tri[::-1]):  # either winding
+                ids, _, _ = _jax_raster(np.array([order]), np.full((1, 3), 1.0), np.array([True]), 0.1)
+                counts += ids >= 0
+        counts //= 2
+        assert counts.max() == 1
+        assert np.all(counts[3:6, 3:8] == 1), "every interior centre once"
+        # Left and top borders (x = 2.5, y = 2.5) are drawn, right and bottom ones are not.
+        assert counts[2, 2:8].all() and counts[2:6, 2].all()
+        assert not counts[6, :].any() and not counts[:, 8].any()
+
+
+def test_projection_matches_the_cameras_matrices():
+    cam = js.Camera(eye=(0.3, 1.2, 4.0), target=(0.0, 0.1, 0.0), fov_y_degrees=50.0, width=64, height=48)
+    rng = np.random.default_rng(1)
+    world = rng.uniform(-1.5, 1.5, (200, 3)).astype(np.float32)
+    from jaxstream.render import camera_rows
+
+    rows = camera_rows(cam)
+    xy, w = project(jnp.asarray(world), rows[0], rows[1], rows[2], rows[3], rows[4, 0], 64, 48, jnp.int32(0))
+    ref_xy, ref_w = project_reference(world, cam)
+    assert np.allclose(np.asarray(w), ref_w, rtol=1e-5, atol=1e-5)
+    assert np.abs(np.asarray(xy) - ref_xy).max() < 2e-3  # pixels
+
+
+@pytest.fixture(scope="module")
+def small_scene():
+    asset = build_lod(*demo_mesh(3_000))
+    scene = js.Scene.grid(asset, 4, unique=True)
+    scene.default_path = js.CameraPath.flythrough(*scene.bounds())
+    return scene
+
+
+def _oracle_picture(scene, camera, render_list, width, height):
+    """The frame's triangles by the asset's own accessor, projected in float64 through the
+    camera's matrices and rasterised by the NumPy oracle: the render-list entry per pixel."""
+    pts, item = [], []
+    view = camera.replace(width=width, height=height)
+    for k, (i, c) in enumerate(zip(render_list.instance_ids, render_list.cluster_ids)):
+        asset = scene.assets[scene.instance_geometry[i]]
+        tri = asset.cluster_triangles([c])
+        t = scene.instance_transforms[i].astype(np.float64)
+        world = asset.vertices[tri].astype(np.float64) @ t[:, :3].T + t[:, 3]
+        pts.append(world)
+        item += [k] * len(tri)
+    world = np.concatenate(pts)
+    xy, w = project_reference(world, view)
+    ids, _ = rasterize_reference(xy.astype(np.float32), w.astype(np.float32), np.ones(len(world), bool),
+                                 view.near, width, height)  # fmt: skip
+    return np.where(ids >= 0, np.asarray(item)[np.maximum(ids, 0)], -1)
+
+
+def test_a_frame_matches_the_oracle_end_to_end(small_scene):
+    cam = small_scene.default_path.cameras(10, width=80, height=45)[6]
+    rl = js.render_preloaded(small_scene, cam)
+    pic = render_picture(small_scene, cam, rl, mode="cluster", legend=False)
+    want = _oracle_picture(small_scene, cam, rl, 80, 45)
+    covered = want >= 0
+    assert covered.sum() > 300
+    # The two projections (float32 on the device, float64 here) may snap a vertex that falls
+    # on a rounding boundary of the 1/16-pixel grid differently: a few pixels along edges.
+    assert np.mean(pic.item != want) < 0.01
+    assert np.mean((pic.item >= 0) != covered) < 0.01
+
+
+def test_colour_modes_and_streamed_residency(small_scene, tmp_path):
+    cams = small_scene.default_path.cameras(36, width=160, height=90)
+    config = js.StreamingConfig(max_groups=512, runtime=js.RuntimeConfig(max_traversal_items=1 << 12,
+                                                                          max_render_clusters=1 << 12))  # fmt: skip
+    st = js.Streamer(small_scene, config, config.budgets(geometry_bytes=60_000))
+    forced_seen = loaded_seen = False
+    for f, cam in enumerate(cams):
+        s = st.step(cam)
+        if f % 6 != 5:
+            continue
+        pic = st.render("residency", width=80, height=45)
+        assert pic.shape == (45, 80, 3) and pic.dtype == np.uint8
+        from jaxstream.render import render_streamer  # noqa: F401  (the method's engine)
+
+        detail = render_picture(small_scene, cam, st.rendered(), mode="residency", width=80, height=45,
+                                residency=_residency(st), legend=True)  # fmt: skip
+        counts = {label.split(":")[0]: int(label.split(": ")[1].split()[0].replace(",", "")) for label, _ in detail.legend}
+        # The host's recount of forced stand-ins is the device's count of the frame.
+        assert counts["forced stand-in"] == s["forced_clusters"]
+        forced_seen |= counts["forced stand-in"] > 0
+        loaded_seen |= counts["loaded this frame"] > 0
+        assert sum(counts.values()) == len(st.rendered())
+    assert forced_seen and loaded_seen
+    cam = cams[20]
+    for mode in COLOUR_MODES:
+        pic = render_picture(small_scene, cam, mode=mode, width=80, height=45)
+        assert pic.image.shape == (45, 80, 3) and (pic.item >= 0).sum() > 50
+        assert pic.legend
+    err = render_picture(small_scene, cam, mode="error", width=80, height=45, legend=False)
+    worst = float(err.legend[-1][0].split(": ")[1].split()[0])
+    assert worst == pytest.approx(js.render_preloaded(small_scene, cam).stats["delivered_error_max_px"], abs=0.01)
+    rl = js.render_preloaded(small_scene, cams[8])
+    lod = render_picture(small_scene, cams[8], rl, mode="lod", width=80, height=45, legend=False)
+    levels = {int(small_scene.assets[small_scene.instance_geometry[i]].cluster_lod_level[c])
+              for i, c in zip(rl.instance_ids, rl.cluster_ids)}  # fmt: skip
+    assert [int(label.split()[1].rstrip(":")) for label, _ in lod.legend] == sorted(levels)
+    assert RESIDENCY_COLOURS["forced stand-in"] != RESIDENCY_COLOURS["resident"]
+
+
+def _residency(st):
+    import jax
+
+    from jaxstream.render import FrameResidency
+
+    address, pe, task = jax.device_get((st.state.address, st.host.pixel_error, st._last_task))
+    threshold = np.float32(st._last_camera.threshold(1.0)) * np.float32(pe)
+    return FrameResidency(address >= 0, task.load_group[: int(task.load_count)], float(threshold))
+
+
+def test_png_without_pillow(tmp_path, monkeypatch):
+    image = (np.arange(5 * 7 * 3).reshape(5, 7, 3) * 3 % 256).astype(np.uint8)
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_pillow(name, *args, **kwargs):
+        if name == "PIL" or name.startswith("PIL."):
+            raise ImportError("no Pillow here")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_pillow)
+    path = save_png(tmp_path / "x.png", image)
+    monkeypatch.setattr(builtins, "__import__", real_import)
+    PIL = pytest.importorskip("PIL.Image")
+    assert np.array_equal(np.asarray(PIL.open(path)), image)
