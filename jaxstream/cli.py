@@ -1,4 +1,5 @@
-"""The `jaxstream` command line: build, preview, replay and sweep (`sweep_cli.py`)."""
+"""The `jaxstream` command line: build, preview, replay, sweep (`sweep_cli.py`), render and
+info (`cli_pictures.py`: render, replay's plots and pictures)."""
 
 from __future__ import annotations
 
@@ -11,54 +12,81 @@ from pathlib import Path
 __all__ = ["main"]
 
 
-def _cmd_build(args: argparse.Namespace) -> int:
-    from .lod import LodConfig, build_lod
-    from .lod.assetio import build_lod_file, save_asset
-    from .lod.procedural import demo_mesh
+def _lod_config(args: argparse.Namespace):
+    """The build options of the command line as a LodConfig (every command that builds)."""
+    from .lod import LodConfig
 
-    config = LodConfig(
+    return LodConfig(
         cluster_triangles=args.cluster_triangles,
         cluster_vertices=args.cluster_vertices,
         group_clusters=args.group_clusters,
         node_width=args.node_width,
         decimation=args.decimation,
+        error_metric=args.error_metric,
     )
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    from .lod import build_lod
+    from .lod.assetio import build_lod_file, save_asset
+    from .lod.procedural import demo_mesh
+
+    config = _lod_config(args)
     t0 = time.perf_counter()
     if args.mesh is None:
         print(f"jaxstream build: the built-in procedural mesh (a bumpy torus, {args.triangles} triangles)")
         asset = build_lod(*demo_mesh(args.triangles), config=config, progress=not args.quiet)
-        default_out = Path("demo.lod.npz")
+        out, how = Path(args.out or "demo.lod.npz"), "built"
+        save_asset(asset, out)
     else:
         mesh = Path(args.mesh)
         print(f"jaxstream build: {mesh}")
-        asset = build_lod_file(mesh, config=config, progress=not args.quiet, rebuild=args.rebuild)
+        # One file: the cache next to the mesh (or in the user's cache folder), or --out alone.
+        asset = build_lod_file(
+            mesh, config=config, progress=not args.quiet, rebuild=args.rebuild, write_cache=args.out is None
+        )
         cache = asset.build_info.get("cache")
+        how = "loaded from cache" if cache == "hit" else "built"
         if cache:
-            print(f"cache: {cache} ({asset.build_info.get('cache_path')})")
-        default_out = Path(mesh.name + ".lod.npz")
+            print(f"cache: {cache} ({asset.build_info.get('cache_path') or 'not saved'})")
+            if asset.build_info.get("cache_problem"):
+                print(f"cache refused: {asset.build_info['cache_problem']}")
+        if args.out is not None:
+            out = Path(args.out)
+            save_asset(asset, out)
+        else:
+            out = asset.build_info.get("cache_path")
     seconds = time.perf_counter() - t0
     report = asset.report()
-    print(report.table())
-    out = Path(args.out) if args.out else default_out
-    save_asset(asset, out)
-    print(f"built in {seconds:.2f} s; saved {out}")
+    print(report)  # the head line, the per-level table, repairs and the report's notes
+    print(f"{how} in {seconds:.2f} s; " + (f"saved {out}" if out else "not saved (see the warning above)"))
     if args.json:
         Path(args.json).write_text(json.dumps(report.to_dict(), indent=2))
         print(f"report: {args.json}")
     return 0
 
 
-def _load_scene(source: str | None):
-    """The demo scene, a saved asset (.npz), or a mesh / scene file."""
+def _load_scene(source: str | None, config=None, demo_unique: bool = False):
+    """The demo scene (with `demo_unique`, 16 unique geometries: `DEMO_SCENE`, the default of
+    replay, render and preview), a saved asset (.npz), or a mesh / scene file built with
+    `config` (a LodConfig; its cache is keyed by it)."""
     from .scene import Scene, demo_scene
 
     if source is None:
-        return demo_scene()
+        return demo_scene(unique=demo_unique, config=config)
     if source.endswith(".npz"):
         from .lod.assetio import load_asset
 
         return Scene.from_assets([load_asset(source)])
-    return Scene.from_file(source)
+    return Scene.from_file(source, config=config)
+
+
+# The command line's default scene: the demo mesh on a 4 x 4 grid of unique geometries (each
+# streams on its own, as in the sample's default scene), with a geometry budget that binds
+# for the middle of its camera path (its peak need is about 36 MiB).
+DEMO_SCENE = "the demo scene: 16 unique copies of a 100k-triangle bumpy torus"
+DEMO_GEOMETRY_MB = 16.0
+SAMPLE_GEOMETRY_MB = 2048.0
 
 
 def _path_options(p: argparse.ArgumentParser) -> None:
@@ -122,7 +150,7 @@ def _cmd_preview(args: argparse.Namespace) -> int:
 
     from .runtime import PreloadedRenderer, RuntimeConfig, readback, view_of
 
-    scene = _load_scene(args.scene)
+    scene = _load_scene(args.scene, _lod_config(args), demo_unique=True)
     path = path if path is not None else _scene_path(scene)
     config = RuntimeConfig(max_traversal_items=args.max_traversal_items, max_render_clusters=args.max_render_clusters)
     renderer = PreloadedRenderer(scene, config)
@@ -139,21 +167,20 @@ def _cmd_preview(args: argparse.Namespace) -> int:
             f"{f:>5} {s['rendered_clusters']:>9} {s['rendered_triangles']:>11} {s['traversal_items']:>7} "
             f"{s['traversed_groups']:>7} {s['delivered_error_max_px']:>10.3f} {s['delivered_error_mean_px']:>11.3f}  {flags}"
         )
-    print(f"{args.frames} frames in {time.perf_counter() - t0:.2f} s (the first includes compiling)")
+    print(f"{args.frames} frames in {time.perf_counter() - t0:.2f} s (the first includes compiling); backend {_backend()}")
     return 0
 
 
-def _cmd_replay(args: argparse.Namespace) -> int:
-    path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
+def _backend() -> str:
+    """The JAX backend and its first device, as every summary names it."""
+    import jax
 
-    import csv
+    devices = jax.devices()
+    return f"{jax.default_backend()} ({len(devices)} x {devices[0].device_kind})"
 
-    import numpy as np
 
-    from .host.streamer import replay_chunked
-    from .runtime import RuntimeConfig
-    from .runtime.streaming import StreamingConfig
-
+def _check_streaming_args(args: argparse.Namespace) -> None:
+    """The streaming options' checks that need no scene (before any long work)."""
     if args.ray_tracing and not (args.clas_mb >= 128 and args.clas_mb % 4 == 0):
         raise ValueError(
             f"--clas-mb must be a multiple of 4 (one allocator sector, MiB) and at least 128 (the CLAS "
@@ -162,8 +189,20 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.task_model == "slots" and not 1 <= args.latency <= 3:
         raise ValueError(f"--latency {args.latency}: --task-model slots (the sample's 3 request slots) takes 1 to 3 "
                          "frames; --task-model queue takes any latency")  # fmt: skip
-    config = StreamingConfig(
-        geometry_bytes=int(args.geometry_mb * (1 << 20)),
+
+
+def _geometry_mb(args: argparse.Namespace) -> float:
+    if args.geometry_mb is not None:
+        return args.geometry_mb
+    return DEMO_GEOMETRY_MB if args.scene is None else SAMPLE_GEOMETRY_MB
+
+
+def _streaming_config(args: argparse.Namespace):
+    from .runtime import RuntimeConfig
+    from .runtime.streaming import StreamingConfig
+
+    return StreamingConfig(
+        geometry_bytes=int(_geometry_mb(args) * (1 << 20)),
         transfer_bytes_per_frame=int(args.transfer_mb * (1 << 20)),
         max_loads=args.max_loads,
         age_threshold=args.age_threshold,
@@ -172,64 +211,134 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         adaptive_error=args.adaptive_error,
         task_model=args.task_model,
         request_order=args.request_order,
+        culling=args.culling,
         runtime=RuntimeConfig(),
         ray_tracing=args.ray_tracing is not None,
         clas_scheme=args.ray_tracing or "allocator",
         clas_max_bytes=int(args.clas_mb * (1 << 20)),
     )
-    scene = _load_scene(args.scene)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
+    _check_streaming_args(args)
+    from . import cli_pictures as pictures
+
+    every, plots = pictures.check_replay_options(args)  # before the scene loads
+
+    import csv
+
+    from .host.streamer import replay_chunked
+
+    config = _streaming_config(args)
+    scene = _load_scene(args.scene, _lod_config(args), demo_unique=True)
     path = path if path is not None else _scene_path(scene)
     cams = path.cameras(args.frames, height=args.height, width=args.width)
+    what = (DEMO_SCENE if args.scene is None else args.scene) + ":"
     print(
-        f"jaxstream replay: {scene.num_instances} instances of {scene.num_geometries} geometries "
+        f"jaxstream replay: {what} {scene.num_instances} instances of {scene.num_geometries} geometries "
         f"({scene.total_triangles:,} triangles), {args.frames} frames, pixel error {args.pixel_error}, "
-        f"geometry budget {args.geometry_mb:g} MiB"
+        f"geometry budget {_geometry_mb(args):g} MiB, transfer budget {args.transfer_mb:g} MiB per frame; "
+        f"backend {_backend()}"
     )
-    t0 = time.perf_counter()
-    hist = replay_chunked(scene, config, cams, pixel_error=args.pixel_error, progress=not args.quiet)
-    seconds = time.perf_counter() - t0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    pictures_written = []
+    if every is None:
+        hist = replay_chunked(scene, config, cams, pixel_error=args.pixel_error, progress=not args.quiet)
+    else:  # frame by frame, to draw every N-th (the same frames as the compiled replay)
+        hist, pictures_written = pictures.replay_with_pictures(scene, config, cams, args, every, out)
+    seconds = time.perf_counter() - t0
     keys = list(hist)
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(keys)
         for row in zip(*(hist[k].tolist() for k in keys)):
             w.writerow(row)
-    summary = replay_summary(hist, scene)
     (out / "frames.json").write_text(json.dumps({k: hist[k].tolist() for k in keys}))
+    summary = replay_summary(hist, scene, config, args)
+    plot_files, plot_note = pictures.write_plots(hist, out, config, plots)
+    summary["outputs"] = {
+        "frames_csv": str(out / "frames.csv"),
+        "frames_json": str(out / "frames.json"),
+        "summary_json": str(out / "summary.json"),
+        "plots": [str(p) for p in plot_files],
+        "pictures": [str(p) for p in pictures_written],
+    }
+    summary["seconds"] = round(seconds, 3)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    width = max(len(k) for k in summary)
-    for k, v in summary.items():
-        print(f"  {k:<{width}}  {v}")
+    for line in summary_lines(summary):
+        print(line)
     for line in warning_lines(hist):
         print(line)
-    print(f"{args.frames} frames in {seconds:.1f} s (compiling included); per-frame statistics in {out}/frames.csv, .json")
+    print(f"{args.frames} frames in {seconds:.1f} s (compiling included) on {summary['backend']}")
+    print(f"per-frame statistics: {out}/frames.csv, .json; summary: {out}/summary.json")
+    print(plot_note)
+    if pictures_written:
+        pngs = [p for p in pictures_written if p.suffix == ".png"]
+        gif = [str(p) for p in pictures_written if p.suffix == ".gif"]
+        print(f"pictures: {len(pngs)} PNGs in {pngs[0].parent}/" + (f", the flip-book {gif[0]}" if gif else
+              " (no GIF: Pillow is not installed)"))  # fmt: skip
+    frame = min(args.frames - 1, max(0, int(np_argmax(hist["forced_clusters"]))))
+    scene_arg = "" if args.scene is None else f" {args.scene}"
+    print(f"a picture of frame {frame}: jaxstream render{scene_arg} --frame {frame} --frames {args.frames} "
+          f"--out {out} --mode residency")  # fmt: skip
     return 0
 
 
-def replay_summary(hist: dict, scene) -> dict:
-    """The few numbers a person wants first from a replay: what the sample's streaming panel
-    shows (uses of budgets at their peak, with ray tracing the CLAS buffer and the fewest CLAS
-    groups left), and on how many frames each of the sample's warnings was on."""
+def np_argmax(x) -> int:
+    import numpy as np
+
+    x = np.asarray(x)
+    return int(np.argmax(x)) if x.size else 0
+
+
+def _smallest_streamed_group(scene, config) -> int:
+    """Bytes of the smallest group that streams (not persistent), 0 if none streams."""
+    import numpy as np
+
+    from .runtime.streaming import UNIT_BYTES, scene_tables
+
+    t = scene_tables(scene, to_device=False, config=config)
+    units = np.asarray(t.group_units)[~np.asarray(t.group_persistent)]
+    return int(units.min()) * UNIT_BYTES if units.size else 0
+
+
+def replay_summary(hist: dict, scene, config=None, args=None) -> dict:
+    """The few numbers a person wants first from a replay, as numbers (summary.json): what
+    the sample's streaming panel shows (uses of budgets at their peak, with ray tracing the
+    CLAS buffer and the fewest CLAS groups left), how often the budgets bound, how many
+    frames drew coarser stand-ins, on how many frames each of the sample's warnings was on,
+    and `notes`, sentences that explain what the numbers mean for this run."""
     import numpy as np
 
     from .host.streamer import WARNINGS
 
+    n = int(len(hist["frame"]))
     forced = np.asarray(hist["forced_clusters"])
     nz = np.flatnonzero(forced > 0)
     settled = 0 if nz.size == 0 else int(nz[-1]) + 1
+    fails = {c: int(np.sum(hist[f"load_fail_{c}"])) for c in ("transfer", "storage", "groups", "clusters")}
+    requested, served = int(np.sum(hist["loads_requested"])), int(np.sum(hist["loads_served"]))
+    budget_mb = float(np.max(hist["geometry_budget_bytes"])) / (1 << 20) if n else 0.0
     summary = {
+        "backend": _backend(),
+        "frames": n,
+        "geometry budget MiB": round(budget_mb, 3),
         "peak geometry MiB (active groups)": round(float(np.max(hist["geometry_bytes"])) / (1 << 20), 3),
-        "peak geometry use of budget": f"{100 * float(np.max(hist['geometry_use'])):.1f} %",
+        "peak geometry use of budget %": round(100 * float(np.max(hist["geometry_use"])), 1),
         "peak resident groups": int(np.max(hist["resident_groups"])),
         "peak resident triangles": int(np.max(hist["resident_triangles"])),
-        "loads served / requested": f"{int(np.sum(hist['loads_served']))} / {int(np.sum(hist['loads_requested']))}",
-        "unloads served / requested": f"{int(np.sum(hist['unloads_served']))} / {int(np.sum(hist['unloads_requested']))}",
-        "load failures (transfer, storage, groups, clusters)": ", ".join(
-            str(int(np.sum(hist[f"load_fail_{c}"]))) for c in ("transfer", "storage", "groups", "clusters")
-        ),
-        "frames until the detail settled": settled if settled < forced.size else "never (still missing detail at the end)",
+        "loads served": served,
+        "loads requested": requested,
+        "unloads served": int(np.sum(hist["unloads_served"])),
+        "unloads requested": int(np.sum(hist["unloads_requested"])),
+        "load failures": fails,
+        "frames the geometry budget bound": int(np.sum(hist["load_fail_storage"] > 0)),
+        "frames the transfer budget bound": int(np.sum(hist["load_fail_transfer"] > 0)),
+        "frames with missing detail": int(nz.size),
+        "frames until the detail settled": settled if settled < forced.size else None,
         "worst delivered error px": round(float(np.max(hist["delivered_error_max_px"])), 3),
         "mean rendered triangles": int(np.mean(hist["rendered_triangles"])),
     }
@@ -237,14 +346,94 @@ def replay_summary(hist: dict, scene) -> dict:
         left = np.asarray(hist["clas_max_sized_left"])
         worst = int(np.argmin(hist["clas_groups_left_fraction"]))  # the frame nearest the warning
         summary["peak CLAS MiB (allocated)"] = round(float(np.max(hist["clas_allocated_bytes"])) / (1 << 20), 3)
-        summary["peak CLAS use of budget"] = f"{100 * float(np.max(hist['clas_use'])):.1f} %"
-        share = 100 * float(hist["clas_groups_left_fraction"][worst])
-        summary["fewest CLAS groups left"] = f"{int(left[worst])} ({share:.1f} % of the buffer's)"
+        summary["peak CLAS use of budget %"] = round(100 * float(np.max(hist["clas_use"])), 1)
+        summary["fewest CLAS groups left"] = int(left[worst])
+        summary["fewest CLAS groups left %"] = round(100 * float(hist["clas_groups_left_fraction"][worst]), 1)
         summary["CLAS load failures"] = int(np.sum(hist["load_fail_clas"]))
     for key, message in WARNINGS.items():
         if key in hist:
             summary[f"frames warning: {message}"] = int(np.sum(hist[key]))
+    summary["notes"] = _notes(summary, hist, scene, config, args)
     return summary
+
+
+def _notes(summary: dict, hist: dict, scene, config, args) -> list[str]:
+    """What the summary's numbers mean for this run, in sentences."""
+    n = summary["frames"]
+    notes = []
+    bound, missing = summary["frames the geometry budget bound"], summary["frames with missing detail"]
+    if bound:
+        notes.append(
+            f"The geometry budget ({summary['geometry budget MiB']:g} MiB) bound on {bound} of {n} frames: loads "
+            f"were refused for memory until unused groups aged out, and coarser clusters stood in for the missing "
+            f"detail ({missing} frames drew stand-ins; the error plot shows what it cost)."
+        )
+    else:
+        notes.append(
+            f"The geometry budget ({summary['geometry budget MiB']:g} MiB) never bound: the peak was "
+            f"{summary['peak geometry use of budget %']:g} % of it. {missing} of {n} frames still drew coarser "
+            "stand-ins for a while: a load arrives some frames after its request."
+        )
+    requested, served = summary["loads requested"], summary["loads served"]
+    refused = sum(summary["load failures"].values())
+    if requested > served:
+        latency = getattr(args, "latency", None)
+        wait = f"{latency} frames" if latency is not None else "some frames"
+        notes.append(
+            f"Requests repeat while a load is in flight: the cut asks for a missing group every frame until its "
+            f"data arrives ({wait} after the request, once an update slot is free), so of {requested:,} requests "
+            f"{served:,} were served and {refused:,} refused for a budget; the other {requested - served - refused:,} "
+            "asked again for a load already on its way (or were not reached in their frame). A repeat is not a failure."
+        )
+    if config is not None:
+        smallest = _smallest_streamed_group(scene, config)
+        if smallest and config.transfer_bytes_per_frame < smallest:
+            notes.append(
+                f"No load can happen: the transfer budget ({config.transfer_bytes_per_frame / 1024:g} KiB per frame) "
+                f"is smaller than every streamed group (the smallest is {smallest / 1024:.1f} KiB), so each load is "
+                "refused for transfer; raise --transfer-mb."
+            )
+        elif smallest and config.geometry_bytes < smallest:
+            notes.append(
+                f"No load can happen: the geometry budget ({config.geometry_bytes / 1024:g} KiB) is smaller than "
+                f"every streamed group (the smallest is {smallest / 1024:.1f} KiB); raise --geometry-mb."
+            )
+    return notes
+
+
+def summary_lines(summary: dict) -> list[str]:
+    """The summary as a person reads it: pairs on one line, percentages with their sign."""
+    s = dict(summary)
+    shown = {
+        "backend": s["backend"],
+        "peak geometry MiB (active groups)": s["peak geometry MiB (active groups)"],
+        "peak geometry use of budget": f"{s['peak geometry use of budget %']:.1f} % of {s['geometry budget MiB']:g} MiB",
+        "peak resident groups": s["peak resident groups"],
+        "peak resident triangles": f"{s['peak resident triangles']:,}",
+        "loads served / requested": f"{s['loads served']:,} / {s['loads requested']:,} (requests repeat while a load is in flight)",
+        "unloads served / requested": f"{s['unloads served']:,} / {s['unloads requested']:,}",
+        "load failures (transfer, storage, groups, clusters)": ", ".join(str(v) for v in s["load failures"].values()),
+        "frames the geometry budget bound": f"{s['frames the geometry budget bound']} of {s['frames']}",
+        "frames the transfer budget bound": f"{s['frames the transfer budget bound']} of {s['frames']}",
+        "frames with missing detail": f"{s['frames with missing detail']} of {s['frames']} (coarser stand-ins drawn)",
+        "frames until the detail settled": s["frames until the detail settled"]
+        if s["frames until the detail settled"] is not None
+        else "never (still missing detail at the end)",
+        "worst delivered error px": s["worst delivered error px"],
+        "mean rendered triangles": f"{s['mean rendered triangles']:,}",
+    }
+    if "peak CLAS MiB (allocated)" in s:
+        shown["peak CLAS MiB (allocated)"] = s["peak CLAS MiB (allocated)"]
+        shown["peak CLAS use of budget"] = f"{s['peak CLAS use of budget %']:.1f} %"
+        shown["fewest CLAS groups left"] = f"{s['fewest CLAS groups left']} ({s['fewest CLAS groups left %']:.1f} % of the buffer's)"
+        shown["CLAS load failures"] = s["CLAS load failures"]
+    for key, value in s.items():
+        if key.startswith("frames warning: "):
+            shown[key] = value
+    width = max(len(k) for k in shown)
+    lines = [f"  {k:<{width}}  {v}" for k, v in shown.items()]
+    lines += [f"note: {note}" for note in s.get("notes", ())]
+    return lines
 
 
 def warning_lines(hist: dict) -> list[str]:
@@ -263,66 +452,158 @@ def warning_lines(hist: dict) -> list[str]:
     return lines
 
 
+def _cmd_info(args: argparse.Namespace) -> int:
+    import platform
+
+    from . import __version__
+    from .plots import INSTALL_HINT, have_matplotlib
+    from .render import have_pillow
+
+    print(f"jaxstream {__version__}")
+    print(f"python {platform.python_version()} ({sys.executable})")
+    try:
+        import jax
+        import jaxlib
+
+        print(f"jax {jax.__version__}, jaxlib {jaxlib.__version__}")
+        print(f"backend: {jax.default_backend()}")
+        for d in jax.devices():
+            print(f"  device {d.id}: {d.device_kind} ({d.platform})")
+        if jax.default_backend() == "cpu":
+            print("  (no GPU in use: on a machine with an NVIDIA GPU, pip install '.[cuda]' installs JAX's CUDA 12 wheels)")
+    except Exception as error:  # noqa: BLE001 (report any backend failure as a line)
+        print(f"jax: unavailable ({error})")
+    if have_matplotlib():
+        import matplotlib
+
+        print(f"plots: yes (matplotlib {matplotlib.__version__})")
+    else:
+        print(f"plots: no (matplotlib missing: {INSTALL_HINT})")
+    if have_pillow():
+        import PIL
+
+        print(f"pictures: legend text and GIFs yes (Pillow {PIL.__version__})")
+    else:
+        print(f"pictures: PNGs yes, legend text and GIFs no (Pillow missing: {INSTALL_HINT})")
+    return 0
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Help with each option's default, except where there is none to show."""
+
+    def _get_help_string(self, action):
+        if action.default is None or isinstance(action.default, bool) or action.default is argparse.SUPPRESS:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _build_options(p: argparse.ArgumentParser, rebuild: bool = True) -> None:
+    """The LoD build options, on every command that builds a mesh (the cache is keyed by them)."""
+    g = p.add_argument_group("LoD build (for a mesh file or the demo; each set of options has its own cache file)")
+    g.add_argument("--cluster-triangles", type=int, default=128, metavar="N", help="most triangles in one cluster")
+    g.add_argument("--cluster-vertices", type=int, default=128, metavar="N", help="most unique vertices in one cluster")
+    g.add_argument("--group-clusters", type=int, default=32, metavar="N",
+                   help="most clusters in one group (the unit that streams)")  # fmt: skip
+    g.add_argument("--node-width", type=int, default=8, metavar="N", help="most children of a hierarchy node")
+    g.add_argument("--decimation", type=float, default=0.5, metavar="F",
+                   help="each group is simplified to about this fraction of its triangles")  # fmt: skip
+    g.add_argument("--error-metric", choices=("sample", "bound"), default="sample",
+                   help="group errors: the sample's quadric estimate, or a conservative deviation bound")  # fmt: skip
+    if rebuild:
+        g.add_argument("--rebuild", action="store_true", help="build again, ignoring a cached build of the mesh file")
+
+
+def _camera_options(p: argparse.ArgumentParser, frames: int) -> None:
+    p.add_argument("--frames", type=int, default=frames, metavar="N", help="frames sampled along the camera path")
+    p.add_argument("--pixel-error", type=float, default=1.0, metavar="PX",
+                   help="LoD target: the largest projected error to draw, in pixels")  # fmt: skip
+    p.add_argument("--height", type=int, default=1080, metavar="PX", help="viewport height the LoD is chosen for, pixels")
+    p.add_argument("--width", type=int, default=1920, metavar="PX", help="viewport width, pixels")
+
+
+def _streaming_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("streaming")
+    g.add_argument("--geometry-mb", type=float, default=None, metavar="MIB",
+                   help=f"geometry memory budget for streamed groups, MiB (default {SAMPLE_GEOMETRY_MB:g}, the "
+                   f"sample's; {DEMO_GEOMETRY_MB:g} for the demo scene, so that it binds)")  # fmt: skip
+    g.add_argument("--transfer-mb", type=float, default=32.0, metavar="MIB", help="upload budget per frame, MiB")
+    g.add_argument("--max-loads", type=int, default=128, metavar="N", help="most group loads served per frame")
+    g.add_argument("--age-threshold", type=int, default=16, metavar="FRAMES",
+                   help="a resident group unused for this many frames is unloaded")  # fmt: skip
+    g.add_argument("--latency", type=int, default=2, metavar="FRAMES",
+                   help="frames between a frame's requests and the host reading them")  # fmt: skip
+    g.add_argument("--async-transfer", action="store_true",
+                   help="uploads wait for a transfer queue's bandwidth (default: they land in their frame)")  # fmt: skip
+    g.add_argument("--task-model", choices=("slots", "queue"), default="slots",
+                   help="update tasks: the sample's 3 slots per kind and its stalls, or a FIFO of 3")  # fmt: skip
+    g.add_argument("--request-order", choices=("chunks", "bfs"), default="chunks",
+                   help="load list order: the sample's warp chunks (modelled), or traversal order")  # fmt: skip
+    g.add_argument("--adaptive-error", action="store_true",
+                   help="raise the pixel error under memory pressure, as the sample's adaptive option")  # fmt: skip
+    g.add_argument("--culling", action="store_true",
+                   help="frustum culling: what is out of view is not traversed, requested or drawn")  # fmt: skip
+    g.add_argument("--ray-tracing", choices=("allocator", "compaction"),
+                   help="also simulate the CLAS memory of ray tracing with this scheme (default: raster only)")  # fmt: skip
+    g.add_argument("--clas-mb", type=float, default=2048.0, metavar="MIB",
+                   help="CLAS memory budget with --ray-tracing, MiB (a multiple of 4, at least 128)")  # fmt: skip
+
+
 def _parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from . import cli_pictures as pictures
+
     parser = argparse.ArgumentParser(
         prog="jaxstream",
-        description="Simulate cluster level-of-detail streaming (vk_lod_clusters) end to end.",
+        description="Simulate cluster level-of-detail streaming (vk_lod_clusters) end to end. "
+        "Start with `jaxstream replay` (the demo scene), then `jaxstream render --frame 120`.",
+        formatter_class=_Help,
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument("--version", action="version", version=f"jaxstream {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    b = sub.add_parser("build", help="build a cluster LoD asset from a mesh and print its per-level report")
+    b = sub.add_parser("build", help="build a cluster LoD asset from a mesh and print its per-level report",
+                       formatter_class=_Help)  # fmt: skip
     b.add_argument("mesh", nargs="?", help="OBJ, PLY, STL, OFF, GLB or GLTF file (default: the built-in procedural mesh)")
-    b.add_argument("--out", help="where to save the asset (default: ./<mesh>.lod.npz, or ./demo.lod.npz)")
-    b.add_argument("--triangles", type=int, default=100_000, help="size of the procedural mesh (default 100000)")
-    b.add_argument("--cluster-triangles", type=int, default=128)
-    b.add_argument("--cluster-vertices", type=int, default=128)
-    b.add_argument("--group-clusters", type=int, default=32)
-    b.add_argument("--node-width", type=int, default=8)
-    b.add_argument("--decimation", type=float, default=0.5)
-    b.add_argument("--rebuild", action="store_true", help="ignore a cached build of the mesh file")
-    b.add_argument("--json", help="also write the report as JSON to this file")
+    b.add_argument("--out", help="save the asset here instead (default: for a mesh, its cache file next to it, "
+                   "<mesh>.lod.npz; for the procedural mesh ./demo.lod.npz)")  # fmt: skip
+    b.add_argument("--triangles", type=int, default=100_000, metavar="N", help="size of the procedural mesh, triangles")
+    _build_options(b)
+    b.add_argument("--json", metavar="FILE", help="also write the report as JSON to this file")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(run=_cmd_build)
 
-    p = sub.add_parser("preview", help="replay a camera path with everything resident (no streaming) and print each frame")
+    p = sub.add_parser("preview", help="replay a camera path with everything resident (no streaming) and print each frame",
+                       formatter_class=_Help)  # fmt: skip
     p.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
     _path_options(p)
-    p.add_argument("--frames", type=int, default=30)
-    p.add_argument("--pixel-error", type=float, default=1.0)
-    p.add_argument("--height", type=int, default=1080)
-    p.add_argument("--width", type=int, default=1920)
-    p.add_argument("--max-traversal-items", type=int, default=1 << 20)
-    p.add_argument("--max-render-clusters", type=int, default=1 << 20)
+    _camera_options(p, 30)
+    p.add_argument("--max-traversal-items", type=int, default=1 << 20, metavar="N", help="traversal list capacity")
+    p.add_argument("--max-render-clusters", type=int, default=1 << 20, metavar="N", help="render list capacity")
+    _build_options(p, rebuild=False)
     p.set_defaults(run=_cmd_preview)
 
-    r = sub.add_parser("replay", help="stream a camera path through a scene under budgets (the main job)")
+    r = sub.add_parser("replay", help="stream a camera path through a scene under budgets (the main job)",
+                       formatter_class=_Help)  # fmt: skip
     r.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
     _path_options(r)
-    r.add_argument("--frames", type=int, default=240)
-    r.add_argument("--out", default="jaxstream_out", help="folder for frames.csv, frames.json, summary.json")
-    r.add_argument("--pixel-error", type=float, default=1.0)
-    r.add_argument("--geometry-mb", type=float, default=2048.0, help="geometry storage budget (default 2 GiB)")
-    r.add_argument("--transfer-mb", type=float, default=32.0, help="upload budget per frame (default 32 MiB)")
-    r.add_argument("--max-loads", type=int, default=128)
-    r.add_argument("--age-threshold", type=int, default=16)
-    r.add_argument("--latency", type=int, default=2, help="frames between a request and the host reading it")
-    r.add_argument("--async-transfer", action="store_true")
-    r.add_argument("--task-model", choices=("slots", "queue"), default="slots",
-                   help="update tasks: the sample's 3 slots per kind and its stalls (default), or a FIFO of 3")  # fmt: skip
-    r.add_argument("--request-order", choices=("chunks", "bfs"), default="chunks",
-                   help="load list order: the sample's warp chunks, modelled (default), or traversal order")  # fmt: skip
-    r.add_argument("--adaptive-error", action="store_true")
-    r.add_argument("--ray-tracing", choices=("allocator", "compaction"),
-                   help="also simulate the CLAS memory of ray tracing, with this scheme (default: raster only)")  # fmt: skip
-    r.add_argument("--clas-mb", type=float, default=2048.0, help="CLAS budget with --ray-tracing (default 2 GiB)")
-    r.add_argument("--height", type=int, default=1080)
-    r.add_argument("--width", type=int, default=1920)
+    _camera_options(r, 240)
+    r.add_argument("--out", default="jaxstream_out", metavar="DIR",
+                   help="folder for frames.csv, frames.json, summary.json, the plots and pictures")  # fmt: skip
+    _streaming_options(r)
+    pictures.add_replay_options(r)
+    _build_options(r, rebuild=False)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(run=_cmd_replay)
 
     from .sweep_cli import add_parser as add_sweep
 
     add_sweep(sub, _path_options)
+
+    pictures.add_render_command(sub, _Help)
+
+    i = sub.add_parser("info", help="version, JAX backend and devices, and whether plots and pictures work",
+                       formatter_class=_Help)  # fmt: skip
+    i.set_defaults(run=_cmd_info)
     return parser
 
 

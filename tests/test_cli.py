@@ -58,21 +58,37 @@ def test_build_mesh_file_then_cache_hit(tmp_path, capsys):
     mesh_path = tmp_path / "torus.ply"
     trimesh.Trimesh(vertices, faces, process=False).export(mesh_path)
 
-    first_out, second_out = tmp_path / "first.lod.npz", tmp_path / "second.lod.npz"
-    assert main(["build", str(mesh_path), "--out", str(first_out), "--quiet"]) == 0
+    # One file: the cache next to the mesh is the build's output.
+    assert main(["build", str(mesh_path), "--quiet"]) == 0
     first = capsys.readouterr().out
-    assert "cache: miss" in first
+    cache = tmp_path / "torus.ply.lod.npz"
+    assert "cache: miss" in first and "built in" in first and f"saved {cache}" in first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["torus.ply", "torus.ply.lod.npz"]
     assert _table_rows(first)
+    assert "note: " in first, "the report's notes are printed"
 
+    second_out = tmp_path / "second.lod.npz"
     assert main(["build", str(mesh_path), "--out", str(second_out), "--quiet"]) == 0
     second = capsys.readouterr().out
-    assert "cache: hit" in second
+    assert "cache: hit" in second and "loaded from cache in" in second and "built in" not in second
     assert _table_rows(second) == _table_rows(first)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["second.lod.npz", "torus.ply", "torus.ply.lod.npz"]
 
-    a, b = load_asset(first_out), load_asset(second_out)
+    a, b = load_asset(cache), load_asset(second_out)
     assert a.num_triangles == b.num_triangles
     assert np.array_equal(a.triangles, b.triangles)
     assert a.report().levels[0].triangles == len(faces)
+
+    # Other build options: their own cache beside the first, which stays as it was.
+    before = cache.read_bytes()
+    assert main(["build", str(mesh_path), "--cluster-triangles", "64", "--quiet"]) == 0
+    third = capsys.readouterr().out
+    assert "cache: miss" in third
+    (other,) = [p for p in tmp_path.glob("torus.ply.cfg-*.lod.npz")]
+    assert cache.read_bytes() == before
+    assert load_asset(other).config.cluster_triangles == 64
+    assert main(["build", str(mesh_path), "--quiet"]) == 0
+    assert "cache: hit" in capsys.readouterr().out
 
 
 def test_missing_mesh_file_is_one_line_error(tmp_path, capsys):
@@ -98,9 +114,11 @@ def test_preview_and_replay_on_a_saved_asset(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "clusters" in text and text.count("\n") >= 5
     out = tmp_path / "run"
-    assert main(["replay", str(asset), "--frames", "12", "--out", str(out), "--quiet", "--geometry-mb", "0.05"]) == 0
+    assert main(["replay", str(asset), "--frames", "12", "--out", str(out), "--quiet", "--geometry-mb", "0.05",
+                 "--no-plots"]) == 0
     text = capsys.readouterr().out
     assert "loads served / requested" in text and "frames until the detail settled" in text
+    assert "requests repeat while a load is in flight" in text.lower()
     import csv
     import json
 
@@ -111,6 +129,13 @@ def test_preview_and_replay_on_a_saved_asset(tmp_path, capsys):
     assert len(frames["loads_served"]) == 12
     summary = json.loads((out / "summary.json").read_text())
     assert summary["peak resident groups"] >= 1
+    # Numbers stay numbers in the JSON (the printed summary formats them).
+    for key in ("peak geometry use of budget %", "loads served", "loads requested", "worst delivered error px",
+                "frames with missing detail", "frames the geometry budget bound"):  # fmt: skip
+        assert isinstance(summary[key], (int, float)) and not isinstance(summary[key], bool), key
+    assert summary["loads served"] == sum(frames["loads_served"])
+    assert summary["frames with missing detail"] == sum(1 for x in frames["forced_clusters"] if x > 0)
+    assert summary["backend"].startswith("cpu") and "backend" in text
     # What the sample's streaming panel shows, and its warnings counted over the frames.
     assert summary["peak resident triangles"] == max(frames["resident_triangles"]) > 0
     assert "peak geometry use of budget" in text

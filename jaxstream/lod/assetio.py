@@ -345,20 +345,27 @@ def default_cache_dir() -> Path:
     return Path(root) / "jaxstream"
 
 
-def cache_paths(mesh_path: str | os.PathLike, cache_dir: str | os.PathLike | None = None) -> list[Path]:
-    """Where the cache of a mesh file is looked for, in order.
+def cache_paths(
+    mesh_path: str | os.PathLike, cache_dir: str | os.PathLike | None = None, config: LodConfig | None = None
+) -> list[Path]:
+    """Where the cache of a mesh file built with `config` is looked for, in order.
 
     Without `cache_dir`: `<mesh file name>.lod.npz` next to the mesh, then the default
     cache folder. With it: only `cache_dir`. In a cache folder the name also carries a
     hash of the mesh's absolute path, so meshes of the same name in different folders do
-    not evict each other.
+    not evict each other. The cache is keyed by the build configuration: the default
+    `LodConfig()` has the plain names, any other config adds `cfg-<first 10 hex digits of
+    its digest>` before the suffix, so builds with different options sit side by side and
+    never overwrite each other.
     """
     mesh_path = Path(mesh_path)
+    config = LodConfig() if config is None else config
+    key = "" if config.digest() == LodConfig().digest() else f".cfg-{config.digest()[:10]}"
     tag = hashlib.sha256(str(mesh_path.resolve()).encode()).hexdigest()[:12]
-    in_folder = f"{mesh_path.name}.{tag}{CACHE_SUFFIX}"
+    in_folder = f"{mesh_path.name}.{tag}{key}{CACHE_SUFFIX}"
     if cache_dir is not None:
         return [Path(cache_dir) / in_folder]
-    return [mesh_path.with_name(mesh_path.name + CACHE_SUFFIX), default_cache_dir() / in_folder]
+    return [mesh_path.with_name(mesh_path.name + key + CACHE_SUFFIX), default_cache_dir() / in_folder]
 
 
 def build_lod_file(
@@ -367,6 +374,7 @@ def build_lod_file(
     cache_dir: str | os.PathLike | None = None,
     progress: bool = False,
     rebuild: bool = False,
+    write_cache: bool = True,
 ) -> LodAsset:
     """Load a mesh file and return its LoD asset, reusing a valid cache when there is one.
 
@@ -376,7 +384,8 @@ def build_lod_file(
     (no cache file), "rebuild" (asked for), or the reason the cache was refused; with
     "cache_path" (the file read or written, None if saving failed) and "cache_problem"
     (why a cache was refused). If the cache cannot be written anywhere, the asset is still
-    returned, with an `AssetCacheWarning`.
+    returned, with an `AssetCacheWarning`. `write_cache=False` reads a valid cache but never
+    writes one (`jaxstream build --out` saves its one file itself).
     """
     from .meshio import load_mesh  # noqa: PLC0415 (imports trimesh)
     from .mesh import mesh_digest  # noqa: PLC0415 (the builder's modules, loaded on demand)
@@ -384,7 +393,7 @@ def build_lod_file(
     path = Path(path)
     vertices, faces, source = load_mesh(path, return_info=True)
     mesh_hash = mesh_digest(vertices, faces)
-    candidates = cache_paths(path, cache_dir)
+    candidates = cache_paths(path, cache_dir, config)
 
     status, problem = ("rebuild" if rebuild else "miss"), None
     if not rebuild:
@@ -414,7 +423,7 @@ def build_lod_file(
     info.setdefault("source", {**source, "file": str(path)})
 
     saved, errors = None, []
-    for candidate in candidates:
+    for candidate in candidates if write_cache else ():
         folder = candidate.parent
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -426,7 +435,7 @@ def build_lod_file(
             continue
         saved = candidate
         break
-    if saved is None:
+    if saved is None and write_cache:
         warnings.warn(
             f"{path}: built the LoD asset but could not save its cache ({'; '.join(errors)}); "
             "it will be rebuilt next time",

@@ -1,0 +1,133 @@
+"""Plots of a run: what streaming did frame by frame, as PNG files (matplotlib, optional).
+
+`plot_run(history, folder)` writes one PNG per question: memory against its budget, loads
+and unloads requested and served, transfer per frame against its budget, the delivered error
+against the pixel-error target, and the rendered triangles (with the frames that had to draw
+coarser stand-ins shaded). `history` is what `js.replay` or `Streamer.history` returns.
+
+matplotlib is drawn through its object API (`Figure` and the Agg canvas), never `pyplot`, so
+plotting changes no global state of the caller (a notebook keeps its own backend).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["INSTALL_HINT", "PLOTS", "have_matplotlib", "plot_run"]
+
+INSTALL_HINT = "pip install 'jaxstream[plots]' (matplotlib for plots, Pillow for legend text and GIFs)"
+# File name -> what it shows.
+PLOTS = {
+    "memory.png": "geometry memory of the streamed groups against the budget",
+    "loads.png": "loads and unloads per frame, requested and served",
+    "transfer.png": "bytes uploaded per frame against the transfer budget",
+    "error.png": "delivered error (pixels) against the pixel-error target",
+    "triangles.png": "rendered and resident triangles; frames with coarser stand-ins shaded",
+}
+MIB = float(1 << 20)
+
+
+def have_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _figure(title: str, ylabel: str):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 3.2), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    ax.set_title(title, fontsize=11)
+    ax.set_xlabel("frame")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    return fig, ax
+
+
+def _shade(ax, frames, mask, label):
+    """Shade the runs of frames where `mask` holds."""
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        return
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    for k, (a, b) in enumerate(zip(edges[::2], edges[1::2])):
+        ax.axvspan(frames[a] - 0.5, frames[b - 1] + 0.5, color="tab:red", alpha=0.12, lw=0, label=label if k == 0 else None)
+
+
+def plot_run(history: dict, folder, *, transfer_budget_bytes: float | None = None, title: str = "") -> list[Path]:
+    """Write the `PLOTS` into `folder`; returns their paths. Needs matplotlib."""
+    if not have_matplotlib():
+        raise ImportError(f"plots need matplotlib: {INSTALL_HINT}")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    h = {k: np.asarray(v) for k, v in history.items()}
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    n = len(h["frame"]) if "frame" in h else len(next(iter(h.values())))
+    frames = np.asarray(h.get("frame", np.arange(n)))
+    suffix = f" ({title})" if title else ""
+    written = []
+
+    def save(fig, name):
+        FigureCanvasAgg(fig)
+        path = folder / name
+        fig.savefig(path)
+        written.append(path)
+
+    # Memory.
+    fig, ax = _figure("Geometry memory" + suffix, "MiB")
+    ax.plot(frames, h["geometry_bytes"] / MIB, color="tab:blue", label="streamed groups held")
+    if "geometry_requested_bytes" in h:
+        ax.plot(frames, h["geometry_requested_bytes"] / MIB, color="tab:purple", lw=1, alpha=0.7,
+                label="requested (whole storage blocks)")  # fmt: skip
+    ax.plot(frames, h["geometry_budget_bytes"] / MIB, color="0.3", ls="--", lw=1, label="budget")
+    _shade(ax, frames, h["load_fail_storage"] > 0, "a load refused for memory")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper left")
+    save(fig, "memory.png")
+
+    # Loads and unloads.
+    fig, ax = _figure("Loads and unloads per frame" + suffix, "groups")
+    ax.plot(frames, h["loads_requested"], color="tab:blue", alpha=0.45, label="loads requested")
+    ax.plot(frames, h["loads_served"], color="tab:blue", label="loads served")
+    ax.plot(frames, h["unloads_requested"], color="tab:orange", alpha=0.45, label="unloads requested")
+    ax.plot(frames, h["unloads_served"], color="tab:orange", label="unloads served")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper right")
+    save(fig, "loads.png")
+
+    # Transfer.
+    fig, ax = _figure("Upload per frame" + suffix, "MiB")
+    ax.bar(frames, h["transfer_bytes"] / MIB, width=1.0, color="tab:green", label="uploaded")
+    if transfer_budget_bytes is not None:
+        ax.axhline(transfer_budget_bytes / MIB, color="0.3", ls="--", lw=1, label="budget")
+    _shade(ax, frames, h["load_fail_transfer"] > 0, "a load refused for transfer")
+    ax.legend(fontsize=8, loc="upper right")
+    save(fig, "transfer.png")
+
+    # Delivered error.
+    fig, ax = _figure("Delivered error" + suffix, "pixels")
+    ax.plot(frames, h["delivered_error_max_px"], color="tab:red", label="worst drawn cluster")
+    ax.plot(frames, h["delivered_error_mean_px"], color="tab:blue", label="mean over drawn clusters")
+    if "pixel_error" in h:
+        ax.plot(frames, h["pixel_error"], color="0.3", ls="--", lw=1, label="target")
+    ax.set_yscale("symlog", linthresh=1.0)  # linear below a pixel, logarithmic above
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper right")
+    save(fig, "error.png")
+
+    # Triangles.
+    fig, ax = _figure("Triangles" + suffix, "triangles")
+    ax.plot(frames, h["rendered_triangles"], color="tab:blue", label="rendered")
+    if "resident_triangles" in h:
+        ax.plot(frames, h["resident_triangles"], color="tab:gray", lw=1, label="resident")
+    _shade(ax, frames, h["forced_clusters"] > 0, "coarser stand-ins drawn (missing detail)")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="upper left")
+    save(fig, "triangles.png")
+    return written

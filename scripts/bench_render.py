@@ -1,0 +1,182 @@
+"""Benchmark the JAX rasteriser: a 960 x 540 picture of about a million triangles.
+
+    python scripts/bench_render.py               # measure on the default JAX backend
+    python scripts/bench_render.py --report      # only re-render docs/render.md
+
+Each run writes docs/render_<backend>.json; docs/render.md is rendered from every such file
+present, as the other benchmark pages are (the machine facts, the code version and the mixed
+runs warning come from bench_traversal and bench_streaming). The asset is the cached
+100k-triangle demo asset (.bench_cache/, shared with the other benchmarks).
+
+The scene: 16 unique copies of the asset on the traversal benchmark's grid, seen from the
+traversal benchmark's camera, with the all-resident cut at the pixel error that renders the
+nearest to (and at least) 1,000,000 triangles. Timed (median of --repeat runs, after one that
+compiles): the device pass alone (projection, rasterisation, shading factors; blocked until
+ready) and the whole `render_picture` call (gathering the triangles from the assets on the
+host, the device pass, colouring and the legend).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import jax  # noqa: E402
+
+import bench_streaming as bs  # noqa: E402  (machine facts)
+import bench_traversal as bt  # noqa: E402  (the asset cache, the grid, the camera, code version)
+import jaxstream as js  # noqa: E402
+from jaxstream import render as R  # noqa: E402
+
+TARGET_S = 2.0  # the issue's target on the development CPU: 960 x 540, 1M triangles
+WIDTH, HEIGHT = 960, 540
+
+
+def frame_setup(target_triangles: int):
+    big = bt.asset("demo100k", 100_000)
+    scene = bt.grid_scene([big] * 16, 16, 2.2 * 1.45)
+    cam = bt.camera_for(scene).replace(width=WIDTH, height=HEIGHT)
+    best = None
+    for pe in (4.0, 2.0, 1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.08):
+        rl = js.render_preloaded(scene, cam, pe)
+        tris = int(rl.stats["rendered_triangles"])
+        if tris >= target_triangles:
+            best = (pe, rl, tris)
+            break
+        best = (pe, rl, tris)
+    return scene, cam, best
+
+
+def timed(fn, repeat: int) -> list[float]:
+    out = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def run(args) -> dict:
+    scene, cam, (pe, rl, tris) = frame_setup(args.triangles)
+    print(f"frame: pixel error {pe}, {len(rl):,} clusters, {tris:,} triangles")
+    tables = R._tables(scene)
+    tri_v, tri_item = tables.gather(rl.instance_ids, rl.cluster_ids, scene)
+    cap = R._padded(tri_v.shape[0])
+    tv = np.zeros((cap, 3), np.int32)
+    tv[: len(tri_v)] = tri_v
+    ti = np.zeros(cap, np.int32)
+    ti[: len(tri_v)] = rl.instance_ids[tri_item]
+    valid = np.arange(cap) < len(tri_v)
+    verts = jax.device_put(tables.vertices)
+    transforms = jax.device_put(np.asarray(scene.instance_transforms, np.float32))
+    dev = [jax.device_put(x) for x in (tv, ti, valid)]
+    rows = R.camera_rows(cam)
+
+    def device_pass():
+        out = R._raster(verts, *dev, transforms, rows, np.float32(cam.near), np.int32(0),
+                        width=WIDTH, height=HEIGHT, cull=args.cull, chunk=args.chunk)  # fmt: skip
+        jax.block_until_ready(out)
+        return out
+
+    t = time.perf_counter()
+    ids, _, stats = device_pass()
+    compile_s = time.perf_counter() - t
+    stats = {k: int(v) for k, v in jax.device_get(stats).items()}
+    device = timed(device_pass, args.repeat)
+    whole_call = lambda: R.render_picture(scene, cam, rl, mode="lod", pixel_error=pe, cull_backfaces=args.cull,  # noqa: E731
+                                          chunk=args.chunk)  # fmt: skip
+    whole_call()
+    whole = timed(whole_call, args.repeat)
+    picture = whole_call()
+    if args.image:
+        R.save_png(args.image, picture.image)
+    info = bs.machine()
+    info.update(width=WIDTH, height=HEIGHT, repeat=args.repeat, chunk=args.chunk, cull_backfaces=args.cull)
+    return {
+        "info": info,
+        "frame": {"pixel_error": pe, "clusters": len(rl), "triangles": tris, "capacity": cap,
+                  "covered_pixels": int((np.asarray(ids) >= 0).sum()), **stats},  # fmt: skip
+        "compile_s": compile_s,
+        "device_s": device,
+        "render_picture_s": whole,
+    }
+
+
+def _section(r: dict) -> list[str]:
+    i, f = r["info"], r["frame"]
+    dev, whole = float(np.median(r["device_s"])), float(np.median(r["render_picture_s"]))
+    out = [
+        f"## {i['backend'].upper()}: {i['device_kind']} ({i['cpu']}, {i['cores']} cores), jax {i['jax']}, code {i['code']}, {i['date']}",
+        "",
+        f"Frame: {f['triangles']:,} triangles in {f['clusters']:,} clusters (pixel error {f['pixel_error']:g}, "
+        f"capacity {f['capacity']:,}), {i['width']} x {i['height']} pixels, "
+        f"{'back faces culled' if i['cull_backfaces'] else 'both faces drawn'}; "
+        f"{f['samples']:,} box samples, {f['drawn']:,} triangles sampled, {f['covered_pixels']:,} pixels covered; "
+        f"not drawn: {f['outside']:,} outside the view, {f['dropped_near']:,} crossing the near distance, "
+        f"{f['dropped_guard_band']:,} past the guard band, {f['dropped_degenerate']:,} of zero area.",
+        "",
+        "| what | median s | runs (s) |",
+        "|---|---:|---|",
+        f"| device pass (project, rasterise, shade) | {dev:.3f} | {', '.join(f'{x:.3f}' for x in r['device_s'])} |",
+        f"| `render_picture` (gather on the host, device pass, colours, legend) | {whole:.3f} | "
+        f"{', '.join(f'{x:.3f}' for x in r['render_picture_s'])} |",
+        f"| first call (compiling included) | {r['compile_s']:.2f} | |",
+        "",
+    ]
+    if i["backend"] == "cpu":
+        ok = whole <= TARGET_S
+        out += [f"Target: a 960 x 540 picture of 1M triangles in at most {TARGET_S:g} s on the development CPU: "
+                f"**{'met' if ok else 'missed'}** ({whole:.2f} s for the whole call).", ""]  # fmt: skip
+    return out
+
+
+def render(docs: Path) -> str:
+    runs = [json.loads(p.read_text()) for p in sorted(docs.glob("render_*.json"))]
+    out = [
+        "# Render benchmark",
+        "",
+        "Written by `scripts/bench_render.py` (`--report` re-renders it from the `docs/render_*.json` present). "
+        "It times the JAX rasteriser of `jaxstream.runtime.raster` ([pictures.md](pictures.md) states its rules "
+        "and the colour modes) on one 960 x 540 frame of about a million triangles: 16 unique copies "
+        "of the 100k-triangle demo asset on the traversal benchmark's grid, from its camera, with the "
+        "all-resident cut at the pixel error that renders at least 1M triangles. The device pass is timed "
+        "alone (blocked until ready) and inside the whole `render_picture` call.",
+        "",
+    ]
+    out += bt.mixed_runs_note(runs)
+    for r in runs:
+        out += _section(r)
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--triangles", type=int, default=1_000_000, help="triangles to render, at least (default 1000000)")
+    p.add_argument("--repeat", type=int, default=3, help="timed runs after the compiling one (default 3)")
+    p.add_argument("--chunk", type=int, default=1 << 16, help="samples per rasteriser step (default 65536)")
+    p.add_argument("--cull", action="store_true", help="cull back faces")
+    p.add_argument("--image", help="also save the benchmark's picture (LoD colours) as this PNG")
+    p.add_argument("--docs", default=str(ROOT / "docs"))
+    p.add_argument("--report", action="store_true", help="only render docs/render.md from the JSON files")
+    args = p.parse_args()
+    docs = Path(args.docs)
+    if not args.report:
+        result = run(args)
+        target = docs / f"render_{result['info']['backend']}.json"
+        target.write_text(json.dumps(result, indent=1))
+        print("wrote", target)
+    (docs / "render.md").write_text(render(docs))
+    print("wrote", docs / "render.md")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""The command line's pictures, plots and house-keeping: render, replay --plots and
+--frames-png, the summary's notes, info, --version and `python -m jaxstream`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxstream import __version__
+from jaxstream.cli import _geometry_mb, _parser, main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--frames", "8", "--height", "180", "--width", "320", "--picture-scale", "0.5", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def asset_file(tmp_path_factory):
+    from jaxstream.lod import build_lod
+    from jaxstream.lod.assetio import save_asset
+    from jaxstream.lod.procedural import demo_mesh
+
+    path = tmp_path_factory.mktemp("asset") / "small.lod.npz"
+    save_asset(build_lod(*demo_mesh(2_000)), path)
+    return str(path)
+
+
+def _png(path):
+    Image = pytest.importorskip("PIL.Image")
+    return np.asarray(Image.open(path))
+
+
+def test_version_info_and_python_m(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"jaxstream {__version__}"
+    run = subprocess.run([sys.executable, "-m", "jaxstream", "--version"], cwd=ROOT, capture_output=True, text=True)
+    assert run.returncode == 0 and run.stdout.strip() == f"jaxstream {__version__}"
+    assert main(["info"]) == 0
+    out = capsys.readouterr().out
+    assert f"jaxstream {__version__}" in out and "backend: cpu" in out and "device 0:" in out
+    assert "plots: yes" in out or "pip install 'jaxstream[plots]'" in out
+
+
+def test_every_option_has_help_and_defaults_show():
+    parser = _parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    for name, p in sub.choices.items():
+        for action in p._actions:
+            if action.option_strings and action.dest != "help":
+                assert action.help, f"{name} {action.option_strings[0]} has no help text"
+        text = p.format_help()
+        if name in ("replay", "render"):
+            assert "(default: 32.0)" in text and "MiB" in text  # the transfer budget: unit and default
+    # The demo scene gets a budget that binds; files get the sample's.
+    args = parser.parse_args(["replay"])
+    assert _geometry_mb(args) == 16.0
+    assert _geometry_mb(parser.parse_args(["replay", "mesh.obj"])) == 2048.0
+
+
+def test_bad_picture_options_fail_before_the_scene(tmp_path, capsys):
+    missing = str(tmp_path / "no-such-scene.obj")
+    for argv, message in [
+        (["replay", missing, "--frames-png", "every:0"], "--frames-png takes every:N"),
+        (["replay", missing, "--frames-png", "each:3"], "--frames-png takes every:N"),
+        (["replay", missing, "--frames-mode", "shiny"], "--mode 'shiny'"),
+        (["render", missing, "--mode", "lod,shiny"], "--mode 'lod,shiny'"),
+        (["render", missing, "--frame", "9", "--frames", "5"], "--frame 9 is not a frame of the replay"),
+        (["render", missing, "--picture-scale", "0"], "--picture-scale must lie in"),
+    ]:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and "no-such-scene" not in err and err.count("\n") == 1, err
+
+
+def test_render_writes_pictures_of_a_streamed_and_a_preloaded_frame(asset_file, tmp_path, capsys):
+    out = tmp_path / "pics"
+    assert main(["render", asset_file, "--frame", "5", "--out", str(out), "--mode", "lod,residency",
+                 "--geometry-mb", "0.05", *SMALL]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert "frame 5" in text and "backend cpu" in text
+    for mode in ("lod", "residency"):
+        image = _png(out / f"frame_0005_{mode}.png")
+        assert image.shape == (90, 160, 3)
+        assert len(np.unique(image.reshape(-1, 3), axis=0)) > 20, "a shaded mesh, not a flat fill"
+    assert main(["render", asset_file, "--frame", "5", "--out", str(out), "--preloaded", "--mode", "all", *SMALL]) == 0
+    capsys.readouterr()
+    for mode in ("lod", "cluster", "group", "instance", "residency", "error"):
+        assert _png(out / f"frame_0005_{mode}_preloaded.png").shape == (90, 160, 3)
+
+
+def test_replay_plots_flip_book_and_notes(asset_file, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "run"
+    assert main(["replay", asset_file, "--out", str(out), "--frames-png", "every:3", "--geometry-mb", "0.05",
+                 *SMALL]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    plots = [Path(p).name for p in summary["outputs"]["plots"]]
+    assert plots == ["memory.png", "loads.png", "transfer.png", "error.png", "triangles.png"]
+    for name in plots:
+        assert _png(out / name).shape[2] in (3, 4)
+    pictures = sorted(Path(p).name for p in summary["outputs"]["pictures"])
+    assert pictures == ["frame_0000_lod.png", "frame_0003_lod.png", "frame_0006_lod.png", "frame_0007_lod.png",
+                        "frames.gif"]  # fmt: skip
+    # The summary ends with where the plots and pictures are.
+    tail = text.strip().splitlines()[-4:]
+    assert any(line.startswith("plots: memory.png") for line in tail) and any(line.startswith("pictures:") for line in tail)
+    assert any("Requests repeat while a load is in flight" in n for n in summary["notes"])
+    frames = json.loads((out / "frames.json").read_text())
+    assert summary["loads requested"] == sum(frames["loads_requested"]) > summary["loads served"]
+
+    # A transfer budget below every group: nothing loads, and the summary says why.
+    assert main(["replay", asset_file, "--out", str(out), "--transfer-mb", "0.001", "--no-plots", *SMALL]) == 0
+    text = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["loads served"] == 0 and summary["load failures"]["transfer"] > 0
+    assert "No load can happen: the transfer budget" in text and "plots: none (--no-plots)" in text
