@@ -155,16 +155,23 @@ def _tables(scene) -> _Tables:
 
 
 def _padded(n: int) -> int:
-    """Triangle capacity for n triangles: a power of two of at least 2^14 (few compiles)."""
-    return max(1 << 14, 1 << max(0, int(n - 1).bit_length()))
+    """Triangle capacity for n triangles: at least 2^14, rounded up to one of 8 steps per
+    power of two (at most 12.5% padding, few compiles)."""
+    n = max(int(n), 1 << 14)
+    step = 1 << max(0, n.bit_length() - 4)
+    return -(-n // step) * step
 
 
 @partial(jax.jit, static_argnames=("width", "height", "cull", "chunk"))
 def _raster(vertices, tri_v, tri_inst, valid, transforms, cam, near, zero, width, height, cull, chunk):
     """Triangles (vertex ids, instance) to the id buffer and per-triangle shading, on the device."""
     p = vertices[tri_v]  # (T, 3, 3) object space
-    t = transforms[tri_inst]  # (T, 3, 4)
-    world = jnp.einsum("tij,tkj->tki", t[:, :, :3], p) + t[:, None, :, 3]
+    t = transforms[tri_inst][:, None]  # (T, 1, 3, 4)
+    # Elementwise, not a batched matrix product (XLA:CPU runs a million 3x3 products slowly).
+    world = jnp.stack(
+        [((t[..., r, 0] * p[..., 0] + t[..., r, 1] * p[..., 1]) + t[..., r, 2] * p[..., 2]) + t[..., r, 3] for r in range(3)],
+        axis=-1,
+    )
     eye, right, up, forward, k = cam[0], cam[1], cam[2], cam[3], cam[4, 0]
     xy, w = project(world, eye, right, up, forward, k, width, height, zero)
     ids, depth, stats = rasterize(xy, w, valid, near, zero, width, height, cull, chunk)

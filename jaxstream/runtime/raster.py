@@ -45,7 +45,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .metric import exact_product
-from .traversal import exclusive_cumsum
 
 __all__ = ["rasterize", "subpixel_bits", "guard_band", "project", "RASTER_DROP_REASONS", "MAX_RASTER_SIDE"]
 
@@ -138,21 +137,28 @@ def rasterize(
     i32, f32 = jnp.int32, jnp.float32
     x, y = xy[..., 0], xy[..., 1]
 
-    near_ok = jnp.all(w >= near, axis=1)
-    behind = jnp.all(w < near, axis=1)
-    in_band = jnp.all((x >= -G) & (x <= W + G) & (y >= -G) & (y <= H + G), axis=1)  # NaN fails
-    off_screen = (jnp.max(x, 1) < 0) | (jnp.min(x, 1) > W) | (jnp.max(y, 1) < 0) | (jnp.min(y, 1) > H)
+    # Structure of arrays: one (T,) column per coordinate.
+    xs = [x[:, k] for k in range(3)]
+    ys = [y[:, k] for k in range(3)]
+    ws = [w[:, k] for k in range(3)]
+    near_ok = (ws[0] >= near) & (ws[1] >= near) & (ws[2] >= near)
+    behind = (ws[0] < near) & (ws[1] < near) & (ws[2] < near)
+    in_band = jnp.ones(T, bool)
+    for k in range(3):
+        in_band &= (xs[k] >= -G) & (xs[k] <= W + G) & (ys[k] >= -G) & (ys[k] <= H + G)  # NaN fails
+    xmin, xmax = jnp.minimum(jnp.minimum(xs[0], xs[1]), xs[2]), jnp.maximum(jnp.maximum(xs[0], xs[1]), xs[2])
+    ymin, ymax = jnp.minimum(jnp.minimum(ys[0], ys[1]), ys[2]), jnp.maximum(jnp.maximum(ys[0], ys[1]), ys[2])
+    off_screen = (xmax < 0) | (xmin > W) | (ymax < 0) | (ymin > H)
     live = valid & near_ok & in_band
-    X = jnp.where(live[:, None], jnp.round(x * f32(S)), 0.0).astype(i32)
-    Y = jnp.where(live[:, None], jnp.round(y * f32(S)), 0.0).astype(i32)
-    area = _edge(X[:, 0], Y[:, 0], X[:, 1], Y[:, 1], X[:, 2], Y[:, 2])
+    X = [jnp.where(live, jnp.round(v * f32(S)), 0.0).astype(i32) for v in xs]
+    Y = [jnp.where(live, jnp.round(v * f32(S)), 0.0).astype(i32) for v in ys]
+    area = _edge(X[0], Y[0], X[1], Y[1], X[2], Y[2])
     back = area < 0
     # Both faces: a clockwise triangle is drawn as (v0, v2, v1).
     flip = back & (not cull_backfaces)
-    order = jnp.where(flip[:, None], jnp.array([0, 2, 1], i32), jnp.array([0, 1, 2], i32))
-    X = jnp.take_along_axis(X, order, axis=1)
-    Y = jnp.take_along_axis(Y, order, axis=1)
-    ww = jnp.take_along_axis(w, order, axis=1)
+    X[1], X[2] = jnp.where(flip, X[2], X[1]), jnp.where(flip, X[1], X[2])
+    Y[1], Y[2] = jnp.where(flip, Y[2], Y[1]), jnp.where(flip, Y[1], Y[2])
+    ws[1], ws[2] = jnp.where(flip, ws[2], ws[1]), jnp.where(flip, ws[1], ws[2])
     area = jnp.abs(area)
     degenerate = live & (area == 0)
     culled = live & back & cull_backfaces
@@ -165,62 +171,77 @@ def rasterize(
     def hi(v, n):
         return jnp.clip((v - half) // S, None, n - 1)  # floor((v - S/2) / S), at most n - 1
 
-    x0, x1 = lo(X.min(axis=1)), hi(X.max(axis=1), W)
-    y0, y1 = lo(Y.min(axis=1)), hi(Y.max(axis=1), H)
+    x0 = lo(jnp.minimum(jnp.minimum(X[0], X[1]), X[2]))
+    x1 = hi(jnp.maximum(jnp.maximum(X[0], X[1]), X[2]), W)
+    y0 = lo(jnp.minimum(jnp.minimum(Y[0], Y[1]), Y[2]))
+    y1 = hi(jnp.maximum(jnp.maximum(Y[0], Y[1]), Y[2]), H)
     bw = jnp.maximum(x1 - x0 + 1, 0)
     bh = jnp.maximum(y1 - y0 + 1, 0)
     n = jnp.where(draw, bw * bh, 0)
-    room = jax.lax.associative_scan(jnp.add, n.astype(f32)) <= f32(_MAX_SAMPLES)  # never wraps int32
+    # NOTE: `lax.cumsum`, not `associative_scan`, for the per-triangle prefix sums: XLA:CPU
+    # fused the whole triangle setup into every level of the associative scan and recomputed
+    # it there (measured: the setup took 6x longer).
+    room = jax.lax.cumsum(n.astype(f32)) <= f32(_MAX_SAMPLES)  # never wraps int32
     overflow = draw & ~room
     n = jnp.where(room, n, 0)
-    start = exclusive_cumsum(n)
-    end = start + n
+    start = jax.lax.cumsum(n) - n
     total = jnp.sum(n, dtype=i32)
 
-    tl = jnp.stack(
-        [
-            _top_left(X[:, 1], Y[:, 1], X[:, 2], Y[:, 2]),
-            _top_left(X[:, 2], Y[:, 2], X[:, 0], Y[:, 0]),
-            _top_left(X[:, 0], Y[:, 0], X[:, 1], Y[:, 1]),
-        ],
-        axis=1,
-    ).astype(i32)
-    inv_w = f32(1.0) / jnp.where(draw[:, None], ww, f32(1.0))
-    inv_area = f32(1.0) / jnp.maximum(area, 1).astype(f32)
-    bits = lambda v: jax.lax.bitcast_convert_type(v, i32)  # noqa: E731
-    # One row per triangle, gathered once per sample.
-    table = jnp.concatenate(
-        [X, Y, tl, x0[:, None], y0[:, None], jnp.maximum(bw, 1)[:, None], start[:, None], bits(inv_w), bits(inv_area)[:, None]],
-        axis=1,
-    )
     M = int(chunk)
     lane = jnp.arange(M, dtype=i32)
     pixels = W * H
+    # The triangles that own samples, compacted in order (each owns at least one, so at most M
+    # of them start inside a chunk of M samples), then a chunk of empty rows. One packed row
+    # per owner (coordinates fit 16 bits: |X|, |Y| < 2^15), gathered once per sample.
+    own = n > 0
+    own_count = jnp.sum(own, dtype=i32)
+    slot = jnp.where(own, jax.lax.cumsum(own.astype(i32)) - 1, T + M)
+    tl = _top_left(X[1], Y[1], X[2], Y[2]) | (_top_left(X[2], Y[2], X[0], Y[0]) << 1) | (_top_left(X[0], Y[0], X[1], Y[1]) << 2)
+    inv_w = [f32(1.0) / jnp.where(draw, v, f32(1.0)) for v in ws]
+    inv_area = f32(1.0) / jnp.maximum(area, 1).astype(f32)
+    bits = lambda v: jax.lax.bitcast_convert_type(v, i32)  # noqa: E731
+    pack = lambda lo16, hi16: (lo16 & 0xFFFF) | (hi16 << 16)  # noqa: E731
+    cols = [pack(X[k], Y[k]) for k in range(3)] + [
+        pack(x0, y0), pack(jnp.maximum(bw, 1), tl.astype(i32)), start, *[bits(v) for v in inv_w], bits(inv_area),
+        jnp.arange(T, dtype=i32),
+    ]  # fmt: skip
+    table = jnp.zeros((T + M, len(cols)), i32).at[slot].set(jnp.stack(cols, 1), mode="drop")
+    # Rows past the owners start beyond every sample (the binary search never stops there).
+    own_start = jnp.where(jnp.arange(T + M, dtype=i32) < own_count, table[:, 5], _MAX_SAMPLES + M)
 
     def samples(base):
-        """The chunk of samples [base, base + M): pixel index (or `pixels`) and depth bits."""
+        """The chunk of samples [base, base + M): pixel index (or `pixels`), depth bits and
+        triangle. Each sample's owner: the one holding `base` (one binary search), then a
+        count of the owners starting between it and the sample (a scatter of the next M
+        owners' starts and a prefix sum), not a search per sample."""
         j = base + lane
-        t = jnp.minimum(jnp.searchsorted(end, j, side="right").astype(i32), T - 1)
-        r = table[t]
-        local = j - r[:, 12]
-        px = r[:, 9] + local % r[:, 11]
-        py = r[:, 10] + local // r[:, 11]
+        first = jnp.maximum(jnp.searchsorted(own_start, base, side="right").astype(i32) - 1, 0)
+        first = jnp.minimum(first, jnp.maximum(own_count - 1, 0))
+        nxt = jax.lax.dynamic_slice(own_start, (first + 1,), (M,)) - base
+        marks = jnp.zeros(M, i32).at[jnp.where((nxt > 0) & (nxt < M), nxt, M)].add(1, mode="drop")
+        r = table[jnp.minimum(first + jax.lax.associative_scan(jnp.add, marks), T + M - 1)]
+        local = j - r[:, 5]
+        bw_ = r[:, 4] & 0xFFFF
+        px = (r[:, 3] << 16 >> 16) + local % bw_
+        py = (r[:, 3] >> 16) + local // bw_
         cx, cy = px * S + half, py * S + half
-        X0, X1, X2, Y0, Y1, Y2 = r[:, 0], r[:, 1], r[:, 2], r[:, 3], r[:, 4], r[:, 5]
+        X0, X1, X2 = (r[:, k] << 16 >> 16 for k in range(3))
+        Y0, Y1, Y2 = (r[:, k] >> 16 for k in range(3))
         e0 = _edge(X1, Y1, X2, Y2, cx, cy)
         e1 = _edge(X2, Y2, X0, Y0, cx, cy)
         e2 = _edge(X0, Y0, X1, Y1, cx, cy)
+        tlb = r[:, 4] >> 16
 
         def cov(e, k):
-            return (e > 0) | ((e == 0) & (r[:, 6 + k] == 1))
+            return (e > 0) | ((e == 0) & (((tlb >> k) & 1) == 1))
 
         inside = (j < total) & cov(e0, 0) & cov(e1, 1) & cov(e2, 2)
         fl = lambda v: jax.lax.bitcast_convert_type(v, f32)  # noqa: E731
         m = lambda a, c: exact_product(a, c, zero)  # noqa: E731
-        iw0, iw1, iw2, ia = fl(r[:, 13]), fl(r[:, 14]), fl(r[:, 15]), fl(r[:, 16])
+        iw0, iw1, iw2, ia = fl(r[:, 6]), fl(r[:, 7]), fl(r[:, 8]), fl(r[:, 9])
         depth = m((m(e0.astype(f32), iw0) + m(e1.astype(f32), iw1)) + m(e2.astype(f32), iw2), ia)
         pix = jnp.where(inside, py * W + px, pixels)
-        return pix, bits(depth), t
+        return pix, bits(depth), r[:, 10]
 
     def sweep(body, init):
         def step(c):
