@@ -354,15 +354,34 @@ def test_cache_miss_then_hit(mesh_file, builds):
     assert sorted(p.name for p in mesh_file.parent.iterdir()) == ["demo.ply", "demo.ply.lod.npz"]
 
 
+def test_cache_is_keyed_by_the_config_side_by_side(mesh_file, builds):
+    first = build_lod_file(mesh_file)
+    default_cache = mesh_file.with_name("demo.ply.lod.npz")
+    before = default_cache.read_bytes()
+    small = LodConfig(cluster_triangles=64)
+    other = build_lod_file(mesh_file, config=small)
+    (small_cache,) = cache_paths(mesh_file, config=small)[:1]
+    assert small_cache.name == f"demo.ply.cfg-{small.digest()[:10]}.lod.npz"
+    assert other.build_info["cache"] == "miss" and other.build_info["cache_path"] == str(small_cache)
+    assert len(builds) == 2 and other.config == small
+    assert default_cache.read_bytes() == before, "the first config's cache is never overwritten"
+    assert build_lod_file(mesh_file, config=small).build_info["cache"] == "hit"
+    assert build_lod_file(mesh_file, config=LodConfig(cluster_triangles=64, processes=2)).build_info["cache"] == "hit"
+    assert build_lod_file(mesh_file).build_info["cache"] == "hit"
+    assert len(builds) == 2
+    assert first.config == LodConfig()
+
+
 def test_cache_stale_config_is_rebuilt_and_replaced(mesh_file, builds):
+    # A file at a config's name that holds another config's build (copied there by hand).
     build_lod_file(mesh_file)
     small = LodConfig(cluster_triangles=64)
+    small_cache = cache_paths(mesh_file, config=small)[0]
+    small_cache.write_bytes(mesh_file.with_name("demo.ply.lod.npz").read_bytes())
     other = build_lod_file(mesh_file, config=small)
     assert other.build_info["cache"] == "stale" and "cluster_triangles" in other.build_info["cache_problem"]
     assert len(builds) == 2 and other.config == small
     assert build_lod_file(mesh_file, config=small).build_info["cache"] == "hit"
-    assert build_lod_file(mesh_file, config=LodConfig(cluster_triangles=64, processes=2)).build_info["cache"] == "hit"
-    assert len(builds) == 2
 
 
 def test_cache_stale_mesh_is_rebuilt(mesh_file, builds):
