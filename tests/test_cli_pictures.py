@@ -120,3 +120,35 @@ def test_replay_plots_flip_book_and_notes(asset_file, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["loads served"] == 0 and summary["load failures"]["transfer"] > 0
     assert "No load can happen: the transfer budget" in text and "plots: none (--no-plots)" in text
+
+
+def test_streamed_residency_matches_the_device(asset_file):
+    """Streamer.render's residency: the host's recount of forced stand-ins (the traversal's
+    own test on the frame's residency) is the device's `forced_clusters` of the frame, and
+    the clusters of groups loaded this frame show. The CLI's streaming config, so the
+    compiled frame is the one the commands above used."""
+    import jax
+
+    import jaxstream as js
+    from jaxstream import cli
+    from jaxstream.render import FrameResidency, render_picture
+
+    args = _parser().parse_args(["replay", asset_file, "--geometry-mb", "0.05", *SMALL])
+    scene = cli._load_scene(asset_file)
+    cams = cli._scene_path(scene).cameras(args.frames, height=args.height, width=args.width)
+    st = js.Streamer(scene, cli._streaming_config(args))
+    forced_seen = loaded_seen = False
+    for cam in cams:
+        s = st.step(cam)
+        address, pe, task = jax.device_get((st.state.address, st.host.pixel_error, st._last_task))
+        threshold = float(np.float32(cam.threshold(1.0)) * np.float32(pe))
+        residency = FrameResidency(address >= 0, task.load_group[: int(task.load_count)], threshold)
+        pic = render_picture(scene, cam, st.rendered(), mode="residency", width=160, height=90, residency=residency,
+                             title=f"frame {s['frame']}, colour: residency")  # fmt: skip
+        counts = {label.split(":")[0]: int(label.split(": ")[1].split()[0].replace(",", "")) for label, _ in pic.legend}
+        assert counts["forced stand-in"] == s["forced_clusters"]
+        assert sum(counts.values()) == len(st.rendered())
+        forced_seen |= counts["forced stand-in"] > 0
+        loaded_seen |= counts["loaded this frame"] > 0
+        assert np.array_equal(st.render("residency", width=160, height=90), pic.image)
+    assert forced_seen and loaded_seen

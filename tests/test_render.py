@@ -128,34 +128,15 @@ def test_a_frame_matches_the_oracle_end_to_end(small_scene):
     assert np.mean((pic.item >= 0) != covered) < 0.01
 
 
-def test_colour_modes_and_streamed_residency(small_scene, tmp_path):
+def test_colour_modes(small_scene):
     cams = small_scene.default_path.cameras(36, width=160, height=90)
-    config = js.StreamingConfig(max_groups=512, runtime=js.RuntimeConfig(max_traversal_items=1 << 12,
-                                                                          max_render_clusters=1 << 12))  # fmt: skip
-    st = js.Streamer(small_scene, config, config.budgets(geometry_bytes=60_000))
-    forced_seen = loaded_seen = False
-    for f, cam in enumerate(cams):
-        s = st.step(cam)
-        if f % 6 != 5:
-            continue
-        pic = st.render("residency", width=80, height=45)
-        assert pic.shape == (45, 80, 3) and pic.dtype == np.uint8
-        from jaxstream.render import render_streamer  # noqa: F401  (the method's engine)
-
-        detail = render_picture(small_scene, cam, st.rendered(), mode="residency", width=80, height=45,
-                                residency=_residency(st), legend=True)  # fmt: skip
-        counts = {label.split(":")[0]: int(label.split(": ")[1].split()[0].replace(",", "")) for label, _ in detail.legend}
-        # The host's recount of forced stand-ins is the device's count of the frame.
-        assert counts["forced stand-in"] == s["forced_clusters"]
-        forced_seen |= counts["forced stand-in"] > 0
-        loaded_seen |= counts["loaded this frame"] > 0
-        assert sum(counts.values()) == len(st.rendered())
-    assert forced_seen and loaded_seen
     cam = cams[20]
     for mode in COLOUR_MODES:
         pic = render_picture(small_scene, cam, mode=mode, width=80, height=45)
         assert pic.image.shape == (45, 80, 3) and (pic.item >= 0).sum() > 50
         assert pic.legend
+        if mode == "residency":  # all resident: every cluster grey
+            assert pic.legend[0][0].startswith(f"resident: {pic.stats['clusters']:,} clusters")
     err = render_picture(small_scene, cam, mode="error", width=80, height=45, legend=False)
     worst = float(err.legend[-1][0].split(": ")[1].split()[0])
     assert worst == pytest.approx(js.render_preloaded(small_scene, cam).stats["delivered_error_max_px"], abs=0.01)
@@ -164,17 +145,17 @@ def test_colour_modes_and_streamed_residency(small_scene, tmp_path):
     levels = {int(small_scene.assets[small_scene.instance_geometry[i]].cluster_lod_level[c])
               for i, c in zip(rl.instance_ids, rl.cluster_ids)}  # fmt: skip
     assert [int(label.split()[1].rstrip(":")) for label, _ in lod.legend] == sorted(levels)
+    # Each pixel is its cluster's level colour, shaded (the same factor on every channel).
+    from jaxstream.render import LOD_PALETTE
+
+    level_of = np.array([small_scene.assets[small_scene.instance_geometry[i]].cluster_lod_level[c]
+                         for i, c in zip(rl.instance_ids, rl.cluster_ids)])  # fmt: skip
+    hit = lod.item >= 0
+    base = LOD_PALETTE[level_of[lod.item[hit]]]
+    k = np.argmax(base, axis=1)[:, None]
+    shade = np.take_along_axis(lod.image[hit].astype(np.float64), k, 1) / np.take_along_axis(base, k, 1)
+    assert np.all(np.abs(lod.image[hit] - base * shade) <= 1.5) and shade.min() > 0.25
     assert RESIDENCY_COLOURS["forced stand-in"] != RESIDENCY_COLOURS["resident"]
-
-
-def _residency(st):
-    import jax
-
-    from jaxstream.render import FrameResidency
-
-    address, pe, task = jax.device_get((st.state.address, st.host.pixel_error, st._last_task))
-    threshold = np.float32(st._last_camera.threshold(1.0)) * np.float32(pe)
-    return FrameResidency(address >= 0, task.load_group[: int(task.load_count)], float(threshold))
 
 
 def test_png_without_pillow(tmp_path, monkeypatch):
