@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -100,6 +101,7 @@ def run(args) -> dict:
     if args.image:
         R.save_png(args.image, picture.image)
     info = bs.machine()
+    info["load_average"] = round(os.getloadavg()[0], 2)  # others' work on a shared machine slows the runs
     info.update(width=WIDTH, height=HEIGHT, repeat=args.repeat, chunk=args.chunk, cull_backfaces=args.cull)
     return {
         "info": info,
@@ -132,6 +134,9 @@ def _section(r: dict) -> list[str]:
         f"| first call (compiling included) | {r['compile_s']:.2f} | |",
         "",
     ]
+    if "load_average" in i:
+        out += [f"Load average when the runs ended: {i['load_average']:g} on {i['cores']} cores"
+                + (" (the machine was shared: quieter runs are faster)." if i["load_average"] > 1 else "."), ""]
     if i["backend"] == "cpu":
         ok = whole <= TARGET_S
         out += [f"Target: a 960 x 540 picture of 1M triangles in at most {TARGET_S:g} s on the development CPU: "
