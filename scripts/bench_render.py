@@ -4,8 +4,8 @@
     python scripts/bench_render.py --report      # only re-render docs/render.md
 
 Each run writes docs/render_<backend>.json; docs/render.md is rendered from every such file
-present, as the other benchmark pages are (the machine facts, the code version and the mixed
-runs warning come from bench_traversal and bench_streaming). The asset is the cached
+present, through scripts/benchpage.py as the other benchmark pages are (the machine and code
+of a run, tables, the mixed-runs warning, saving and writing). The asset is the cached
 100k-triangle demo asset (.bench_cache/, shared with the other benchmarks).
 
 The scene: 16 unique copies of the asset on the traversal benchmark's grid, seen from the
@@ -19,7 +19,6 @@ host, the device pass, colouring and the legend).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -33,8 +32,8 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 import jax  # noqa: E402
 
-import bench_streaming as bs  # noqa: E402  (machine facts)
-import bench_traversal as bt  # noqa: E402  (the asset cache, the grid, the camera, code version)
+import bench_traversal as bt  # noqa: E402  (the asset cache, the grid, the camera)
+import benchpage as bp  # noqa: E402  (the page writer every benchmark shares)
 import jaxstream as js  # noqa: E402
 from jaxstream import render as R  # noqa: E402
 
@@ -100,7 +99,7 @@ def run(args) -> dict:
     picture = whole_call()
     if args.image:
         R.save_png(args.image, picture.image)
-    info = bs.machine()
+    info = bp.machine()
     info["load_average"] = round(os.getloadavg()[0], 2)  # others' work on a shared machine slows the runs
     info.update(width=WIDTH, height=HEIGHT, repeat=args.repeat, chunk=args.chunk, cull_backfaces=args.cull)
     return {
@@ -117,7 +116,7 @@ def _section(r: dict) -> list[str]:
     i, f = r["info"], r["frame"]
     dev, whole = float(np.median(r["device_s"])), float(np.median(r["render_picture_s"]))
     out = [
-        f"## {i['backend'].upper()}: {i['device_kind']} ({i['cpu']}, {i['cores']} cores), jax {i['jax']}, code {i['code']}, {i['date']}",
+        f"## {i['backend'].upper()}: {bp.machine_line(i)}",
         "",
         f"Frame: {f['triangles']:,} triangles in {f['clusters']:,} clusters (pixel error {f['pixel_error']:g}, "
         f"capacity {f['capacity']:,}), {i['width']} x {i['height']} pixels, "
@@ -126,14 +125,17 @@ def _section(r: dict) -> list[str]:
         f"not drawn: {f['outside']:,} outside the view, {f['dropped_near']:,} crossing the near distance, "
         f"{f['dropped_guard_band']:,} past the guard band, {f['dropped_degenerate']:,} of zero area.",
         "",
-        "| what | median s | runs (s) |",
-        "|---|---:|---|",
-        f"| device pass (project, rasterise, shade) | {dev:.3f} | {', '.join(f'{x:.3f}' for x in r['device_s'])} |",
-        f"| `render_picture` (gather on the host, device pass, colours, legend) | {whole:.3f} | "
-        f"{', '.join(f'{x:.3f}' for x in r['render_picture_s'])} |",
-        f"| first call (compiling included) | {r['compile_s']:.2f} | |",
-        "",
     ]
+    runs = lambda xs: ", ".join(f"{x:.3f}" for x in xs)  # noqa: E731
+    out += bp.md_table(
+        ["what", "median s", "runs (s)"],
+        [
+            ["device pass (project, rasterise, shade)", f"{dev:.3f}", runs(r["device_s"])],
+            ["`render_picture` (gather on the host, device pass, colours, legend)", f"{whole:.3f}", runs(r["render_picture_s"])],
+            ["first call (compiling included)", f"{r['compile_s']:.2f}", ""],
+        ],
+        right={1},
+    )
     if "load_average" in i:
         out += [f"Load average when the runs ended: {i['load_average']:g} on {i['cores']} cores"
                 + (" (the machine was shared: quieter runs are faster)." if i["load_average"] > 1 else "."), ""]
@@ -144,8 +146,8 @@ def _section(r: dict) -> list[str]:
     return out
 
 
-def render(docs: Path) -> str:
-    runs = [json.loads(p.read_text()) for p in sorted(docs.glob("render_*.json"))]
+def page(docs: Path) -> list[str]:
+    runs = bp.load_runs(docs, "render")
     out = [
         "# Render benchmark",
         "",
@@ -157,10 +159,10 @@ def render(docs: Path) -> str:
         "alone (blocked until ready) and inside the whole `render_picture` call.",
         "",
     ]
-    out += bt.mixed_runs_note(runs)
+    out += bp.mixed_runs_note(runs)
     for r in runs:
         out += _section(r)
-    return "\n".join(out) + "\n"
+    return out
 
 
 def main() -> None:
@@ -175,12 +177,8 @@ def main() -> None:
     args = p.parse_args()
     docs = Path(args.docs)
     if not args.report:
-        result = run(args)
-        target = docs / f"render_{result['info']['backend']}.json"
-        target.write_text(json.dumps(result, indent=1))
-        print("wrote", target)
-    (docs / "render.md").write_text(render(docs))
-    print("wrote", docs / "render.md")
+        print("wrote", bp.save_run(docs, "render", run(args)))
+    print("wrote", bp.write_page(docs, "render", page(docs)))
 
 
 if __name__ == "__main__":
