@@ -38,18 +38,18 @@ def plots_wanted(flag: bool | None) -> bool:
 def check_replay_options(args: argparse.Namespace) -> tuple[int | None, bool]:
     """replay's picture and plot options, checked before any long work: (every N, plots)."""
     every = frames_every(args.frames_png)
-    _check_modes(args.frames_mode)
+    _check_modes(args.frames_mode, "--frames-mode")
     _check_scale(args.picture_scale)
     return every, plots_wanted(args.plots)
 
 
-def _check_modes(text: str) -> list[str]:
+def _check_modes(text: str, option: str = "--mode") -> list[str]:
     from .render import COLOUR_MODES
 
     modes = list(COLOUR_MODES) if text == "all" else [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in modes if m not in COLOUR_MODES]
     if bad or not modes:
-        raise ValueError(f"--mode {text!r}: each mode must be one of {', '.join(COLOUR_MODES)} (or 'all')")
+        raise ValueError(f"{option} {text!r}: each mode must be one of {', '.join(COLOUR_MODES)} (or 'all')")
     return modes
 
 
@@ -102,7 +102,7 @@ def replay_with_pictures(scene, config, cams, args, every: int, out: Path):
     from .host.streamer import Streamer
     from .render import have_pillow, save_png
 
-    mode = _check_modes(args.frames_mode)[0]
+    mode = _check_modes(args.frames_mode, "--frames-mode")[0]
     scale = _check_scale(args.picture_scale)
     folder = out / "frames"
     folder.mkdir(parents=True, exist_ok=True)

@@ -67,7 +67,7 @@ def test_bad_picture_options_fail_before_the_scene(tmp_path, capsys):
     for argv, message in [
         (["replay", missing, "--frames-png", "every:0"], "--frames-png takes every:N"),
         (["replay", missing, "--frames-png", "each:3"], "--frames-png takes every:N"),
-        (["replay", missing, "--frames-mode", "shiny"], "--mode 'shiny'"),
+        (["replay", missing, "--frames-mode", "shiny"], "--frames-mode 'shiny'"),
         (["render", missing, "--mode", "lod,shiny"], "--mode 'lod,shiny'"),
         (["render", missing, "--frame", "9", "--frames", "5"], "--frame 9 is not a frame of the replay"),
         (["render", missing, "--picture-scale", "0"], "--picture-scale must lie in"),
