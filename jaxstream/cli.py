@@ -597,7 +597,7 @@ def _parser() -> argparse.ArgumentParser:
 
     from .sweep_cli import add_parser as add_sweep
 
-    add_sweep(sub, _path_options)
+    add_sweep(sub, _path_options, _build_options)
 
     pictures.add_render_command(sub, _Help)
 

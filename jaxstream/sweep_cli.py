@@ -59,7 +59,7 @@ def _ints(option: str, minimum: int):
     return parse
 
 
-def add_parser(sub, path_options) -> None:
+def add_parser(sub, path_options, build_options) -> None:
     s = sub.add_parser(
         "sweep",
         help="stream a camera path under a grid of pixel errors x budgets at once, each setting timed",
@@ -74,8 +74,9 @@ def add_parser(sub, path_options) -> None:
     s.add_argument("--out", default="jaxstream_out", help="folder for sweep.csv, sweep.json, accuracy.png (default jaxstream_out)")
     s.add_argument("--pixel-error", type=_floats("--pixel-error"), default=[0.25, 0.5, 1.0, 2.0, 4.0, 8.0],
                    help="target LoD errors in pixels, comma separated (default 0.25,0.5,1,2,4,8)")  # fmt: skip
-    s.add_argument("--geometry-mb", type=_floats("--geometry-mb"), default=[2048.0],
-                   help="geometry storage budgets in MiB, comma separated (default 2048)")  # fmt: skip
+    s.add_argument("--geometry-mb", type=_floats("--geometry-mb"), default=None,
+                   help="geometry storage budgets in MiB, comma separated (default 2048, the sample's; 16,2048 for "
+                   "the demo scene, whose 16 binds)")  # fmt: skip
     s.add_argument("--transfer-mb", type=_floats("--transfer-mb"), default=[32.0],
                    help="upload budgets per frame in MiB, comma separated (default 32)")  # fmt: skip
     s.add_argument("--max-loads", type=_ints("--max-loads", 1), default=[128],
@@ -85,6 +86,10 @@ def add_parser(sub, path_options) -> None:
     s.add_argument("--latency", type=int, default=2, help="frames between a request and the host reading it (default 2)")
     s.add_argument("--async-transfer", action="store_true", help="uploads take transfer-bandwidth time (default: off)")
     s.add_argument("--adaptive-error", action="store_true", help="raise the pixel error when memory runs short (default: off)")
+    s.add_argument("--task-model", choices=("slots", "queue"), default="slots",
+                   help="update tasks: the sample's 3 slots per kind (default), or a FIFO of 3")  # fmt: skip
+    s.add_argument("--request-order", choices=("chunks", "bfs"), default="chunks",
+                   help="load list order: the sample's warp chunks, modelled (default), or traversal order")  # fmt: skip
     s.add_argument("--culling", action="store_true", help="frustum culling, as the sample does by default (default: off)")
     s.add_argument("--ray-tracing", choices=("allocator", "compaction"),
                    help="also simulate ray tracing's CLAS memory with this scheme (default: raster only)")  # fmt: skip
@@ -97,19 +102,25 @@ def add_parser(sub, path_options) -> None:
     s.add_argument("--height", type=int, default=1080, help="viewport height in pixels (default 1080)")
     s.add_argument("--width", type=int, default=1920, help="viewport width in pixels (default 1920)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    build_options(s)
     s.set_defaults(run=_cmd_sweep)
 
 
 def _check(args) -> None:
-    """Everything that can be refused before the scene loads."""
+    """Everything that can be refused before the scene loads (and the demo's default budgets)."""
+    from .cli import DEMO_GEOMETRY_MB, SAMPLE_GEOMETRY_MB
+
+    if args.geometry_mb is None:
+        args.geometry_mb = [DEMO_GEOMETRY_MB, SAMPLE_GEOMETRY_MB] if args.scene is None else [SAMPLE_GEOMETRY_MB]
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
     if args.height < 1 or args.width < 1:
         raise ValueError(f"--height and --width must be >= 1, got {args.height} x {args.width}")
-    if not 1 <= args.latency <= 3:
-        raise ValueError(f"--latency {args.latency}: the sample's 3 request slots take 1 to 3 frames")
+    if args.latency < 1 or (args.task_model == "slots" and args.latency > 3):
+        raise ValueError(f"--latency {args.latency}: --task-model slots (the sample's 3 request slots) takes 1 to 3 "
+                         "frames; --task-model queue takes any latency >= 1")  # fmt: skip
     if args.ray_tracing and not (args.clas_mb >= 128 and args.clas_mb % 4 == 0):
         raise ValueError(f"--clas-mb must be a multiple of 4 (one allocator sector, MiB) and at least 128, got {args.clas_mb:g}")
     bad = [c for c in args.cut if not 0 < c < 1]
@@ -132,6 +143,8 @@ def _config(args):
         latency_frames=args.latency,
         async_transfer=args.async_transfer,
         adaptive_error=args.adaptive_error,
+        task_model=args.task_model,
+        request_order=args.request_order,
         culling=args.culling,
         runtime=RuntimeConfig(),
         ray_tracing=args.ray_tracing is not None,
@@ -211,7 +224,7 @@ def _plot(rows: list[dict], shown: list[dict], path: Path) -> str | None:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .cli import _chosen_path, _load_scene, _scene_path
+    from .cli import _chosen_path, _load_scene, _lod_config, _scene_path
 
     path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
     _check(args)
@@ -220,9 +233,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     from .analysis import table
     from .host.study import timed_sweep
-    from .lod import LodConfig
 
-    scene = _load_scene(args.scene)
+    scene = _load_scene(args.scene, _lod_config(args), demo_unique=True)
     path = path if path is not None else _scene_path(scene)
     for at in args.cut:
         path = path.cut(at, 0)
@@ -254,9 +266,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         "camera_cut_frames": cuts,
         "settings": len(settings),
         "backend": result.backend,
-        "lod_error_metric": LodConfig().error_metric,
+        "lod_error_metric": args.error_metric,
         "effects": {
             "latency_frames": args.latency,
+            "task_model": args.task_model,
+            "request_order": args.request_order,
             "async_transfer": args.async_transfer,
             "adaptive_error": args.adaptive_error,
             "culling": args.culling,
