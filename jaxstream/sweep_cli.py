@@ -70,7 +70,7 @@ def add_parser(sub, path_options, build_options) -> None:
     )
     s.add_argument("scene", nargs="?", help="mesh or scene file, or a saved .lod.npz asset (default: the demo scene)")
     path_options(s)
-    s.add_argument("--frames", type=int, default=240, help="frames of the camera path (default 240)")
+    s.add_argument("--frames", type=int, default=120, help="frames of the camera path (default 120: a grid of settings takes a while on a CPU)")
     s.add_argument("--out", default="jaxstream_out", help="folder for sweep.csv, sweep.json, accuracy.png (default jaxstream_out)")
     s.add_argument("--pixel-error", type=_floats("--pixel-error"), default=[0.25, 0.5, 1.0, 2.0, 4.0, 8.0],
                    help="target LoD errors in pixels, comma separated (default 0.25,0.5,1,2,4,8)")  # fmt: skip
