@@ -323,7 +323,7 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
         for budget, style in (("ample", "-"), ("tight", "--")):
             at = _rows_at(s, budget)
             pes = sorted(at)
-            err = [at[p]["error_p99_px"] for p in pes]
+            err = [at[p]["error_mean_px"] for p in pes]
             for ax, key in zip(axes, ("ms_per_frame", "resident_mib_peak")):
                 line = ax.plot([at[p][key] for p in pes], err, style, marker="o", ms=3,
                                label=f"{s['scene']}, {budget}")  # fmt: skip
@@ -332,10 +332,10 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel(label)
-        ax.set_ylabel("delivered error p99 (px, per-frame worst)")
+        ax.set_ylabel("delivered error, mean px (over frames and clusters)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=6)
-    fig.suptitle("Delivered error against time and memory, pixel error 0.25 (marked) to 16 px")
+    fig.suptitle("Mean delivered error against time and memory, pixel error 0.25 (marked) to 16 px")
     fig.tight_layout()
     fig.savefig(docs / "accuracy_pareto.png", dpi=100)
     plt.close(fig)
