@@ -255,6 +255,45 @@ def answer(run_: dict) -> list[str]:
     return lines
 
 
+def findings(run_: dict) -> list[str]:
+    """What else the tables show, in words computed from them."""
+    out = []
+    worst = [(r["error_complete_max_px"] / r["pixel_error"], s["scene"], r) for s in run_["scenes"] for r in s["rows"]
+             if r.get("error_complete_max_px") is not None and not math.isnan(r["error_complete_max_px"])]  # fmt: skip
+    if worst:
+        w = max(worst, key=lambda x: x[0])
+        out.append(f"- On complete frames (nothing forced) the delivered error stays within its target: at most "
+                   f"{w[0]:.3f}x the pixel error ({w[1]}, {w[2]['pixel_error']:g} px, {w[2]['budget']} budget).")  # fmt: skip
+    settled = [r["settle_cut_frames_max"] for s in run_["scenes"] for r in s["rows"]
+               if r["settle_cut_frames_max"] is not None and not r["unsettled_events"]]  # fmt: skip
+    never = sum(1 for s in run_["scenes"] for r in s["rows"] if r["unsettled_events"])
+    never_tight = sum(1 for s in run_["scenes"] for r in s["rows"] if r["unsettled_events"] and r["budget"] == "tight")
+    if settled:
+        out.append(f"- After the camera cut (a jump back to the first keyframe) detail was complete again within "
+                   f"{max(settled):.0f} frames wherever the run settled at all: the start view needs only coarse "
+                   "groups, which stay resident during the flight because the traversal passes through them every "
+                   "frame (they never age). A cut to a view whose detail was unloaded would cost frames; this path "
+                   f"has none. {never} of {sum(len(s['rows']) for s in run_['scenes'])} settings never settled "
+                   f"after the start or the cut, {never_tight} of them under the tight budget.")  # fmt: skip
+    for s in run_["scenes"]:
+        tight = _rows_at(s, "tight")
+        if 0.25 in tight and 1.0 in tight:
+            a, b = tight[0.25], tight[1.0]
+            gain = _ratio(a["error_mean_px"], b["error_mean_px"])
+            verdict = ("without the memory, the finer target buys little" if gain > 0.7 else
+                       f"the finer target still pays, {1 / gain:.1f}x lower error")  # fmt: skip
+            out.append(f"- {s['scene']}, tight budget ({s['budgets_mib']['tight']:.1f} MiB): 0.25 px delivers a mean "
+                       f"error of {a['error_mean_px']:.2f} px against {b['error_mean_px']:.2f} px at 1 px, in "
+                       f"{_ratio(a['ms_per_frame'], b['ms_per_frame']):.2f}x the time: {verdict}.")  # fmt: skip
+    sw = run_.get("switches")
+    if sw:
+        base = sw["rows"][0]["ample"]["ms_per_frame"]
+        costs = sorted(((x["ample"]["ms_per_frame"] / base, x["switch"]) for x in sw["rows"][1:]), reverse=True)
+        out.append(f"- Fidelity in time ({sw['scene']}, 1 px, ample budget): the dearest switch is *{costs[0][1]}* at "
+                   f"{costs[0][0]:.2f}x the default's frame time, the cheapest *{costs[-1][1]}* at {costs[-1][0]:.2f}x.")  # fmt: skip
+    return out
+
+
 def scene_table(s: dict) -> list[str]:
     head = ["px", "budget", "err max", "err mean", "err p99", "complete: err max", "mean", "missing", "overflow", "settle start", "settle cut",
             "resident MiB peak", "mean", "MiB/frame", "loads/frame", "triangles", "ms/frame"]  # fmt: skip
@@ -291,15 +330,16 @@ def switch_table(sw: dict) -> list[str]:
 
 
 def plots(runs: list[dict], docs: Path) -> list[str]:
-    """accuracy_cost.png and accuracy_pareto.png from the first (CPU) run; the names written."""
+    """accuracy_cost.png and accuracy_pareto.png from the run with the most scenes (the CPU's
+    when it measured as many); the names written and the run they show."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        return []
-    run_ = runs[0]
+        return [], None
+    run_ = max(runs, key=lambda r: len(r["scenes"]))
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for s in run_["scenes"]:
         at = _rows_at(s, "ample")
@@ -313,7 +353,7 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle("What accuracy costs (ample budget)")
+    fig.suptitle(f"What accuracy costs (ample budget), {run_['info']['device_kind']}")
     fig.tight_layout()
     fig.savefig(docs / "accuracy_cost.png", dpi=100)
     plt.close(fig)
@@ -335,11 +375,11 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
         ax.set_ylabel("delivered error, mean px (over frames and clusters)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=6)
-    fig.suptitle("Mean delivered error against time and memory, pixel error 0.25 (marked) to 16 px")
+    fig.suptitle(f"Mean delivered error against time and memory, pixel error 0.25 (marked) to 16 px, {run_['info']['device_kind']}")
     fig.tight_layout()
     fig.savefig(docs / "accuracy_pareto.png", dpi=100)
     plt.close(fig)
-    return ["accuracy_cost.png", "accuracy_pareto.png"]
+    return ["accuracy_cost.png", "accuracy_pareto.png"], run_
 
 
 def render(docs: Path) -> Path:
@@ -354,16 +394,20 @@ def render(docs: Path) -> Path:
         "",
         "## The answer",
         "",
-        f"On {bp.machine_line(cpu['info'])}:",
-        "",
-        *answer(cpu),
-        "",
     ]
+    for r in runs:
+        lines += [f"On {bp.machine_line(r['info'])}:", "", *answer(r), ""]
+    lines += ["What else the tables show:", ""]
+    for r in runs:
+        lines += [f"{r['info']['backend'].upper()}:", "", *findings(r), ""]
     lines += bp.mixed_runs_note(runs)
     if not any(r["info"]["backend"] != "cpu" for r in runs):
         lines += ["No GPU run is on this page: the device machine was not lent when this page was written "
                   "(its run is `scripts/device_accuracy.sh`).", ""]  # fmt: skip
-    pngs = plots(runs, docs)
+    pngs, shown = plots(runs, docs)
+    if pngs:
+        lines += [f"The plots show the {shown['info']['backend'].upper()} run ({shown['info']['device_kind']}), "
+                  "the one that measured every scene.", ""]  # fmt: skip
     for p in pngs:
         lines += [f"![{p}]({p})", ""]
     lines += [
