@@ -33,7 +33,15 @@ from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
 from ..scene.camera import Camera
 from .plan import FAIL_CAUSES, HostState, host_begin, init_host
-from .storage import check_storage
+from .invariants import (
+    FRAME_LIMIT,
+    INVARIANT_BITS,
+    StreamingError,
+    check_clas,
+    check_invariants,
+    describe_invariant_bits,
+    invariant_bits,
+)
 from .sharding import batch_call
 
 __all__ = [
@@ -51,10 +59,6 @@ __all__ = [
 
 # Any camera: an empty replay takes the shapes and dtypes of its inputs from it.
 _PROBE_CAMERA = Camera(eye=(0.0, 0.0, 1.0), target=(0.0, 0.0, 0.0))
-
-
-class StreamingError(RuntimeError):
-    """The device reported an error bit, or an invariant is broken."""
 
 
 @pytree_dataclass
@@ -93,10 +97,24 @@ def camera_inputs(camera, pixel_error=1.0, config: StreamingConfig | None = None
     )
 
 
+def check_pixel_error(pixel_error, owner: str = "pixel_error") -> None:
+    """A pixel error (one value or an array of them) must be finite and >= 0 (0: the finest
+    detail everywhere). Raises ValueError naming `owner`."""
+    try:
+        v = np.asarray(pixel_error, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner} must be a number >= 0, got {pixel_error!r}") from None
+    ok = np.isfinite(v) & (v >= 0) if v.dtype.kind in "fiu" else np.zeros(v.shape, bool)
+    if isinstance(pixel_error, bool) or not np.all(ok):
+        got = pixel_error if isinstance(pixel_error, bool) or not v.ndim or v.dtype.kind not in "fiu" else float(v[~ok][0])
+        raise ValueError(f"{owner} must be a finite number >= 0 (0: the finest detail), got {got!r}")
+
+
 def frame_inputs(cameras, pixel_error=1.0, config: StreamingConfig | None = None) -> FrameInputs:
     """Stack cameras (a list, or one camera) into FrameInputs with a leading frame axis;
-    `pixel_error` is one value or one per camera. With a culling `config`, frame f culls
-    against the frustum of camera f - 1 (frame 0: its own)."""
+    `pixel_error` is one value or one per camera (finite, >= 0). With a culling `config`,
+    frame f culls against the frustum of camera f - 1 (frame 0: its own)."""
+    check_pixel_error(pixel_error)
     cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
     pe = np.broadcast_to(np.asarray(pixel_error, np.float32), (len(cams),))
     if not cams:  # an empty replay: empty leaves of the right shapes
@@ -274,11 +292,21 @@ class Streamer:
     stats; `history` collects them as NumPy arrays; `check()` verifies every invariant.
     """
 
-    def __init__(self, scene, config: StreamingConfig | None = None, budgets: StreamingBudgets | None = None):
+    def __init__(self, scene, config: StreamingConfig | None = None, budgets: StreamingBudgets | None = None,
+                 start_frame: int = 0):  # fmt: skip
+        """`start_frame`: the frame counter's first value (0, as the sample; a large one tests
+        the counter near its int32 limit, `invariants.FRAME_LIMIT`)."""
         self.scene = scene
         s = _setup(scene, config, budgets)
         self.config, self.static, self.budgets = s.config, s.static, s.budgets
         self.arrays, self.tables, self.shape, self.carry = s.arrays, s.tables, s.shape, s.carry
+        if isinstance(start_frame, bool) or not isinstance(start_frame, (int, np.integer)) or start_frame < 0:
+            raise ValueError(f"Streamer: start_frame must be an int >= 0, got {start_frame!r}")
+        _check_frames(1, self.static, int(start_frame))
+        if start_frame:
+            st = dataclasses.replace(self.carry.state, frame=jnp.int32(start_frame))
+            self.carry = dataclasses.replace(self.carry, state=st)
+        self._frame = int(start_frame)  # the next frame's number (kept here: no device read per step)
         self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
         # Module-level jitted halves: Streamers of the same static settings share compiled code.
         self._host = _host_jit
@@ -296,6 +324,8 @@ class Streamer:
         return self.carry.host
 
     def step(self, camera, pixel_error: float = 1.0) -> dict:
+        _check_frames(1, self.static, self._frame)
+        check_pixel_error(pixel_error)
         inp = camera_inputs(camera, pixel_error, self.config, self._last_camera or camera)
         self._last_camera = camera
         carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
@@ -309,6 +339,7 @@ class Streamer:
         raw.update(zip(fkeys, floats))
         stats = {k: v.item() for k, v in finish_stats(raw).items()}
         self._rows.append(stats)
+        self._frame += 1
         if stats["request_error_bits"]:
             raise StreamingError(f"frame {stats['frame']}: the device reported {describe_bits(stats['request_error_bits'])}")
         return stats
@@ -403,30 +434,75 @@ def initial_carry(arrays, tables, static) -> Carry:
     )
 
 
-def _replay_scan(arrays, tables, carry, inputs, budgets, static, shape):
+def _replay_scan(arrays, tables, carry, inputs, budgets, static, shape, check: bool = False):
+    """The frames of `inputs` in one `lax.scan`. With `check`, each frame's stats gain
+    `invariant_bits` (`invariants.invariant_bits` of the frame's carry); without it the body
+    is exactly `_frame` (nothing of the check is traced)."""
+
     def body(c, inp):
-        return _frame(arrays, tables, c, inp, budgets, static, shape)
+        c, stats = _frame(arrays, tables, c, inp, budgets, static, shape)
+        if check:
+            stats = dict(stats, invariant_bits=invariant_bits(c, tables, static, budgets, stats))
+        return c, stats
 
     return jax.lax.scan(body, carry, inputs)
 
 
-_replay = jax.jit(_replay_scan, static_argnames=("static", "shape"))
+_replay = jax.jit(_replay_scan, static_argnames=("static", "shape", "check"))
 
 
-def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error=1.0, budgets=None) -> dict:
+def _check_frames(n: int, static, start: int = 0) -> None:
+    """The frame counter must stay within int32 and its request markers (FRAME_LIMIT)."""
+    last = start + n - 1
+    if n and last > FRAME_LIMIT - static.latency_frames - 2:
+        raise StreamingError(
+            f"frame {last} is past the last frame the int32 frame counter can run "
+            f"({FRAME_LIMIT - static.latency_frames - 2} with latency_frames {static.latency_frames}: requests "
+            "are marked as -(frame + 2) and the host plans latency_frames ahead)"
+        )
+
+
+def _verify(raw: dict, label: str = "") -> None:
+    """Raise StreamingError at the first frame whose in-scan invariant bits are set; drops
+    the `invariant_bits` key from `raw`."""
+    bits = np.asarray(raw.pop("invariant_bits"))
+    bad = np.flatnonzero(bits)
+    if bad.size:
+        f = int(bad[0])
+        raise StreamingError(f"{label}frame {int(np.asarray(raw['frame'])[f])}: invariant broken: "
+                             f"{describe_invariant_bits(int(bits[f]))} ({bad.size} frames with a broken invariant)")  # fmt: skip
+
+
+def replay(scene, config: StreamingConfig | None = None, cameras=(), pixel_error=1.0, budgets=None,
+           check: bool = False) -> dict:  # fmt: skip
     """N frames of streaming in one compiled call (`lax.scan`); the per-frame stats as a
-    dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras."""
+    dict of NumPy arrays, identical to stepping a `Streamer` through the same cameras.
+
+    `check=True` verifies every frame: the device-checkable invariants inside the scan (as
+    bits, `invariants.INVARIANT_BITS`), every invariant of `check_invariants` on the last
+    carry; a broken one raises StreamingError naming the frame. Off (the default) compiles
+    exactly the unchecked scan."""
     s = _setup(scene, config, budgets)
     inputs = frame_inputs(list(cameras), pixel_error, s.config)
-    _, raw = _replay(s.arrays, s.tables, s.carry, inputs, s.budgets, s.static, s.shape)
-    return finish_stats(jax.device_get(raw))
+    _check_frames(int(inputs.eye.shape[0]), s.static)
+    carry, raw = _replay(s.arrays, s.tables, s.carry, inputs, s.budgets, s.static, s.shape, check=check)
+    raw = jax.device_get(raw)
+    if check:
+        _verify(raw)
+    out = finish_stats(raw)
+    if check and int(inputs.eye.shape[0]):
+        check_invariants(scene, carry, s.tables, s.static, s.budgets, {k: v[-1] for k, v in out.items()})
+    return out
 
 
-def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None, chunk=64, progress=False) -> dict:
+def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None, chunk=64, progress=False,
+                   check: bool = False) -> dict:  # fmt: skip
     """`replay` in compiled chunks of `chunk` frames carried over, with a progress bar; the same
-    results as `replay` (at most two compiled lengths: the chunk and the remainder)."""
+    results as `replay` (at most two compiled lengths: the chunk and the remainder). `check`:
+    as `replay`'s, with `check_invariants` on the carry after each chunk."""
     cameras = list(cameras)
     s = _setup(scene, config, budgets)
+    _check_frames(len(cameras), s.static)
     arrays, tables, shape, carry, budgets, static = s.arrays, s.tables, s.shape, s.carry, s.budgets, s.static
     inputs = frame_inputs(cameras, pixel_error, s.config)
     bar = None
@@ -437,8 +513,13 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
     parts = []
     for start in range(0, len(cameras), chunk):
         part = jax.tree_util.tree_map(lambda x: x[start : start + chunk], inputs)
-        carry, raw = _replay(arrays, tables, carry, part, budgets, static, shape)
-        parts.append(jax.device_get(raw))
+        carry, raw = _replay(arrays, tables, carry, part, budgets, static, shape, check=check)
+        raw = jax.device_get(raw)
+        if check:
+            _verify(raw)
+            last = finish_stats({k: v[-1:] for k, v in raw.items()})
+            check_invariants(scene, carry, tables, static, budgets, {k: v[-1] for k, v in last.items()})
+        parts.append(raw)
         if bar is not None:
             bar.update(int(part.eye.shape[0]))
     if bar is not None:
@@ -447,20 +528,21 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
     return finish_stats(raw)
 
 
-def _sweep_batch(arrays, tables, carry, inputs, batch, static, shape):
+def _sweep_batch(arrays, tables, carry, inputs, batch, static, shape, check: bool = False):
     """The replay `vmap`ped over the leading axis of `batch` = (budgets, pixel errors (S, F)):
     one device's whole batch, or its slice of a sharded one. Each setting's pixel errors
-    replace the frame inputs' own, so that pixel error is traced like a budget."""
+    replace the frame inputs' own, so that pixel error is traced like a budget. `check` as
+    `_replay_scan`'s."""
     budgets, pixel_error = batch
 
     def one(b, pe):
         inp = dataclasses.replace(inputs, pixel_error=pe)
-        return _replay_scan(arrays, tables, carry, inp, b, static, shape)[1]
+        return _replay_scan(arrays, tables, carry, inp, b, static, shape, check)[1]
 
     return jax.vmap(one)(budgets, pixel_error)
 
 
-_sweep = jax.jit(_sweep_batch, static_argnames=("static", "shape"))
+_sweep = jax.jit(_sweep_batch, static_argnames=("static", "shape", "check"))
 
 
 def _pixel_errors(value, frames: int, where: str) -> np.ndarray:
@@ -475,7 +557,8 @@ def _pixel_errors(value, frames: int, where: str) -> np.ndarray:
 
 
 def sweep(
-    scene, configs_or_budgets, cameras, config: StreamingConfig | None = None, pixel_error=1.0, devices=None
+    scene, configs_or_budgets, cameras, config: StreamingConfig | None = None, pixel_error=1.0, devices=None,
+    check: bool = False,
 ) -> list[dict]:
     """Replays under several settings at once (`vmap`); one stats dict per setting, equal bit
     for bit to `replay` of that setting.
@@ -494,15 +577,23 @@ def sweep(
     included (the frame's one float32 sum has a fixed order, `traversal._halving_sum`). The
     batch is padded to a multiple of the device count with copies of the last setting and the
     padding dropped. One compile per (padded batch size, device set); with one device there is
-    no mesh and no padding (the plain jitted `vmap`)."""
-    call = sweep_call(scene, configs_or_budgets, cameras, config, pixel_error, devices)
+    no mesh and no padding (the plain jitted `vmap`).
+
+    `check=True` verifies every frame of every setting inside the scan (the invariant bits of
+    `replay(..., check=True)`) and raises StreamingError naming the setting and frame; off
+    (the default) compiles exactly the unchecked sweep."""
+    call = sweep_call(scene, configs_or_budgets, cameras, config, pixel_error, devices, check=check)
     if call is None:
         return []
     raw = call.results(call())
-    return [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(call.n)]
+    rows = [{k: v[i] for k, v in raw.items()} for i in range(call.n)]
+    if check:
+        for i, row in enumerate(rows):
+            _verify(row, f"sweep setting {i}: ")
+    return [finish_stats(row) for row in rows]
 
 
-def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0, devices=None):
+def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0, devices=None, check: bool = False):
     """`sweep`'s batched call, prepared and not yet run (for benchmarks that time the compiled
     call): a `sharding.BatchCall`, or None when there are no settings. Every setting is checked
     here, before anything compiles."""
@@ -531,123 +622,5 @@ def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0,
         return None
     stacked = (jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items), np.stack(errors))
     replicated = (s.arrays, s.tables, s.carry, frame_inputs(cameras, default_pe, config))
-    return batch_call(_sweep_batch, _sweep, replicated, stacked, devices=devices, static=static, shape=s.shape)
-
-
-def check_invariants(scene, carry: Carry, tables, static, budgets, last: dict | None) -> None:
-    """Raise StreamingError naming the first broken invariant (host-side, NumPy)."""
-    s = jax.device_get(carry.state)
-    h = jax.device_get(carry.host)
-    t = jax.device_get(tables)
-
-    def fail(msg):
-        raise StreamingError(f"invariant broken: {msg}")
-
-    addr, rg = s.address, s.resident_group
-    res = np.flatnonzero(addr >= 0)
-    if np.any(rg[addr[res]] != res):
-        fail("a group's address names a resident id that does not hold it")
-    held = np.flatnonzero(rg >= 0)
-    if np.any(addr[rg[held]] != held):
-        fail("a resident-table entry's group does not point back to it")
-    n = int(s.active_count)
-    act = s.active[:n]
-    if np.unique(act).size != n or np.any(s.resident_active_pos[act] != np.arange(n)):
-        fail("the active list and resident_active_pos disagree")
-    if np.any(t.group_persistent[rg[act]]):
-        fail("a persistent group is in the active list")
-    if np.any(addr[t.group_persistent] < 0):
-        fail("a persistent group is not resident")
-    if (np.sum(rg >= 0) - n) != int(t.group_persistent.sum()):
-        fail("resident groups outside the active list are not exactly the persistent ones")
-    in_t = h.in_table & ~t.group_persistent
-    queued = (h.q_head + np.arange(static.max_tasks)) % static.max_tasks
-    q_live = np.arange(static.max_tasks) < int(h.q_size)
-    pending_free = int(h.q_unload_units[queued][q_live].sum())
-    if h.slots is not None:
-        sl = h.slots
-        pending_free += int(sl.done_units[sl.applied].sum())
-        if int(sl.applied.sum()) + int(h.q_size) > TASK_SLOTS:
-            fail("more update tasks hold a slot than there are slots")
-        if np.any(sl.done_units[~sl.applied]):
-            fail("a free update slot still holds storage to free")
-    else:
-        pending_free += int(h.free_units[h.free_frame >= 0].sum())
-    if int(h.storage_units) != int(t.group_units[in_t].sum()) + pending_free:
-        fail(
-            f"storage used {int(h.storage_units)} units is not the sum of resident active groups "
-            f"({int(t.group_units[in_t].sum())}) plus storage still to be freed ({pending_free})"
-        )
-    if int(np.sum(~h.id_free)) != int(h.groups_used):
-        fail("used resident ids and groups_used disagree")
-    if last is not None:
-        if last["loads_served"] > int(budgets.loads_per_frame) or last["unloads_served"] > int(budgets.unloads_per_frame):
-            fail("more loads or unloads served than the per-frame budget")
-        if last["transfer_bytes"] > int(budgets.transfer_units) * UNIT_BYTES:
-            fail("the frame's transfer exceeds its budget")
-        if last["geometry_bytes"] > int(budgets.geometry_units) * UNIT_BYTES:
-            fail("storage used exceeds the geometry budget")
-        if int(h.groups_used) > static.max_groups:
-            fail("the resident table is over capacity")
-    if h.storage is not None:
-        st = h.storage
-        size_of = t.group_units
-        queued_allocs = [(int(st.q_block[q, k]), int(st.q_off[q, k]), int(size_of[h.q_unload_group[q, k]]))
-                         for q in queued[q_live] for k in range(int(h.q_unload_count[q]))]  # fmt: skip
-        freeing = [(int(b), int(o), int(z)) for b, o, z in zip(st.f_block.reshape(-1), st.f_off.reshape(-1),
-                                                               st.f_size.reshape(-1)) if z > 0]  # fmt: skip
-        check_storage(st, h.in_table, h.host_rid, t.group_persistent, size_of, queued_allocs, freeing, fail)
-    if h.ranges is not None:
-        rs = h.ranges
-        g = np.flatnonzero(h.in_table)
-        first = rs.a_first[h.host_rid[g]]
-        spans = sorted([(int(a), int(a + t.group_clusters[x])) for a, x in zip(first, g)]
-                       + [(int(a), int(a + n)) for a, n in zip(rs.run_start, rs.run_len) if n > 0])  # fmt: skip
-        if any(a1 > b0 for (_, a1), (b0, _) in zip(spans, spans[1:])) or sum(b - a for a, b in spans) != static.max_clusters:
-            fail("cluster ids: the in-table groups' ranges and the free runs do not tile the id space")
-    if static.clas is not None:
-        check_clas(s, t, static.clas, last, fail)
-
-
-def check_clas(s, t, cs, last, fail) -> None:
-    """The CLAS invariants (docs/design.md), on host copies of the state and tables."""
-    c = s.clas
-    rg = s.resident_group
-    held = np.flatnonzero((rg >= 0) & ~t.group_persistent[np.maximum(rg, 0)])  # persistent CLAS live apart
-    has = np.flatnonzero(c.offset >= 0)
-    if not np.array_equal(np.sort(has), held):
-        fail("CLAS: the resident ids with a CLAS in the buffer are not exactly the active resident groups")
-    off = c.offset[held].astype(np.int64)
-    size = c.alloc[held].astype(np.int64)
-    actual = t.clas.blocks[s.resident_group[held]].astype(np.int64)
-    if np.any(size < actual):
-        fail("CLAS: an allocation is smaller than its group's CLAS")
-    if int(c.used_blocks) != int(actual.sum()) or int(c.alloc_blocks) < int(size.sum()):
-        fail("CLAS: used / allocated counters disagree with the resident groups")
-    order = np.argsort(off, kind="stable")
-    o, e = off[order], (off + size)[order]
-    if np.any(o[1:] < e[:-1]):
-        fail("CLAS: two allocations overlap")
-    if held.size and (o[0] < 0 or e[-1] > int(c.reserved_blocks)):
-        fail("CLAS: a CLAS lies outside the reserved buffer")
-    if int(c.reserved_blocks) > cs.max_blocks:
-        fail("CLAS: the buffer grew past clas_max_bytes")
-    if cs.scheme == "compaction":
-        if int(c.alloc_blocks) != int(size.sum()) or np.any(size != actual):
-            fail("CLAS: compaction's append pointer is not the packed size")
-    else:
-        ub = cs.unit_blocks
-        if np.any(off % ub) or np.any(size % ub) or np.any(size // ub < 32) or np.any(size // ub > cs.max_allocation):
-            fail("CLAS: an allocation is not whole units between 32 and max_allocation")
-        if np.any((off // ub) // cs.sector_units != ((off + size) // ub - 1) // cs.sector_units):
-            fail("CLAS: an allocation crosses a sector")
-        bits = np.unpackbits(c.bitmap.astype("<u4").view(np.uint8), bitorder="little").astype(bool)
-        if int(bits.sum()) != int(size.sum()) // ub or int(c.alloc_blocks) != int(size.sum()):
-            fail("CLAS: the number of set bits is not the sum of the allocation sizes")
-        want = np.zeros_like(bits)
-        for a_, b_ in zip(off // ub, (off + size) // ub):
-            want[a_:b_] = True
-        if not np.array_equal(bits, want):
-            fail("CLAS: the bitmap's set bits are not exactly the allocations")
-    if last is not None and last.get("clas_alloc_failures", 0):
-        fail("CLAS: a newly loaded group found no place (the host's guarantee broke)")
+    return batch_call(_sweep_batch, _sweep, replicated, stacked, devices=devices, static=static, shape=s.shape,
+                      check=check)
