@@ -269,9 +269,9 @@ def same_stats(a: dict, b: dict) -> list[str]:
 
 # ----------------------------------------------------------------------------- oracle
 
-# The oracle's `error_bits` is the bits of the request the host read this frame; the
-# Streamer calls those `request_error_bits` (its `error_bits` is this frame's own bits).
-ORACLE_KEYS = {"error_bits": "request_error_bits"}
+# Stats the oracle names differently from the Streamer (none since `error_bits` and
+# `request_error_bits` mean the same on both sides).
+ORACLE_KEYS: dict = {}
 
 
 def oracle(scene, cams, history: dict, seconds: float, max_frames: int) -> dict:

@@ -402,7 +402,7 @@ def test_overflow_bits_and_clamped_lists(unique):
         for _ in range(n):
             st = s.step(cam.position, cam.threshold(1.0))
             s.check()
-            out.append((st, s.request_error_bits, s.load_count, s.load_list.size, s.unload_count, s.unload_list.size))
+            out.append((st, s.error_bits, s.load_count, s.load_list.size, s.unload_count, s.unload_list.size))
         return s, out
 
     # A load list past its capacity is not an error: the counter tells the true demand.
@@ -420,7 +420,8 @@ def test_overflow_bits_and_clamped_lists(unique):
     # Traversal bits reach the host's stats L frames later.
     s, out = frames(7, max_render_clusters=10)
     first = next(f for f, o in enumerate(out) if o[1] & 4)
-    assert first + 2 < len(out) and out[first + 2][0]["error_bits"] == out[first][1]
+    assert first + 2 < len(out) and out[first + 2][0]["request_error_bits"] == out[first][1]
+    assert all(o[0]["error_bits"] == o[1] for o in out)  # the stat is this frame's own bits
 
 
 def test_orbit_runs_clean(shared):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import chex
+import jax
 import numpy as np
 import pytest
 
@@ -11,6 +12,7 @@ from jaxstream.lod import LodConfig, build_lod
 from jaxstream.lod import procedural as P
 from jaxstream.reference.streaming import ReferenceStreamer
 from jaxstream.runtime import RuntimeConfig
+from jaxstream.runtime.scene_arrays import geometry_offsets
 from jaxstream.runtime.streaming import StreamingConfig
 from streaming_paths import moving_cameras
 
@@ -27,16 +29,30 @@ def scenes():
     return {"unique": unique, "shared": shared}
 
 
-def run_both(scene, cams, static: dict, budgets: dict):
-    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **static)
+def run_both(scene, cams, static: dict, budgets: dict, rt: dict | None = None):
+    """Both sides frame by frame: every stat, the device state, the whole host state, the
+    render list (instance and cluster ids). A frame whose read-back request carries overflow
+    bits makes `Streamer.step` raise: its frame is compared all the same and the run goes on
+    (the history gains `raised`, 1 on those frames)."""
+    rt = dict(RT, **(rt or {}))
+    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**rt), **static)
     jax_side = js.Streamer(scene, config, config.budgets(**budgets))
-    kw = dict(CAPS, **RT, **static, **budgets)
+    kw = dict(CAPS, **rt, **static, **budgets)
     kw.setdefault("loads_per_frame", config.max_loads)
     kw.setdefault("unloads_per_frame", config.max_unloads)
     ref = ReferenceStreamer(scene, **kw)
+    first_cluster = geometry_offsets(scene)["cluster"][:-1]
+    raised = []
     for f, cam in enumerate(cams):
-        got = jax_side.step(cam)
+        try:
+            got = jax_side.step(cam)
+            raised.append(0)
+        except js.StreamingError as e:
+            assert "overflow" in str(e), e
+            got = jax_side._rows[-1]  # the frame ran and was recorded before the raise
+            raised.append(1)
         want = ref.step(cam.position, cam.threshold(1.0))
+        assert (got["request_error_bits"] != 0) == bool(raised[-1]), f
         jax_side.check()
         ref.check()
         for k, v in want.items():
@@ -53,20 +69,31 @@ def run_both(scene, cams, static: dict, budgets: dict):
         for name in ("address", "resident_group", "resident_age", "resident_level", "resident_active_pos"):
             assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (f, name)
         assert np.array_equal(np.asarray(st.active)[: int(st.active_count)], ref.active), f
-        host = jax_side.host
-        assert np.array_equal(np.asarray(host.in_table), ref.in_table), f
+        assert int(st.frame) == ref.frame, f
+        # The whole host state: its table and ids, free ids, counters, adaptive error.
+        host = jax.device_get(jax_side.host)
+        assert np.array_equal(host.in_table, ref.in_table), f
+        held = ref.in_table
+        assert np.array_equal(host.host_rid[held], ref.host_rid[held]), f
+        assert np.array_equal(np.flatnonzero(host.id_free), ref.free_ids), f
+        assert (int(host.groups_used), int(host.clusters_used)) == (ref.groups_used, ref.clusters_used), f
         assert int(host.storage_units) == ref.storage_units, f
+        assert (float(host.ema), float(host.pixel_error)) == (float(ref.load_factor_ema), float(ref.pixel_error)), f
         if host.storage is not None:  # every group stored at the same place
-            rid = np.asarray(host.host_rid)
+            rid = host.host_rid
             got_at = {g: (int(host.storage.a_block[rid[g]]), int(host.storage.a_off[rid[g]])) for g in ref.storage_handles}
             assert got_at == {g: (h[0], h[1].offset) for g, h in ref.storage_handles.items()}, f
             assert int(host.storage.requested) == ref.storage.requested, f
         if host.ranges is not None:  # and the same cluster ids
-            rid = np.asarray(host.host_rid)
+            rid = host.host_rid
             assert {g: int(host.ranges.a_first[rid[g]]) for g in ref.group_first_cluster} == ref.group_first_cluster, f
-        rl = jax_side.rendered()
+        rl = jax_side.rendered()  # instance ids and each instance's asset cluster ids, in render order
         assert np.array_equal(rl.instance_ids, ref.render_instance), f
-    return jax_side.history
+        geom = np.asarray(scene.instance_geometry)[ref.render_instance]
+        assert np.array_equal(rl.cluster_ids, ref.render_cluster - first_cluster[geom]), f
+    h = jax_side.history
+    h["raised"] = np.array(raised)
+    return h
 
 
 # The stats the sample shows (uses of budgets, resident triangles) and its warnings: compared
@@ -158,3 +185,14 @@ def test_oracle_storage_models_under_pressure(scenes, gdiv, cdiv, static):
         assert h[key].sum() > 0 and h["refused_ideal_fits"].sum() >= h[key].sum()
     else:
         assert "refused_ideal_fits" not in h and h["load_fail_clusters"].sum() > 0
+
+
+def test_oracle_through_overflowing_frames(scenes):
+    """Render and node lists too short for some frames: each such frame is compared all the
+    same (the oracle test does not stop at the first raise) and the bits agree on both sides."""
+    h = run_both(scenes["shared"], moving_cameras(40), {}, dict(age_threshold=4),
+                 rt=dict(max_render_clusters=96, max_traversal_items=64))  # fmt: skip
+    assert 0 < h["raised"].sum() < h["raised"].size
+    assert np.count_nonzero(h["error_bits"]) > 0 and np.all(h["error_bits"] & ~0b111 == 0)
+    # A frame's own bits reach the host's read-back L = 2 frames later (no request skipped).
+    assert np.array_equal(h["request_error_bits"][2:], h["error_bits"][:-2])

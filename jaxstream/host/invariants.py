@@ -40,7 +40,7 @@ FRAME_LIMIT = (1 << 31) - 1
 # name -> what holds. The first group is device state, the second host state, the last the
 # frame's statistics against its budgets.
 INVARIANTS = {
-    "frame": "the frame counter lies in [0, FRAME_LIMIT - latency_frames - 2]",
+    "frame": "the frame counter (the next frame to run) lies in [0, FRAME_LIMIT - latency_frames - 1]",
     "address_range": "every address is a resident id, -1, or -(f + 2) for a frame f already run",
     "address_table": "a group's address >= 0 names a resident id that holds that group",
     "resident_table": "a resident id's group is a valid group whose address points back to it",
@@ -109,7 +109,7 @@ def check_invariants(scene, carry, tables, static, budgets, last: dict | None) -
     P = int(t.group_persistent.sum())
     persistent = t.group_persistent.astype(bool)
     frame = int(s.frame)
-    need(0 <= frame <= FRAME_LIMIT - static.latency_frames - 2, "frame", f"frame {frame}")
+    need(0 <= frame <= FRAME_LIMIT - static.latency_frames - 1, "frame", f"frame {frame}")
 
     # ---- device: the address table and the resident table, both ways.
     addr = s.address.astype(np.int64)
@@ -331,7 +331,7 @@ def invariant_bits(carry, tables, static, budgets, stats) -> jax.Array:
     P = jnp.sum(persistent, dtype=i32)
     bits = {}
     frame = s.frame
-    bits["frame"] = (frame < 0) | (frame > FRAME_LIMIT - static.latency_frames - 2)
+    bits["frame"] = (frame < 0) | (frame > FRAME_LIMIT - static.latency_frames - 1)
     addr, rg = s.address, s.resident_group
     bits["address_range"] = jnp.any((addr >= R) | ((addr < -1) & (-(addr + 2) >= frame)))
     a_ok = (addr >= 0) & (addr < R)

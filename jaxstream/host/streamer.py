@@ -177,6 +177,7 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         rendered_triangles=result.render_triangles,
         forced_clusters=result.forced_clusters,
         traversal_items=result.node_items,
+        traversed_groups=result.group_items,
         delivered_error_max_px=result.error_max_px,
         delivered_error_sum_px=result.error_sum_px,
     )

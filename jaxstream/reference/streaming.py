@@ -30,11 +30,14 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   render order (clusters past the render list's capacity included, as their counter is), and
   the mean is `sum / float32(rendered_clusters)` in float32 (0 when nothing is rendered).
   A chunked reduction (the JAX pass) may differ from this sum in the last bits.
-- `error_bits` in the stats of frame f are those of the request the host read in frame f (the
-  request of frame f - L; 0 while f < L), as step b says: the traversal's bits (1 node list,
-  2 group list, 4 render list). Request lists past their capacity are not errors (the
-  counters tell the true demand): `load_list_overflow` / `unload_list_overflow` say so for
-  this frame's request. This frame's own bits are the attribute `request_error_bits`.
+- `error_bits` (one meaning on both sides, docs/streaming_model.md): the stat `error_bits` of
+  frame f is this frame's own bits, those of the request frame f makes (the traversal's: 1
+  node list, 2 group list, 4 render list; with ray tracing 32, a CLAS that found no place);
+  the attribute `error_bits` holds the same after `step`. `request_error_bits` is the bits of
+  the request the host read in frame f (the request of frame f - L, 0 while f < L, or while
+  no request is read), ORed with those of requests skipped unread, as step b says. Request
+  lists past their capacity are not errors (the counters tell the true demand):
+  `load_list_overflow` / `unload_list_overflow` say so for this frame's request.
 - `requests_dropped` is 1 in a frame whose request was dropped: with `task_model="queue"`
   because the task queue was full at the start of step b (before step c applies a task); with
   `"slots"` because no storage or update slot was free for a request with work. All stats are
@@ -45,7 +48,7 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   at the end of the frame and completes `L * tick` after the frame's host step; a transfer of
   `u` units ends `u` ticks after the later of its handling and the previous transfer's end;
   an applied update completes `L * tick` after its frame's host step. Skipped requests' error
-  bits are ORed into `error_bits`. `host_wait_frames` is waited ticks / tick as a Python float.
+  bits are ORed into `request_error_bits`. `host_wait_frames` is waited ticks / tick as a Python float.
 - `unloads_per_frame` / `loads_per_frame` limit *served* entries; skipped entries do not count,
   and reaching the limit is not a failure cause.
 - `"queue"`: a task's unloaded storage is freed at the start of frame `apply + L`, where `apply` is its
@@ -197,6 +200,7 @@ STATS_KEYS = (
     "request_candidates_overflow",
     "pixel_error",
     "error_bits",
+    "request_error_bits",
 )
 
 
@@ -348,7 +352,7 @@ class ReferenceStreamer:
     `storage_units`, `clusters_used`, `groups_used`, `pixel_error`, `load_factor_ema`,
     `task_queue`, `pending_frees` [(complete frame, units, allocations)]; this frame's `render_instance`,
     `render_cluster` (clamped), `load_list`, `unload_list` (clamped), `load_count`,
-    `unload_count` (unclamped), `request_error_bits`, `last_task` (made this frame, or None),
+    `unload_count` (unclamped), `error_bits` (this frame's request's), `last_task` (made this frame, or None),
     `applied_task` (applied this frame, or None). Ray tracing: `clas` (the device's CLAS
     buffer, `reference.clas.ClasDevice`: `offset` and `alloc` per resident id in 128-byte
     blocks, `bitmap`, `reserved_blocks`, `used_blocks`, `alloc_blocks`, `max_sized_left`),
@@ -562,7 +566,7 @@ class ReferenceStreamer:
         self.unload_list = np.zeros(0, dtype=np.int32)
         self.load_count = 0
         self.unload_count = 0
-        self.request_error_bits = 0
+        self.error_bits = 0
         self.last_task: Task | None = None
         self.applied_task: Task | None = None
         if self.ray_tracing:  # persistent groups (ids 0..P-1) get their CLAS now
@@ -647,7 +651,8 @@ class ReferenceStreamer:
         stats["unload_list_overflow"] = int(unload_count > self.max_unloads)
         self.unload_list = np.array(unloads, dtype=np.int32)
         self.unload_count = unload_count
-        self.request_error_bits = bits
+        self.error_bits = bits
+        stats["error_bits"] = bits
         self._end_frame(
             Request(f, [int(g) for g in self.load_list], unloads, self.load_count, unload_count, bits, clas_status)
         )
@@ -737,7 +742,7 @@ class ReferenceStreamer:
     def _read_request(self, request: Request, f: int, stats: dict) -> None:
         """The host reads a completed request: its error bits, its CLAS status, and (allocator,
         "ahead") the buffer's growth ahead of need, whether or not the request is then served."""
-        stats["error_bits"] = request.error_bits
+        stats["request_error_bits"] = request.error_bits
         clas = self.clas_host
         if clas is not None:
             clas.seen_alloc = request.clas.alloc_blocks
@@ -828,7 +833,7 @@ class ReferenceStreamer:
                 slot, _, frame, _ = self.request_queue.pop()
                 request = self._requests.pop(frame)
             self._read_request(request, f, stats)
-            stats["error_bits"] |= bits
+            stats["request_error_bits"] |= bits
             apply = self._handle_slots(request, slot, f, apply, stats) or apply
         # 4. Apply the update (a popped transfer's, or the one just made on the main queue).
         if apply is not None:

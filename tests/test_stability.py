@@ -1,0 +1,373 @@
+"""Hard cases of the whole streaming loop stay numerically stable (docs/reliability.md).
+
+Every case runs a `Streamer` with `check()` every frame and `replay(..., check=True)` (the
+in-scan invariant bits), and asserts: no NaN or inf in any statistic, every invariant, replay
+equal to stepping, and with unlimited budgets convergence to the all-resident cut of the
+NumPy traversal (`select_clusters`). One scene shape and one configuration throughout
+(`stability_scene`): transforms, cameras and budgets are traced, so nothing recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hs
+
+import jaxstream as js
+from jaxstream.host.invariants import FRAME_LIMIT
+from jaxstream.lod import LodConfig, build_lod, select_clusters
+from jaxstream.lod import procedural as P
+from jaxstream.runtime.streaming import AGE_MAX
+from stability_scene import CONFIG, FRAMES, INSTANCES, RT, asset, moving, placements, scene as make_scene
+
+f32 = np.float32
+
+
+def finite_stats(h: dict) -> None:
+    chex.assert_tree_all_finite({k: np.asarray(v, np.float64) for k, v in h.items()})
+
+
+def stream(sc, cams, budgets=None, **kw) -> js.Streamer:
+    """Step `cams` with check() every frame; replay(check=True) must equal the stepping."""
+    st = js.Streamer(sc, CONFIG, budgets, **kw)
+    for cam in cams:
+        st.step(cam)
+        st.check()
+    finite_stats(st.history)
+    if kw.get("start_frame", 0) == 0 and len(cams) == FRAMES:
+        chex.assert_trees_all_equal(js.replay(sc, CONFIG, cams, budgets=budgets, check=True), st.history)
+    return st
+
+
+def cut_of(sc, cam, pixel_error=1.0) -> list:
+    """The all-resident cut of each instance (NumPy), with the streaming's float32 threshold."""
+    thr = f32(f32(cam.threshold(1.0)) * f32(pixel_error))
+    return [select_clusters(sc.assets[int(sc.instance_geometry[i])], cam.position, thr,
+                            sc.instance_transforms[i], cam.near) for i in range(sc.num_instances)]  # fmt: skip
+
+
+def converges(sc, cam, st=None, pixel_error=1.0) -> int:
+    """Unlimited budgets, a still camera: the streamed cut reaches the all-resident one within
+    (latency + 1) x levels frames (each frame reveals one more level) and stays. Returns the
+    frames it took."""
+    st = st or js.Streamer(sc, CONFIG)
+    want = cut_of(sc, cam, pixel_error)
+    levels = max(a.num_levels for a in sc.assets)
+    bound = (CONFIG.latency_frames + 1) * levels + 2
+    for f in range(bound + 3):
+        st.step(cam, pixel_error)
+        st.check()
+        got = st.rendered()
+        same = all(np.array_equal(got.for_instance(i), want[i]) for i in range(sc.num_instances))
+        if same and f >= 1 and st.history["forced_clusters"][-1] == 0:
+            for _ in range(2):  # it stays
+                st.step(cam, pixel_error)
+                assert all(np.array_equal(st.rendered().for_instance(i), want[i]) for i in range(sc.num_instances))
+            finite_stats(st.history)
+            return f
+    raise AssertionError(f"no convergence to the all-resident cut in {bound} frames")
+
+
+def still_camera(center, scale, dist=4.0, **kw):
+    c = np.asarray(center, np.float64)
+    kw.setdefault("near", 0.01 * scale)
+    return js.Camera(eye=tuple(c + scale * np.array([0.3 * dist, 0.4 * dist, dist])), target=tuple(c), **kw)
+
+
+# ------------------------------------------------------------------ geometry and placement
+
+ROT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+PLACEMENTS = {
+    "scale 1e-6": (1e-6, (0.0, 0.0, 0.0), None),
+    "scale 1e6": (1e6, (0.0, 0.0, 0.0), None),
+    "offset 1e7": (1.0, (1e7, -1e7, 1e7), None),
+    "offset 1e7, scale 1e3": (1e3, (1e7, 1e7, -1e7), None),
+    "offset 1e4, scale 1e-3": (1e-3, (1e4, 0.0, 0.0), None),
+    "non-uniform 1e3 : 1 : 1e-3": (1.0, (0.0, 0.0, 0.0), np.diag([1e3, 1.0, 1e-3])),
+    "mirrored (x)": (1.0, (0.0, 0.0, 0.0), np.diag([-1.0, 1.0, 1.0])),
+    "mirrored and rotated": (2.0, (5.0, 0.0, 0.0), 2.0 * ROT @ np.diag([1.0, -1.0, 1.0])),
+    "nearly flat (one axis 1e-5)": (1.0, (0.0, 0.0, 0.0), np.diag([1.0, 1.0, 1e-5])),
+}
+
+
+def test_a_flattened_transform_is_refused():
+    """One axis 0: the scene refuses the singular transform with a clear error."""
+    with pytest.raises(ValueError, match="instance 0's transform has a singular 3x3 part"):
+        make_scene(placements(1.0, linear=np.diag([1.0, 1.0, 0.0])))
+
+
+@pytest.mark.parametrize("name", list(PLACEMENTS))
+def test_placements(name):
+    scale, offset, linear = PLACEMENTS[name]
+    sc = make_scene(placements(scale, offset, linear))
+    h = stream(sc, moving(center=offset, scale=scale)).history
+    assert h["loads_served"].sum() > 0
+    converges(sc, still_camera(offset, scale))
+
+
+@pytest.mark.parametrize("object_scale", [1e-6, 1e6])
+def test_object_scales(object_scale):
+    """The asset itself built at 1e-6 and 1e6 (errors and spheres scale with it)."""
+    sc = make_scene(placements(object_scale, linear=np.eye(3)), object_scale=object_scale)
+    h = stream(sc, moving(scale=object_scale)).history
+    assert h["loads_served"].sum() > 0
+    converges(sc, still_camera((0, 0, 0), object_scale))
+
+
+def sliver_mesh():
+    """The demo mesh with slivers: every 7th triangle squashed to a needle (two corners a
+    1e-7 apart), every 11th degenerate (a repeated index), and a zero-area fan on top."""
+    v, f = P.demo_mesh(1200)
+    v, f = v.copy(), f.copy()
+    for k in range(0, len(f), 7):
+        v[f[k, 1]] = v[f[k, 0]] + 1e-7
+    f[::11, 2] = f[::11, 0]
+    base = len(v)
+    v = np.concatenate([v, [[0.0, 3.0, 0.0], [1.0, 3.0, 0.0], [2.0, 3.0, 0.0], [3.0, 3.0, 0.0]]])
+    f = np.concatenate([f, [[base, base + 1, base + 2], [base, base + 2, base + 3]]])
+    return v, f
+
+
+def test_slivers_and_degenerate_triangles():
+    a = build_lod(*sliver_mesh(), LodConfig(cluster_triangles=16, group_clusters=8))
+    sc = js.Scene([a], np.zeros(1, np.int32), placements(1.0)[:1].astype(np.float32))
+    st = js.Streamer(sc, CONFIG)
+    for cam in moving():
+        st.step(cam)
+        st.check()
+    finite_stats(st.history)
+    converges(sc, still_camera((0, 0, 0), 1.0))
+
+
+def tie_pixel_error(sc, cam):
+    """A pixel error whose float32 threshold lies exactly at one group's value e * s / d
+    (lhs == threshold * distance in the traversal's float32 order), with the group: found by
+    stepping ulps around the quotient."""
+    a, t = sc.assets[0], sc.instance_transforms[0]
+    s = f32(np.max(np.linalg.norm(t[:, :3].astype(f32), axis=0)))
+    ps = f32(cam.threshold(1.0))
+    for g in np.argsort(-a.group_error)[1:]:
+        sph, e = a.group_sphere[g].astype(f32), f32(a.group_error[g])
+        c = ((t[:, 0] * sph[0] + t[:, 1] * sph[1]) + t[:, 2] * sph[2]) + t[:, 3]
+        d = cam.position.astype(f32) - c.astype(f32)
+        dist = np.maximum(f32(cam.near), np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]) - sph[3] * s)
+        lhs = np.minimum(e * s, f32(3.4e38))
+        for k in range(-8, 9):
+            thr = np.nextafter(f32(lhs / dist), f32(np.inf * np.sign(k)), dtype=f32) if k else f32(lhs / dist)
+            for _ in range(abs(k) - 1):
+                thr = np.nextafter(thr, f32(np.inf * np.sign(k)), dtype=f32)
+            if f32(thr * dist) != lhs:
+                continue
+            pe = f32(thr / ps)
+            for j in range(-8, 9):
+                cand = f32(pe + f32(j) * np.spacing(pe))
+                if f32(ps * cand) == thr:
+                    return float(cand), int(g)
+    return None, None
+
+
+def test_ties_a_threshold_exactly_at_a_groups_value():
+    sc = make_scene()
+    cam = still_camera((0, 0, 0), 1.0, dist=2.0)
+    pe, g = tie_pixel_error(sc, cam)
+    assert pe is not None, "no exact tie found"
+    up = float(np.nextafter(f32(pe), f32(np.inf), dtype=f32))
+    for p in (pe, up):  # at the tie (the group passes: >=), and one ulp above
+        converges(sc, cam, pixel_error=p)
+
+
+# ------------------------------------------------------------------ the camera
+
+
+def test_camera_inside_on_a_sphere_and_at_the_near_plane():
+    sc = make_scene()
+    a = sc.assets[0]
+    root = a.node_sphere[0].astype(np.float64)
+    world = placements()[1, :, 3] + root[:3]  # the middle instance (identity rotation)
+    inside = js.Camera(eye=tuple(world + [0.01, 0.02, 0.0]), target=tuple(world + [1.0, 0.0, 0.0]))
+    on_sphere = js.Camera(eye=tuple(world + [0.0, 0.0, root[3]]), target=tuple(world))
+    # The near plane exactly at the root sphere's distance: the metric's clamp and the
+    # distance coincide.
+    eye = world + [0.0, 0.0, 2.0 * root[3]]
+    at_near = js.Camera(eye=tuple(eye), target=tuple(world), near=float(f32(2.0 * root[3] - root[3])))
+    for cam in (inside, on_sphere, at_near):
+        st = stream(sc, [cam] * FRAMES)
+        assert st.history["rendered_clusters"].min() > 0
+        converges(sc, cam)
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(eye=(np.nan, 0, 1)), "eye must be finite"),
+        (dict(eye=(0, np.inf, 1)), "eye must be finite"),
+        (dict(target=(0, 0, -np.inf)), "target must be finite"),
+        (dict(up=(np.nan, 1, 0)), "up must be finite"),
+        (dict(up=(0, 0, 0)), "up must not be the zero vector"),
+        (dict(eye=(1, 2, 3), target=(1, 2, 3)), "eye and target must differ"),
+        (dict(near=0.0), "near must be a positive"),
+        (dict(near=np.nan), "near must be a positive"),
+        (dict(fov_y_degrees=np.nan), "fov_y_degrees"),
+    ],
+)
+def test_bad_camera_vectors_are_refused_before_any_work(kw, message):
+    base = dict(eye=(0.0, 0.0, 5.0), target=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=message):
+        js.Camera(**dict(base, **kw))
+
+
+def test_bad_pixel_errors_are_refused_before_any_work():
+    sc = make_scene()
+    cam = still_camera((0, 0, 0), 1.0)
+    st = js.Streamer(sc, CONFIG)
+    for bad in (np.nan, -1.0, np.inf):
+        with pytest.raises(ValueError, match="pixel_error must be a finite number >= 0"):
+            st.step(cam, bad)
+        with pytest.raises(ValueError, match="pixel_error"):
+            js.replay(sc, CONFIG, [cam], pixel_error=bad)
+    assert st.history == {} and int(st.state.frame) == 0  # nothing ran
+    # 0 is the finest detail everywhere: a valid setting, finite stats.
+    st.step(cam, 0.0)
+    finite_stats(st.history)
+
+
+# ------------------------------------------------------------------ counters and capacities
+
+
+def test_start_frame_near_the_int32_limit():
+    sc = make_scene()
+    cams = moving()
+    last = FRAME_LIMIT - CONFIG.latency_frames - 2
+    st = stream(sc, cams, start_frame=last - FRAMES + 1)
+    base = stream(sc, cams)
+    h, b = st.history, base.history
+    assert h["frame"][-1] == last
+    # The frame number changes nothing but itself (every load list fits, so the chunk order's
+    # frame hash decides nothing here).
+    for k in b:
+        if k != "frame":
+            assert np.array_equal(h[k], b[k]), k
+    with pytest.raises(js.StreamingError, match="int32 frame counter"):
+        st.step(cams[0])
+    with pytest.raises(js.StreamingError, match="int32 frame counter"):
+        js.Streamer(sc, CONFIG, start_frame=last + 1)
+
+
+def test_ages_saturate_at_65535():
+    sc = make_scene()
+    near, far = still_camera((0, 0, 0), 1.0, dist=2.0), still_camera((0, 0, 0), 1.0, dist=400.0)
+    for threshold, unloads in ((AGE_MAX, False), (AGE_MAX - 1, True)):
+        st = js.Streamer(sc, CONFIG, CONFIG.budgets(age_threshold=threshold))
+        for _ in range(8):
+            st.step(near)
+        active = int(st.state.active_count)
+        assert active > 0
+        s = st.carry.state
+        st.carry = dataclasses.replace(st.carry, state=dataclasses.replace(s, resident_age=jnp.where(
+            s.resident_group >= 0, jnp.int32(AGE_MAX - 4), s.resident_age)))  # fmt: skip
+        st.check()
+        for _ in range(10):  # far away: the fine groups are not used and age
+            st.step(far)
+            st.check()
+            age = np.asarray(st.state.resident_age)
+            assert age.max() <= AGE_MAX
+        assert age.max() == AGE_MAX
+        assert (st.history["unloads_served"].sum() > 0) == unloads
+
+
+def test_capacities_exactly_full_and_one_over():
+    """Each list capacity exactly at the path's peak demand: nothing overflows and every frame
+    equals the run with room to spare; one below: the overflow is reported on exactly the
+    frames at the peak, as data (the replay goes on), and every invariant holds."""
+    sc = make_scene()
+    cams = moving()
+    probe = stream(sc, cams).history
+    peak = {k: int(probe[k].max()) for k in ("loads_requested", "unloads_requested", "rendered_clusters",
+                                            "traversal_items", "traversed_groups", "host_resident_groups")}  # fmt: skip
+    assert all(v > 0 for v in peak.values()), peak
+
+    def config(d):
+        return dataclasses.replace(
+            CONFIG,
+            max_loads=peak["loads_requested"] - d,
+            max_unloads=peak["unloads_requested"] - d,
+            max_request_candidates=max(peak["loads_requested"] - d, 1),
+            max_groups=peak["host_resident_groups"] - d,
+            runtime=dataclasses.replace(RT, max_render_clusters=peak["rendered_clusters"] - d,
+                                        max_traversal_items=max(peak["traversal_items"], peak["traversed_groups"]) - d),
+        )  # fmt: skip
+
+    full = js.replay(sc, config(0), cams, check=True)
+    for k in probe:
+        if k not in ("resident_groups_budget", "warn_resident_groups"):  # the table's size itself
+            assert np.array_equal(full[k], probe[k]), k
+    assert not full["error_bits"].any() and not full["load_list_overflow"].any()
+    over = js.replay(sc, config(1), cams, check=True)  # every invariant, every frame
+    finite_stats(over)
+    first = int(np.flatnonzero(probe["rendered_clusters"] == peak["rendered_clusters"])[0])
+    assert over["error_bits"][first] & 4  # the render list, one short, overflowed there
+    assert np.flatnonzero(over["error_bits"])[0] <= first
+    lo = int(np.flatnonzero(probe["loads_requested"] == peak["loads_requested"])[0])
+    assert over["load_list_overflow"][lo] == 1 and over["load_list_overflow"][:lo].sum() == 0
+    assert (over["load_fail_groups"].sum() > 0) or (over["host_resident_groups"].max() < peak["host_resident_groups"])
+
+
+# ------------------------------------------------------------------ hypothesis
+
+
+@hs.composite
+def placement(draw):
+    scale = 10.0 ** draw(hs.floats(-6, 6))
+    offset = tuple(draw(hs.floats(-1e7, 1e7)) for _ in range(3))
+    axes = np.array([10.0 ** draw(hs.floats(-1, 1)) * draw(hs.sampled_from([-1.0, 1.0])) for _ in range(3)])
+    angle = draw(hs.floats(0, 2 * math.pi))
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return scale, offset, scale * rot @ np.diag(axes)
+
+
+@settings(max_examples=12, deadline=None, derandomize=True)
+@given(placement(), hs.floats(0.25, 4.0), hs.integers(1, 128), hs.integers(0, 6))
+def test_random_placements_budgets_and_paths(p, pixel_error, loads, age):
+    scale, offset, linear = p
+    sc = make_scene(placements(scale, offset, linear))
+    budgets = CONFIG.budgets(loads_per_frame=loads, age_threshold=age)
+    st = js.Streamer(sc, CONFIG, budgets)
+    cams = moving(center=offset, scale=scale * float(np.abs(linear).max() / scale))
+    for cam in cams:
+        st.step(cam, pixel_error)
+        st.check()
+    finite_stats(st.history)
+    chex.assert_trees_all_equal(
+        js.replay(sc, CONFIG, cams, pixel_error=pixel_error, budgets=budgets, check=True), st.history
+    )
+    # Unlimited budgets from here on converge to the all-resident cut.
+    converges(sc, still_camera(offset, float(np.abs(linear).max())), pixel_error=pixel_error)
+
+
+def test_state_leaves_keep_their_shapes_and_types():
+    """chex: the carry's leaves after a frame have the shapes and dtypes of init."""
+    sc = make_scene()
+    st = js.Streamer(sc, CONFIG)
+    before = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), st.carry)
+    G, R = int(st.tables.group_units.shape[0]), st.static.max_groups
+    chex.assert_shape([st.state.address, st.host.in_table, st.host.host_rid], (G,))
+    chex.assert_shape([st.state.resident_group, st.state.resident_age, st.host.id_free], (R,))
+    chex.assert_type([st.state.address, st.state.resident_age, st.host.groups_used], jnp.int32)
+    chex.assert_type([st.host.in_table, st.host.id_free], jnp.bool_)
+    chex.assert_type([st.host.ema, st.host.pixel_error], jnp.float32)
+    st.step(still_camera((0, 0, 0), 1.0))
+    after = jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), st.carry)
+    assert jax.tree_util.tree_structure(before) == jax.tree_util.tree_structure(after)
+    chex.assert_trees_all_equal_shapes_and_dtypes(
+        jax.tree_util.tree_map(lambda s: jnp.zeros(s[0], s[1]), before, is_leaf=lambda x: isinstance(x, tuple)),
+        st.carry,
+    )
+    assert INSTANCES == sc.num_instances
