@@ -1,0 +1,121 @@
+"""Render docs/reliability.md from docs/soak.json (scripts/soak.py) and
+docs/float64_decisions.json (scripts/float64_decisions.py).
+
+    python scripts/reliability_report.py
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+PAGE = DOCS / "reliability.md"
+
+
+def _load(name: str):
+    p = DOCS / name
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def render(soak: dict | None, f64: dict | None) -> str:
+    out = ["# Reliability: hard cases, invariants, float32 decisions and the soak", ""]
+    out += [
+        "What is checked, how, and what the runs found. Rendered by `scripts/reliability_report.py` from",
+        "`docs/soak.json` (`scripts/soak.py`) and `docs/float64_decisions.json`",
+        "(`scripts/float64_decisions.py`); do not edit by hand.",
+        "",
+        "## Invariants",
+        "",
+        "`Streamer.check()` (`jaxstream.host.invariants.check_invariants`) checks every field of the",
+        "device and host state and raises `StreamingError` naming each broken invariant",
+        "(`INVARIANTS`). `replay(..., check=True)` and `sweep(..., check=True)` check the",
+        "device-checkable part inside the scan, every frame, as bits (`INVARIANT_BITS`, the same",
+        "names), and `replay` runs the full NumPy check on its last state; off (the default) they",
+        "compile exactly the unchecked scan (tests/test_invariants.py compares the lowered text).",
+        "Each invariant has a test that corrupts exactly its field and sees the check name it.",
+        "",
+        "## The stability suite",
+        "",
+        "tests/test_stability.py runs the whole streaming loop (a `Streamer` with `check()` every",
+        "frame, and `replay(..., check=True)` equal to it) over: instance scales 1e-6 and 1e6, assets",
+        "built at 1e-6 and 1e6, offsets to 1e7 (float32 map coordinates), non-uniform (1e3 : 1 : 1e-3,",
+        "one axis 1e-5) and mirrored transforms, slivers and degenerate triangles, a threshold exactly",
+        "at a group's value (and one ulp above), cameras inside an instance's bounds, on its sphere and",
+        "with the near plane at its distance, a start frame at the int32 limit of the frame counter,",
+        "ages saturating at 65535, every list capacity exactly at the peak demand and one below, and",
+        "hypothesis draws of placements, pixel errors, budgets and paths. Each asserts no NaN or inf in",
+        "any statistic, every invariant, and with unlimited budgets convergence to the all-resident",
+        "cut of the NumPy traversal. NaN, inf and zero camera vectors, a zero near plane and NaN,",
+        "negative or infinite pixel errors are refused with a clear error before any work (Python",
+        "API and command line); a singular instance transform is refused by `Scene`.",
+        "",
+    ]
+    out += ["## float32 decisions against float64", ""]
+    if f64 is None:
+        out += ["(no `docs/float64_decisions.json` yet: run `scripts/float64_decisions.py`)", ""]
+    else:
+        out += [
+            f"{f64['what']}",
+            "",
+            f"Measured at code {f64['commit']}: {f64['tests_per_setting']:,} tests per setting "
+            f"({f64['description']}).",
+            "",
+            "| scale | offset | tests | differ | differ % | largest relative margin of a differing test | "
+            "smallest relative margin of all tests |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in f64["rows"]:
+            out.append(
+                f"| {r['scale']:g} | {r['offset']:g} | {r['tests']:,} | {r['differ']:,} | "
+                f"{100 * r['differ'] / max(r['tests'], 1):.4f} | "
+                f"{'-' if r['max_margin_differ'] is None else format(r['max_margin_differ'], '.3g')} | "
+                f"{r['min_margin']:.3g} |"
+            )
+        out += ["", f64["reading"], ""]
+    out += ["## The soak", ""]
+    if soak is None:
+        out += ["(no `docs/soak.json` yet: run `scripts/soak.py`)", ""]
+    else:
+        nv = len(soak["violations"])
+        runs = soak["runs"]
+        out += [
+            f"`scripts/soak.py`: **{soak['frames']:,} frames** in **{soak['cases']} cases** of "
+            f"{soak['frames_per_case']} frames ({soak['stepped_frames']:,} of them also stepped with `check()` "
+            f"every frame), **{nv} violations**; {soak['seconds']:.0f} s in {len(runs)} run(s) "
+            f"(code {', '.join(sorted({r['commit'] for r in runs}))}, niced, on a shared 2-core CPU, "
+            "compiling included).",
+            "",
+            "Every case: a random placement (scale 1e-4..1e4, offsets to 1e6, mirrored and non-uniform",
+            "axes), path (in and out, orbit, random walk), budgets (loads 0..128, unloads, transfer,",
+            "geometry 4 KiB..2 GiB, resident groups, age threshold 0..65535), pixel error (0..8) and",
+            "one configuration below; `replay(..., check=True)` (every frame's invariants in the scan,",
+            "every invariant on the last state, finite statistics); every fourth case also stepped",
+            "with `check()` every frame and compared with the replay.",
+            "",
+            "| configuration | cases | frames | cases with a violation |",
+            "|---|---:|---:|---:|",
+        ]
+        for name, e in soak["by_effects"].items():
+            out.append(f"| {name} | {e['cases']} | {e['frames']:,} | {e['violations']} |")
+        out.append("")
+        if soak["frames"] < 10_000:
+            out += [f"The run stopped short of the 10,000 frames the soak aims at ({soak['frames']:,} run);",
+                    "`python scripts/soak.py` resumes it.", ""]  # fmt: skip
+        for v in soak["violations"][:20]:
+            out.append(f"- case {v['case']['index']} ({v['case']['effects']}): {v['problem'][:300]}")
+        if nv:
+            out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+def main(argv=None) -> int:
+    PAGE.write_text(render(_load("soak.json"), _load("float64_decisions.json")))
+    print(f"wrote {PAGE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
