@@ -12,6 +12,89 @@ from pathlib import Path
 __all__ = ["main"]
 
 
+# ---------------------------------------------------------------- input checks (before any work)
+# Small, shared: each names the option it checks, so a bad value fails in one line at once.
+
+
+def check_number(option: str, value, low: float = 0.0, low_open: bool = False, high: float | None = None) -> None:
+    """A finite number >= low (> low when `low_open`), <= high when given."""
+    import math
+
+    ok = isinstance(value, (int, float)) and math.isfinite(value) and (value > low if low_open else value >= low)
+    if ok and high is not None:
+        ok = value <= high
+    if not ok:
+        bound = f"> {low:g}" if low_open else f">= {low:g}"
+        top = f" and <= {high:g}" if high is not None else ""
+        raise ValueError(f"{option} must be a finite number {bound}{top}, got {value!r}")
+
+
+def check_int(option: str, value, low: int = 1, high: int | None = None) -> None:
+    if value < low or (high is not None and value > high):
+        top = f" and <= {high}" if high is not None else ""
+        raise ValueError(f"{option} must be an integer >= {low}{top}, got {value}")
+
+
+def check_out_dir(option: str, folder) -> Path:
+    """An output folder: an existing writable folder, or one that can be made (its nearest
+    existing parent a writable folder). Checked before the work."""
+    import os
+
+    folder = Path(folder)
+    if folder.exists():
+        if not folder.is_dir():
+            raise ValueError(f"{option} {folder}: exists and is not a folder")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ValueError(f"{option} {folder}: the folder is not writable (permission denied)")
+        return folder
+    parent = folder.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {folder}: cannot be created ({parent} is not a writable folder)")
+    return folder
+
+
+def check_out_file(option: str, file) -> Path:
+    """An output file: not a folder, in an existing writable folder."""
+    import os
+
+    file = Path(file)
+    if file.is_dir():
+        raise ValueError(f"{option} {file}: is a folder, not a file")
+    parent = file.absolute().parent
+    if not parent.is_dir():
+        raise ValueError(f"{option} {file}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (file.exists() and not os.access(file, os.W_OK)):
+        raise ValueError(f"{option} {file}: not writable (permission denied)")
+    return file
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write a whole file or nothing: a hidden file next to it, then renamed over it (an
+    earlier file of that name stays as it was until the rename). Errors name `path` only."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError as error:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise OSError(f"{path}: could not write ({error.strerror or error})") from None
+
+
+def _check_camera_args(args: argparse.Namespace) -> None:
+    """The camera options (`_camera_options`): frames, pixel error, viewport."""
+    check_int("--frames", args.frames, 1)
+    check_number("--pixel-error", args.pixel_error, low_open=True)
+    check_int("--height", args.height, 1)
+    check_int("--width", args.width, 1)
+
+
 def _lod_config(args: argparse.Namespace):
     """The build options of the command line as a LodConfig (every command that builds)."""
     from .lod import LodConfig
@@ -31,6 +114,11 @@ def _cmd_build(args: argparse.Namespace) -> int:
     from .lod.assetio import build_lod_file, save_asset
     from .lod.procedural import demo_mesh
 
+    check_int("--triangles", args.triangles, 1)
+    if args.out:
+        check_out_file("--out", args.out)
+    if args.json:
+        check_out_file("--json", args.json)
     config = _lod_config(args)
     t0 = time.perf_counter()
     if args.mesh is None:
@@ -61,7 +149,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
     print(report)  # the head line, the per-level table, repairs and the report's notes
     print(f"{how} in {seconds:.2f} s; " + (f"saved {out}" if out else "not saved (see the warning above)"))
     if args.json:
-        Path(args.json).write_text(json.dumps(report.to_dict(), indent=2))
+        write_text_atomic(Path(args.json), json.dumps(report.to_dict(), indent=2))
         print(f"report: {args.json}")
     return 0
 
@@ -146,6 +234,7 @@ def _scene_path(scene):
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
+    _check_camera_args(args)
     path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
 
     from .runtime import PreloadedRenderer, RuntimeConfig, readback, view_of
@@ -181,6 +270,14 @@ def _backend() -> str:
 
 def _check_streaming_args(args: argparse.Namespace) -> None:
     """The streaming options' checks that need no scene (before any long work)."""
+    _check_camera_args(args)
+    if args.geometry_mb is not None:
+        check_number("--geometry-mb", args.geometry_mb, high=32 * 1024 - 1)
+    check_number("--transfer-mb", args.transfer_mb, high=32 * 1024 - 1)
+    check_number("--clas-mb", args.clas_mb, high=32 * 1024 - 1)
+    check_int("--max-loads", args.max_loads, 1)
+    check_int("--age-threshold", args.age_threshold, 0, 65534)
+    check_int("--latency", args.latency, 1)
     if args.ray_tracing and not (args.clas_mb >= 128 and args.clas_mb % 4 == 0):
         raise ValueError(
             f"--clas-mb must be a multiple of 4 (one allocator sector, MiB) and at least 128 (the CLAS "
@@ -220,13 +317,15 @@ def _streaming_config(args: argparse.Namespace):
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    _check_streaming_args(args)  # the numbers and --out: before anything is read
+    check_out_dir("--out", args.out)
     path = _chosen_path(args)  # before JAX and the scene: a bad path or index fails at once
-    _check_streaming_args(args)
     from . import cli_pictures as pictures
 
     every, plots = pictures.check_replay_options(args)  # before the scene loads
 
     import csv
+    import io
 
     from .host.streamer import replay_chunked
 
@@ -241,8 +340,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         f"geometry budget {_geometry_mb(args):g} MiB, transfer budget {args.transfer_mb:g} MiB per frame; "
         f"backend {_backend()}"
     )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir("--out", args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OSError(f"--out {out}: could not create the folder ({error.strerror or error})") from None
     t0 = time.perf_counter()
     pictures_written = []
     if every is None:
@@ -251,12 +353,14 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         hist, pictures_written = pictures.replay_with_pictures(scene, config, cams, args, every, out)
     seconds = time.perf_counter() - t0
     keys = list(hist)
-    with open(out / "frames.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(keys)
-        for row in zip(*(hist[k].tolist() for k in keys)):
-            w.writerow(row)
-    (out / "frames.json").write_text(json.dumps({k: hist[k].tolist() for k in keys}))
+    table = io.StringIO(newline="")
+    w = csv.writer(table)
+    w.writerow(keys)
+    for row in zip(*(hist[k].tolist() for k in keys)):
+        w.writerow(row)
+    # Each file whole or not at all: an earlier run's files stay until their new copy is complete.
+    write_text_atomic(out / "frames.csv", table.getvalue())
+    write_text_atomic(out / "frames.json", json.dumps({k: hist[k].tolist() for k in keys}))
     summary = replay_summary(hist, scene, config, args)
     plot_files, plot_note = pictures.write_plots(hist, out, config, plots)
     summary["outputs"] = {
@@ -267,7 +371,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         "pictures": [str(p) for p in pictures_written],
     }
     summary["seconds"] = round(seconds, 3)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     for line in summary_lines(summary):
         print(line)
     for line in warning_lines(hist):
@@ -612,10 +716,32 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.run(args) or 0)
+    except KeyboardInterrupt:
+        # Ctrl-C: one line, the shell's code for SIGINT; files are written whole or not at all.
+        print(f"\njaxstream {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return _closed_pipe()
     except (ValueError, OSError) as error:
         # Bad input gets one clear line, not a traceback (docs/design.md).
-        print(f"jaxstream {args.command}: error: {error}", file=sys.stderr)
+        try:
+            print(f"jaxstream {args.command}: error: {error}", file=sys.stderr)
+        except BrokenPipeError:
+            pass
         return 2
+
+
+def _closed_pipe() -> int:
+    """stdout's reader went away (`jaxstream ... | head`): exit quietly, with the shell's code
+    for SIGPIPE, and keep Python from complaining while it flushes stdout at exit."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout without a file descriptor (tests capture it)
+        pass
+    return 141
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -205,3 +208,158 @@ def test_replay_checks_the_latency_against_the_task_model_first(tmp_path, capsys
     assert "--latency 4: --task-model slots" in err and "no-such-scene" not in err, err
     assert main(["replay", missing_scene, "--latency", "4", "--task-model", "queue"]) == 2
     assert "no-such-scene" in capsys.readouterr().err  # accepted: it got as far as the scene
+
+
+# ------------------------------------------------------------------ bad input, failures (issue 12)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["replay", "--pixel-error", "nan"], "--pixel-error must be a finite number >= 0, got nan"),
+        (["replay", "--pixel-error", "-1"], "--pixel-error must be a finite number >= 0, got -1.0"),
+        (["preview", "--pixel-error", "inf"], "--pixel-error must be a finite number >= 0, got inf"),
+        (["replay", "--geometry-mb", "-5"], "--geometry-mb must be a finite number >= 0"),
+        (["replay", "--transfer-mb", "nan"], "--transfer-mb must be a finite number >= 0"),
+        (["replay", "--clas-mb", "inf"], "--clas-mb must be a finite number >= 0"),
+        (["replay", "--max-loads", "0"], "--max-loads must be an integer >= 1, got 0"),
+        (["replay", "--age-threshold", "65535"], "--age-threshold must be an integer >= 0 and <= 65534"),
+        (["replay", "--frames", "0"], "--frames must be an integer >= 1, got 0"),
+        (["replay", "--latency", "0"], "--latency must be an integer >= 1, got 0"),
+    ],
+)
+def test_bad_numbers_are_refused_first_naming_the_option(tmp_path, capsys, argv, message):
+    missing_scene = str(tmp_path / "no-such-scene.obj")  # checked before the scene is read
+    out = tmp_path / "out"
+    assert main([argv[0], missing_scene, *argv[1:], *(["--out", str(out)] if argv[0] == "replay" else [])]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "no-such-scene" not in err, err
+    assert not out.exists()
+
+
+def test_pixel_error_zero_is_the_finest_detail(tmp_path, capsys):
+    from jaxstream.cli import _check_replay_options, _parser
+
+    _check_replay_options(_parser().parse_args(["replay", "--pixel-error", "0", "--out", str(tmp_path / "o")]))
+
+
+def test_out_is_checked_before_the_replay(tmp_path, capsys, monkeypatch):
+    import jaxstream.host.streamer as streamer
+
+    def never(*a, **k):  # the replay must not start
+        raise AssertionError("the replay started")
+
+    monkeypatch.setattr(streamer, "replay_chunked", never)
+    afile = tmp_path / "a-file"
+    afile.write_text("keep me")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        for out, message in [
+            (afile, f"--out {afile}: exists and is not a folder"),
+            (locked, f"--out {locked}: the folder is not writable"),
+            (locked / "sub", f"--out {locked / 'sub'}: cannot be created ({locked} is not a writable folder)"),
+        ]:
+            if os.access(locked, os.W_OK) and "locked" in str(out):
+                continue  # running as root: permissions do not bind
+            assert main(["replay", "--frames", "2", "--quiet", "--out", str(out)]) == 2
+            err = capsys.readouterr().err
+            assert message in err and err.count("\n") == 1, err
+    finally:
+        locked.chmod(0o700)
+    assert afile.read_text() == "keep me"
+
+
+def test_build_out_checked_first_and_no_temp_names(tmp_path, capsys):
+    folder = tmp_path / "x.lod.npz"
+    folder.mkdir()
+    assert main(["build", "--triangles", "500", "--out", str(folder), "--quiet"]) == 2
+    captured = capsys.readouterr()
+    assert f"--out {folder}: is a folder, not a file" in captured.err and "level" not in captured.out  # before the build
+    assert main(["build", "--triangles", "500", "--out", str(tmp_path / "no" / "x.npz"), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    # save_asset itself names the target, never its temporary file.
+    from jaxstream.lod import build_lod
+    from jaxstream.lod.assetio import save_asset
+
+    with pytest.raises(OSError) as info:
+        save_asset(build_lod(*demo_mesh(500)), folder)
+    assert ".tmp" not in str(info.value) and str(folder) in str(info.value)
+
+
+def test_obj_index_errors_use_the_files_line_and_1_based_index(tmp_path, capsys):
+    mesh = tmp_path / "bad.obj"
+    mesh.write_text("# a triangle and a bad face\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\n")
+    assert main(["build", str(mesh), "--out", str(tmp_path / "o.npz"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "line 6: face index 9 names no vertex (the file has 3 vertices" in err and err.count("\n") == 1, err
+    assert "index 8" not in err and "out of bounds" not in err
+
+
+@pytest.mark.parametrize("value, column", [("+nan", 7), ("-inf", 7)])
+def test_non_finite_path_cameras_are_refused_before_the_scene(tmp_path, capsys, value, column):
+    path = tmp_path / "p.txt"
+    path.write_text(f"smooth 0 loop 0 dur 10 ;\n  {{0, {value}, 5}}, {{0, 0, 0}}, {{0, 1, 0}}, {{60}} ;\n"
+                    "  {5, 2, 0}, {0, 0, 0}, {0, 1, 0}, {60}\n")  # fmt: skip
+    assert main(["replay", str(tmp_path / "no-such-scene.obj"), "--path", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"line 2, column {column}: non-finite value '{value}'" in err and "no-such-scene" not in err, err
+
+
+def test_ctrl_c_exits_130_with_one_line_and_keeps_earlier_results(tmp_path, capsys, monkeypatch):
+    import jaxstream.host.streamer as streamer
+
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("frames.csv", "frames.json", "summary.json"):
+        (out / name).write_text(f"an earlier run's {name}")
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(streamer, "replay_chunked", interrupted)
+    assert main(["replay", "--frames", "2", "--quiet", "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "jaxstream replay: interrupted" and "Traceback" not in err
+    for name in ("frames.csv", "frames.json", "summary.json"):  # nothing already written is lost
+        assert (out / name).read_text() == f"an earlier run's {name}"
+    assert sorted(p.name for p in out.iterdir()) == ["frames.csv", "frames.json", "summary.json"]
+
+
+def test_a_failed_write_keeps_the_earlier_file(tmp_path, monkeypatch):
+    from jaxstream.cli import write_text_atomic
+
+    target = tmp_path / "summary.json"
+    target.write_text("old")
+
+    def broken(self, text):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", broken)
+    with pytest.raises(OSError, match=r"summary\.json: could not write \(No space left on device\)") as info:
+        write_text_atomic(target, "new")
+    monkeypatch.undo()
+    assert ".part" not in str(info.value) and target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+
+
+def test_a_closed_pipe_exits_quietly(tmp_path):
+    """`jaxstream build ... | head -1`: the reader goes away; no traceback, no message."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jaxstream.cli as c\n"
+        "def noisy(args):\n"
+        "    for i in range(100000):\n"
+        "        print('line', i)\n"
+        "    return 0\n"
+        "c._cmd_build = noisy\n"
+        "sys.exit(c.main(['build', '--quiet']))\n"
+    )
+    cmd = f"set -o pipefail; {sys.executable} -c \"{code}\" | head -1"
+    r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1], timeout=120)  # fmt: skip
+    assert r.stdout == "line 0\n" and r.stderr == "", r.stderr
+    assert r.returncode == 141  # the shell's code for SIGPIPE

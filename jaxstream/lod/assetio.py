@@ -117,7 +117,11 @@ def save_asset(asset: LodAsset, path: str | os.PathLike) -> Path:
     folder = path.parent
     tmp = folder / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
     # O_EXCL: never reuse someone else's file; 0o666 minus the umask, like a plain open().
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    # Errors name `path`, never the temporary file (an internal name the user never chose).
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    except OSError as error:
+        raise _write_error(path, error) from None
     try:
         with os.fdopen(fd, "wb") as file:
             # Object arrays are impossible here (_check_arrays checked every dtype), so
@@ -126,14 +130,28 @@ def save_asset(asset: LodAsset, path: str | os.PathLike) -> Path:
             file.flush()
             os.fsync(file.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(error, OSError):
+            raise _write_error(path, error) from None
         raise
     _fsync_folder(folder)
     return path
+
+
+def _write_error(path: Path, error: OSError) -> OSError:
+    """The same kind of error, worded with the target path only."""
+    reason = error.strerror or str(error)
+    if isinstance(error, IsADirectoryError) or path.is_dir():
+        reason = "is a folder, not a file"
+    elif not path.parent.is_dir():
+        reason = f"the folder {path.parent} does not exist"
+    out = type(error)(error.errno, reason) if error.errno else OSError(reason)
+    out.filename = str(path)
+    return out
 
 
 def _fsync_folder(folder: Path) -> None:

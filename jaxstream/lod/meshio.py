@@ -182,9 +182,41 @@ def _read_scene(path: Path):
         resolver = trimesh.resolvers.FilePathResolver(str(path))
         return trimesh.load_scene(source, file_type=fmt, resolver=resolver, process=False)
     except Exception as error:  # noqa: BLE001 (any parser failure means the same to the user)
+        if fmt == "obj":  # the parser's IndexError counts from 0 in its own arrays: say it as the file does
+            problem = _obj_index_problem(path.read_bytes())
+            if problem is not None:
+                raise MeshFileError(path, "index_range", problem) from error
         raise MeshFileError(
             path, "unreadable", f"could not be read as {fmt.upper()} ({size} bytes): {type(error).__name__}: {error}"
         ) from error
+
+
+def _obj_index_problem(data: bytes) -> str | None:
+    """The first face corner of an OBJ file that names no vertex, in the file's own terms:
+    its 1-based line number and the index as written (OBJ indices count from 1; negative ones
+    count back from the last vertex so far). None when every index is in range."""
+    lines = data.decode("latin-1").splitlines()
+    total = sum(1 for line in lines if line.startswith("v ") or line.startswith("v\t"))
+    seen = 0
+    for number, line in enumerate(lines, start=1):
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "v":
+            seen += 1
+        elif words[0] == "f":
+            for word in words[1:]:
+                text = word.split("/")[0]
+                try:
+                    k = int(text)
+                except ValueError:
+                    continue
+                if k == 0 or k > total or (k < 0 and -k > seen):
+                    return (
+                        f"line {number}: face index {text} names no vertex (the file has {total} vertices; "
+                        f"OBJ indices count from 1, negative ones back from the last vertex so far)"
+                    )
+    return None
 
 
 def _check_stl_size(path: Path, size: int) -> bool:
