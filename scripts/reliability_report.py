@@ -63,13 +63,13 @@ def render(soak: dict | None, f64: dict | None) -> str:
             f"Measured at code {f64['commit']}: {f64['tests_per_setting']:,} tests per setting "
             f"({f64['description']}).",
             "",
-            "| scale | offset | tests | differ | differ % | largest relative margin of a differing test | "
-            "smallest relative margin of all tests |",
-            "|---:|---:|---:|---:|---:|---:|---:|",
+            "| scale | offset | offset / scale | tests | differ | differ % | largest relative margin of a "
+            "differing test | smallest relative margin of all tests |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in f64["rows"]:
             out.append(
-                f"| {r['scale']:g} | {r['offset']:g} | {r['tests']:,} | {r['differ']:,} | "
+                f"| {r['scale']:g} | {r['offset']:g} | {r['offset'] / r['scale']:g} | {r['tests']:,} | {r['differ']:,} | "
                 f"{100 * r['differ'] / max(r['tests'], 1):.4f} | "
                 f"{'-' if r['max_margin_differ'] is None else format(r['max_margin_differ'], '.3g')} | "
                 f"{r['min_margin']:.3g} |"
