@@ -49,7 +49,7 @@ def render(soak: dict | None, f64: dict | None) -> str:
         "hypothesis draws of placements, pixel errors, budgets and paths. Each asserts no NaN or inf in",
         "any statistic, every invariant, and with unlimited budgets convergence to the all-resident",
         "cut of the NumPy traversal. NaN, inf and zero camera vectors, a zero near plane and NaN,",
-        "negative or infinite pixel errors are refused with a clear error before any work (Python",
+        "zero, negative or infinite pixel errors are refused with a clear error before any work (Python",
         "API and command line); a singular instance transform is refused by `Scene`.",
         "",
     ]
@@ -90,7 +90,7 @@ def render(soak: dict | None, f64: dict | None) -> str:
             "",
             "Every case: a random placement (scale 1e-4..1e4, offsets to 1e6, mirrored and non-uniform",
             "axes), path (in and out, orbit, random walk), budgets (loads 0..128, unloads, transfer,",
-            "geometry 4 KiB..2 GiB, resident groups, age threshold 0..65535), pixel error (0..8) and",
+            "geometry 4 KiB..2 GiB, resident groups, age threshold 0..65535), pixel error (1e-4..8) and",
             "one configuration below; `replay(..., check=True)` (every frame's invariants in the scan,",
             "every invariant on the last state, finite statistics); every fourth case also stepped",
             "with `check()` every frame and compared with the replay.",

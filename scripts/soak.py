@@ -91,7 +91,7 @@ def draw_case(index: int, frames: int) -> dict:
         path=str(rng.choice(["in_out", "orbit", "walk"])),
         path_seed=int(rng.integers(1 << 30)),
         frames=frames,
-        pixel_error=float(rng.choice([0.0, 0.5, 1.0, 2.0, 8.0])),
+        pixel_error=float(rng.choice([1e-4, 0.5, 1.0, 2.0, 8.0])),
         budgets=dict(
             loads_per_frame=int(rng.integers(0, 129)),
             unloads_per_frame=int(rng.integers(0, 1025)),

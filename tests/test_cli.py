@@ -216,14 +216,15 @@ def test_replay_checks_the_latency_against_the_task_model_first(tmp_path, capsys
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["replay", "--pixel-error", "nan"], "--pixel-error must be a finite number >= 0, got nan"),
-        (["replay", "--pixel-error", "-1"], "--pixel-error must be a finite number >= 0, got -1.0"),
-        (["preview", "--pixel-error", "inf"], "--pixel-error must be a finite number >= 0, got inf"),
+        (["replay", "--pixel-error", "nan"], "--pixel-error must be a finite number > 0, got nan"),
+        (["replay", "--pixel-error", "-1"], "--pixel-error must be a finite number > 0, got -1.0"),
+        (["preview", "--pixel-error", "inf"], "--pixel-error must be a finite number > 0, got inf"),
         (["replay", "--geometry-mb", "-5"], "--geometry-mb must be a finite number >= 0"),
         (["replay", "--transfer-mb", "nan"], "--transfer-mb must be a finite number >= 0"),
         (["replay", "--clas-mb", "inf"], "--clas-mb must be a finite number >= 0"),
         (["replay", "--max-loads", "0"], "--max-loads must be an integer >= 1, got 0"),
         (["replay", "--age-threshold", "65535"], "--age-threshold must be an integer >= 0 and <= 65534"),
+        (["replay", "--pixel-error", "0"], "--pixel-error must be a finite number > 0, got 0.0"),
         (["replay", "--frames", "0"], "--frames must be an integer >= 1, got 0"),
         (["replay", "--latency", "0"], "--latency must be an integer >= 1, got 0"),
     ],
@@ -235,12 +236,6 @@ def test_bad_numbers_are_refused_first_naming_the_option(tmp_path, capsys, argv,
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and "no-such-scene" not in err, err
     assert not out.exists()
-
-
-def test_pixel_error_zero_is_the_finest_detail(tmp_path, capsys):
-    from jaxstream.cli import _check_replay_options, _parser
-
-    _check_replay_options(_parser().parse_args(["replay", "--pixel-error", "0", "--out", str(tmp_path / "o")]))
 
 
 def test_out_is_checked_before_the_replay(tmp_path, capsys, monkeypatch):

@@ -227,14 +227,13 @@ def test_bad_pixel_errors_are_refused_before_any_work():
     sc = make_scene()
     cam = still_camera((0, 0, 0), 1.0)
     st = js.Streamer(sc, CONFIG)
-    for bad in (np.nan, -1.0, np.inf):
-        with pytest.raises(ValueError, match="pixel_error must be a finite number >= 0"):
+    for bad in (np.nan, -1.0, np.inf, 0.0):
+        with pytest.raises(ValueError, match="pixel_error must be a finite number > 0"):
             st.step(cam, bad)
         with pytest.raises(ValueError, match="pixel_error"):
             js.replay(sc, CONFIG, [cam], pixel_error=bad)
     assert st.history == {} and int(st.state.frame) == 0  # nothing ran
-    # 0 is the finest detail everywhere: a valid setting, finite stats.
-    st.step(cam, 0.0)
+    st.step(cam, 1e-6)  # a tiny one is fine: nearly the finest detail everywhere
     finite_stats(st.history)
 
 

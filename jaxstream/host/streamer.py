@@ -98,21 +98,22 @@ def camera_inputs(camera, pixel_error=1.0, config: StreamingConfig | None = None
 
 
 def check_pixel_error(pixel_error, owner: str = "pixel_error") -> None:
-    """A pixel error (one value or an array of them) must be finite and >= 0 (0: the finest
-    detail everywhere). Raises ValueError naming `owner`."""
+    """A pixel error (one value or an array of them) must be finite and > 0 (as `sweep`'s:
+    a threshold of 0 or less, or NaN, selects nothing meaningful). Raises ValueError naming
+    `owner`."""
     try:
         v = np.asarray(pixel_error, np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{owner} must be a number >= 0, got {pixel_error!r}") from None
-    ok = np.isfinite(v) & (v >= 0) if v.dtype.kind in "fiu" else np.zeros(v.shape, bool)
+        raise ValueError(f"{owner} must be a number > 0, got {pixel_error!r}") from None
+    ok = np.isfinite(v) & (v > 0) if v.dtype.kind in "fiu" else np.zeros(v.shape, bool)
     if isinstance(pixel_error, bool) or not np.all(ok):
         got = pixel_error if isinstance(pixel_error, bool) or not v.ndim or v.dtype.kind not in "fiu" else float(v[~ok][0])
-        raise ValueError(f"{owner} must be a finite number >= 0 (0: the finest detail), got {got!r}")
+        raise ValueError(f"{owner} must be a finite number > 0, got {got!r}")
 
 
 def frame_inputs(cameras, pixel_error=1.0, config: StreamingConfig | None = None) -> FrameInputs:
     """Stack cameras (a list, or one camera) into FrameInputs with a leading frame axis;
-    `pixel_error` is one value or one per camera (finite, >= 0). With a culling `config`,
+    `pixel_error` is one value or one per camera (finite, > 0). With a culling `config`,
     frame f culls against the frustum of camera f - 1 (frame 0: its own)."""
     check_pixel_error(pixel_error)
     cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
