@@ -119,15 +119,13 @@ def test_check_names_a_frame_over_its_budgets(run):
         check_invariants(st.scene, good, st.tables, st.static, st.budgets, over)
 
 
-def test_replay_and_sweep_check_every_frame(run):
+def test_replay_checks_every_frame(run):
+    """(sweep(check=True) runs in tests/test_stability.py, on the capacities one below.)"""
     st, _, _ = run
     sc, cams = st.scene, moving()
     checked = js.replay(sc, CONFIG, cams, check=True)
     assert set(checked) == set(st.history)
     chex.assert_trees_all_equal(checked, st.history)  # replay (checked) == stepping
-    settings = [dict(loads_per_frame=2), dict(geometry_bytes=1 << 14)]
-    for setting, got in zip(settings, js.sweep(sc, settings, cams, config=CONFIG, check=True)):
-        chex.assert_trees_all_equal(got, js.replay(sc, CONFIG, cams, budgets=CONFIG.budgets(**setting), check=True))
     # A corruption that persists (the host never recounts its groups) is seen in the scan,
     # from its first frame on, and named.
     s = _setup(sc, CONFIG)

@@ -308,8 +308,12 @@ def test_capacities_exactly_full_and_one_over():
         if k not in ("resident_groups_budget", "warn_resident_groups"):  # the table's size itself
             assert np.array_equal(full[k], probe[k]), k
     assert not full["error_bits"].any() and not full["load_list_overflow"].any()
-    over = js.replay(sc, config(1), cams, check=True)  # every invariant, every frame
+    # One below, through sweep(check=True) (every invariant of every setting, every frame, in
+    # the scan): the capacities' setting and a tighter budget beside it.
+    over, tight = js.sweep(sc, [{}, dict(loads_per_frame=3, age_threshold=1)], cams, config=config(1), check=True)
     finite_stats(over)
+    finite_stats(tight)
+    assert tight["loads_served"].max() <= 3
     first = int(np.flatnonzero(probe["rendered_clusters"] == peak["rendered_clusters"])[0])
     assert over["error_bits"][first] & 4  # the render list, one short, overflowed there
     assert np.flatnonzero(over["error_bits"])[0] <= first
