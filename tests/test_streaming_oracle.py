@@ -29,15 +29,18 @@ def scenes():
     return {"unique": unique, "shared": shared}
 
 
-def run_both(scene, cams, static: dict, budgets: dict, rt: dict | None = None):
+def run_both(scene, cams, static: dict, budgets: dict, rt: dict | None = None, defaults: bool = False):
     """Both sides frame by frame: every stat, the device state, the whole host state, the
     render list (instance and cluster ids). A frame whose read-back request carries overflow
     bits makes `Streamer.step` raise: its frame is compared all the same and the run goes on
-    (the history gains `raised`, 1 on those frames)."""
+    (the history gains `raised`, 1 on those frames). `defaults`: the benchmark's settings
+    (`StreamingConfig()` and the oracle's defaults, which are the same) instead of this file's
+    small capacities."""
     rt = dict(RT, **(rt or {}))
-    config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**rt), **static)
+    caps = {} if defaults else CAPS
+    config = StreamingConfig(**caps, runtime=RuntimeConfig() if defaults else RuntimeConfig(**rt), **static)
     jax_side = js.Streamer(scene, config, config.budgets(**budgets))
-    kw = dict(CAPS, **rt, **static, **budgets)
+    kw = dict(caps, **({} if defaults else rt), **static, **budgets)
     kw.setdefault("loads_per_frame", config.max_loads)
     kw.setdefault("unloads_per_frame", config.max_unloads)
     ref = ReferenceStreamer(scene, **kw)
@@ -196,3 +199,26 @@ def test_oracle_through_overflowing_frames(scenes):
     assert np.count_nonzero(h["error_bits"]) > 0 and np.all(h["error_bits"] & ~0b111 == 0)
     # A frame's own bits reach the host's read-back L = 2 frames later (no request skipped).
     assert np.array_equal(h["request_error_bits"][2:], h["error_bits"][:-2])
+
+
+def benchmark_b(asset, copies=64):
+    """The streaming benchmark's scene (b): unique copies on its grid, flown through."""
+    spacing = 2.2 * 1.45
+    cols = int(np.ceil(np.sqrt(copies)))
+    i = np.arange(copies)
+    t = np.zeros((copies, 3, 4), np.float32)
+    t[:, :, :3] = np.eye(3)
+    t[:, 0, 3], t[:, 2, 3] = (i % cols - (cols - 1) / 2) * spacing, (i // cols - (cols - 1) / 2) * spacing
+    scene = js.Scene([asset] * copies, i.astype(np.int32), t)
+    return scene, js.CameraPath.flythrough(*scene.bounds())
+
+
+def test_oracle_benchmark_scene_b_30_frames():
+    """The benchmark's scene (b), 64 unique copies of the 100k-triangle demo asset, with its
+    default configuration: 30 frames of its flythrough (the start of the 1000-frame path).
+    About 28 s on 2 shared cores, so not marked slow and no short version."""
+    scene, path = benchmark_b(build_lod(*P.demo_mesh(100_000)))
+    cams = path.cameras(1000)[:30]
+    h = run_both(scene, cams, {}, {}, defaults=True)
+    assert h["loads_served"].sum() > 0
+
