@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 DOCS = ROOT / "docs"
 PAGE = DOCS / "reliability.md"
 
@@ -21,6 +22,8 @@ def _load(name: str):
 
 
 def render(soak: dict | None, f64: dict | None) -> str:
+    from jaxstream.host.invariants import INVARIANTS
+
     out = ["# Reliability: hard cases, invariants, float32 decisions and the soak", ""]
     out += [
         "What is checked, how, and what the runs found. Rendered by `scripts/reliability_report.py` from",
@@ -36,6 +39,14 @@ def render(soak: dict | None, f64: dict | None) -> str:
         "names), and `replay` runs the full NumPy check on its last state; off (the default) they",
         "compile exactly the unchecked scan (tests/test_invariants.py compares the lowered text).",
         "Each invariant has a test that corrupts exactly its field and sees the check name it.",
+        "",
+        "The invariants and their negative tests (tests/test_invariants.py,",
+        "`test_check_names_each_corrupted_field`; `clas`: tests/test_clas.py,",
+        "`test_check_names_a_broken_clas_invariant`; `budgets`: `test_check_names_a_frame_over_its_budgets`):",
+        "",
+        "| invariant | what holds |",
+        "|---|---|",
+        *[f"| `{k}` | {v} |" for k, v in INVARIANTS.items()],
         "",
         "## The stability suite",
         "",

@@ -497,7 +497,7 @@ def test_check_names_a_broken_clas_invariant(scene):
     bad = s.carry.state.clas
     bad = dataclasses.replace(bad, bitmap=bad.bitmap.at[-1].set(jnp.uint32(1)))
     s.carry = dataclasses.replace(s.carry, state=dataclasses.replace(s.carry.state, clas=bad))
-    with pytest.raises(js.StreamingError, match="set bits"):
+    with pytest.raises(js.StreamingError, match=r"invariant broken: (.*; )?clas: CLAS: .*set bits"):
         s.check()
 
 
