@@ -292,14 +292,21 @@ def test_obj_index_errors_use_the_files_line_and_1_based_index(tmp_path, capsys)
     assert "index 8" not in err and "out of bounds" not in err
 
 
-@pytest.mark.parametrize("value, column", [("+nan", 7), ("-inf", 7)])
-def test_non_finite_path_cameras_are_refused_before_the_scene(tmp_path, capsys, value, column):
+@pytest.mark.parametrize(
+    "keyframe, message",
+    [
+        ("{0, +nan, 5}, {0, 0, 0}, {0, 1, 0}, {60}", "line 2, column 7: non-finite value '+nan'"),
+        ("{0, 1, 5}, {0, 0, 0}, {0, -inf, 0}, {60}", "line 2, column 29: non-finite value '-inf'"),
+        ("{0, 0, 0}, {0, 0, 0}, {0, 1, 0}, {60}", "line 2, column 3: invalid keyframe: eye and center must differ"),
+    ],
+    ids=["nan", "inf", "zero view vector"],
+)
+def test_bad_path_cameras_are_refused_before_the_scene(tmp_path, capsys, keyframe, message):
     path = tmp_path / "p.txt"
-    path.write_text(f"smooth 0 loop 0 dur 10 ;\n  {{0, {value}, 5}}, {{0, 0, 0}}, {{0, 1, 0}}, {{60}} ;\n"
-                    "  {5, 2, 0}, {0, 0, 0}, {0, 1, 0}, {60}\n")  # fmt: skip
+    path.write_text(f"smooth 0 loop 0 dur 10 ;\n  {keyframe} ;\n  {{5, 2, 0}}, {{0, 0, 0}}, {{0, 1, 0}}, {{60}}\n")
     assert main(["replay", str(tmp_path / "no-such-scene.obj"), "--path", str(path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert f"line 2, column {column}: non-finite value '{value}'" in err and "no-such-scene" not in err, err
+    assert message in err and err.count("\n") == 1 and "no-such-scene" not in err, err
 
 
 def test_ctrl_c_exits_130_with_one_line_and_keeps_earlier_results(tmp_path, capsys, monkeypatch):

@@ -34,15 +34,16 @@ def finite_stats(h: dict) -> None:
     chex.assert_tree_all_finite({k: np.asarray(v, np.float64) for k, v in h.items()})
 
 
-def stream(sc, cams, budgets=None, **kw) -> js.Streamer:
+def stream(sc, cams, budgets=None, pixel_error=1.0, **kw) -> js.Streamer:
     """Step `cams` with check() every frame; replay(check=True) must equal the stepping."""
     st = js.Streamer(sc, CONFIG, budgets, **kw)
     for cam in cams:
-        st.step(cam)
+        st.step(cam, pixel_error)
         st.check()
     finite_stats(st.history)
     if kw.get("start_frame", 0) == 0 and len(cams) == FRAMES:
-        chex.assert_trees_all_equal(js.replay(sc, CONFIG, cams, budgets=budgets, check=True), st.history)
+        replayed = js.replay(sc, CONFIG, cams, pixel_error=pixel_error, budgets=budgets, check=True)
+        chex.assert_trees_all_equal(replayed, st.history)
     return st
 
 
@@ -180,6 +181,7 @@ def test_ties_a_threshold_exactly_at_a_groups_value():
     assert pe is not None, "no exact tie found"
     up = float(np.nextafter(f32(pe), f32(np.inf), dtype=f32))
     for p in (pe, up):  # at the tie (the group passes: >=), and one ulp above
+        stream(sc, [cam] * FRAMES, pixel_error=p)
         converges(sc, cam, pixel_error=p)
 
 

@@ -149,7 +149,9 @@ def _write_error(path: Path, error: OSError) -> OSError:
         reason = "is a folder, not a file"
     elif not path.parent.is_dir():
         reason = f"the folder {path.parent} does not exist"
-    out = type(error)(error.errno, reason) if error.errno else OSError(reason)
+    if not error.errno:
+        return OSError(f"{path}: {reason}")
+    out = type(error)(error.errno, reason)
     out.filename = str(path)
     return out
 
