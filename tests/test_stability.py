@@ -376,3 +376,26 @@ def test_state_leaves_keep_their_shapes_and_types():
         st.carry,
     )
     assert INSTANCES == sc.num_instances
+
+
+def test_soak_short(tmp_path):
+    """scripts/soak.py in short: two cases of 16 frames of the default configuration (the
+    same scene shape and configuration as this file's, so nothing new compiles), every check
+    on; then resumed from its file for one more case."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import soak
+
+    assert soak.BASE == CONFIG and soak.INSTANCES == INSTANCES
+    out = tmp_path / "soak.json"
+    lines = []
+    rec = soak.soak(2 * FRAMES, float("inf"), out, frames_per_case=FRAMES, effects=["default"], log=lines.append)
+    assert (rec["frames"], rec["cases"], rec["violations"]) == (2 * FRAMES, 2, [])
+    assert rec["stepped_frames"] == 2 * FRAMES and len(lines) == 2  # cases 0 and 8: also stepped (every 4th)
+    rec = soak.soak(3 * FRAMES, float("inf"), out, frames_per_case=FRAMES, effects=["default"], log=lines.append)
+    saved = json.loads(out.read_text())
+    assert saved["frames"] == rec["frames"] == 3 * FRAMES and saved["cases"] == 3 and len(saved["runs"]) == 2
+    assert saved["next_case"] == 17 and saved["violations"] == []

@@ -624,5 +624,6 @@ def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0,
         return None
     stacked = (jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items), np.stack(errors))
     replicated = (s.arrays, s.tables, s.carry, frame_inputs(cameras, default_pe, config))
+    extra = {"check": True} if check else {}  # off: exactly the unchecked call (and its compile cache)
     return batch_call(_sweep_batch, _sweep, replicated, stacked, devices=devices, static=static, shape=s.shape,
-                      check=check)
+                      **extra)
