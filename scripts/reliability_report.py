@@ -111,6 +111,9 @@ def render(soak: dict | None, f64: dict | None) -> str:
         ]
         for name, e in soak["by_effects"].items():
             out.append(f"| {name} | {e['cases']} | {e['frames']:,} | {e['violations']} |")
+        out += ["", "Runs (a run resumes where the last stopped, with the code of its day):", ""]
+        for r in runs:
+            out.append(f"- {r['started']}: code {r['commit']}, {r['frames']:,} frames in {r['seconds']:.0f} s")
         out.append("")
         if soak["frames"] < 10_000:
             out += [f"The run stopped short of the 10,000 frames the soak aims at ({soak['frames']:,} run);",

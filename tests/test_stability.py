@@ -32,7 +32,7 @@ from jaxstream.host.streamer import _frame, _replay, _setup, _verify, frame_inpu
 from jaxstream.lod import LodConfig, build_lod, select_clusters
 from jaxstream.lod import procedural as P
 from jaxstream.runtime.streaming import AGE_MAX
-from stability_scene import CONFIG, FRAMES, INSTANCES, RT, asset, moving, placements, scene as make_scene
+from stability_scene import CONFIG, FRAMES, INSTANCES, RT, moving, placements, scene as make_scene
 
 f32 = np.float32
 
