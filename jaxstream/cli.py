@@ -294,15 +294,20 @@ def _geometry_mb(args: argparse.Namespace) -> float:
     return DEMO_GEOMETRY_MB if args.scene is None else SAMPLE_GEOMETRY_MB
 
 
-def _streaming_config(args: argparse.Namespace):
+def _streaming_config(args: argparse.Namespace, **numbers):
+    """The streaming options as a StreamingConfig; `numbers` (geometry_mb, transfer_mb,
+    max_loads, age_threshold) replace the options' own values (sweep passes the largest of
+    each of its lists)."""
     from .runtime import RuntimeConfig
     from .runtime.streaming import StreamingConfig
 
+    n = dict(transfer_mb=args.transfer_mb, max_loads=args.max_loads, age_threshold=args.age_threshold)
+    n.update(numbers)
     return StreamingConfig(
-        geometry_bytes=int(_geometry_mb(args) * (1 << 20)),
-        transfer_bytes_per_frame=int(args.transfer_mb * (1 << 20)),
-        max_loads=args.max_loads,
-        age_threshold=args.age_threshold,
+        geometry_bytes=int((n["geometry_mb"] if "geometry_mb" in n else _geometry_mb(args)) * (1 << 20)),
+        transfer_bytes_per_frame=int(n["transfer_mb"] * (1 << 20)),
+        max_loads=n["max_loads"],
+        age_threshold=n["age_threshold"],
         latency_frames=args.latency,
         async_transfer=args.async_transfer,
         adaptive_error=args.adaptive_error,

@@ -132,25 +132,11 @@ def _check(args) -> None:
 
 
 def _config(args):
-    from .runtime import RuntimeConfig
-    from .runtime.streaming import StreamingConfig
+    """The static settings: the largest of each list sets its capacity and default."""
+    from .cli import _streaming_config
 
-    return StreamingConfig(
-        geometry_bytes=int(max(args.geometry_mb) * MIB),
-        transfer_bytes_per_frame=int(max(args.transfer_mb) * MIB),
-        max_loads=max(args.max_loads),
-        age_threshold=max(args.age_threshold),
-        latency_frames=args.latency,
-        async_transfer=args.async_transfer,
-        adaptive_error=args.adaptive_error,
-        task_model=args.task_model,
-        request_order=args.request_order,
-        culling=args.culling,
-        runtime=RuntimeConfig(),
-        ray_tracing=args.ray_tracing is not None,
-        clas_scheme=args.ray_tracing or "allocator",
-        clas_max_bytes=int(args.clas_mb * MIB),
-    )
+    return _streaming_config(args, geometry_mb=max(args.geometry_mb), transfer_mb=max(args.transfer_mb),
+                             max_loads=max(args.max_loads), age_threshold=max(args.age_threshold))  # fmt: skip
 
 
 def settings_of(args) -> tuple[list[dict], list[dict]]:

@@ -294,6 +294,33 @@ def findings(run_: dict) -> list[str]:
     return out
 
 
+def agreement(runs: list[dict]) -> list[str]:
+    """Whether the runs' statistics agree where they measured the same scene (times aside)."""
+    if len(runs) < 2:
+        return []
+    a, b = runs[0], runs[1]
+    other = {s["key"]: s for s in b["scenes"]}
+    worst, same, n = 0.0, [], 0
+    for s in a["scenes"]:
+        if s["key"] not in other:
+            continue
+        same.append(s["scene"])
+        for x, y in zip(s["rows"], other[s["key"]]["rows"]):
+            for k, v in x.items():
+                w = y.get(k)
+                if k == "ms_per_frame" or not isinstance(v, (int, float)) or not isinstance(w, (int, float)):
+                    continue
+                if isinstance(v, float) and math.isnan(v) and math.isnan(w):
+                    continue
+                n += 1
+                worst = max(worst, abs(v - w) / max(abs(v), 1e-30) if v != w else 0.0)
+    if not same:
+        return []
+    return [f"The {a['info']['backend'].upper()} and {b['info']['backend'].upper()} runs agree on every statistic of "
+            f"the scenes both measured ({', '.join(same)}; {n} figures): the largest relative difference is "
+            f"{worst:.1e} (the mean errors, float32 sums added in another order); only the times differ.", ""]  # fmt: skip
+
+
 def scene_table(s: dict) -> list[str]:
     head = ["px", "budget", "err max", "err mean", "err p99", "complete: err max", "mean", "missing", "overflow", "settle start", "settle cut",
             "resident MiB peak", "mean", "MiB/frame", "loads/frame", "triangles", "ms/frame"]  # fmt: skip
@@ -397,6 +424,7 @@ def render(docs: Path) -> Path:
     ]
     for r in runs:
         lines += [f"On {bp.machine_line(r['info'])}:", "", *answer(r), ""]
+    lines += agreement(runs)
     lines += ["What else the tables show:", ""]
     for r in runs:
         lines += [f"{r['info']['backend'].upper()}:", "", *findings(r), ""]

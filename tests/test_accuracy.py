@@ -43,7 +43,7 @@ def _equal(a: dict, b: dict) -> list[str]:
     return [k for k in a if not np.array_equal(a[k], b[k])]
 
 
-def test_a_grid_of_pixel_errors_and_budgets_compiles_once_and_each_row_is_its_replay(small, monkeypatch):
+def test_a_grid_of_pixel_errors_and_budgets_compiles_once_and_each_row_is_its_replay_and_timed(small, monkeypatch):
     _, scene, path, config = small
     cams = path.cameras(FRAMES)
     # A fresh jit of the batch function that may be traced once: every grid of the same size
@@ -66,6 +66,15 @@ def test_a_grid_of_pixel_errors_and_budgets_compiles_once_and_each_row_is_its_re
         if settings is first:
             # The pixel error matters: the finer target renders more with the larger budget.
             assert runs[1]["rendered_triangles"].sum() > runs[3]["rendered_triangles"].sum()
+    # The timed sweep: the same batch size, so the same compile (the traced-once jit above);
+    # each setting's own replay is timed and equals its row; a camera cut in the path.
+    cut_cams = path.cut(0.5, 0).cameras(FRAMES)
+    r = timed_sweep(scene, first, cut_cams, config)
+    assert r.mismatched == []
+    assert len(r.ms_per_frame) == 4 and all(np.isfinite(m) and m > 0 for m in r.ms_per_frame)
+    chex.assert_tree_all_finite([{k: np.asarray(v, np.float64) for k, v in run.items()} for run in r.runs])
+    off = timed_sweep(scene, first, cut_cams, config, timing=False)
+    assert all(np.isnan(off.ms_per_frame)) and _equal(off.runs[1], r.runs[1]) == []
 
 
 @pytest.mark.parametrize("bad", [float("nan"), -1.0, 0.0, float("inf")])
@@ -186,18 +195,6 @@ def test_camera_cut_errors():
     with pytest.raises(ValueError, match="no camera cuts"):
         path.cut(0.5, 0).to_text()
     assert js.CameraPath.parse(path.to_text()).cuts == ()
-
-
-def test_timed_sweep_times_every_setting_and_matches(small):
-    _, scene, path, config = small
-    cams = path.cut(0.5, 0).cameras(FRAMES)
-    settings = js.grid(pixel_error=[0.5, 2.0], geometry_bytes=[1 << 15, 1 << 18])
-    r = timed_sweep(scene, settings, cams, config)
-    assert r.mismatched == []
-    assert len(r.ms_per_frame) == 4 and all(np.isfinite(m) and m > 0 for m in r.ms_per_frame)
-    chex.assert_tree_all_finite([{k: np.asarray(v, np.float64) for k, v in run.items()} for run in r.runs])
-    off = timed_sweep(scene, settings, cams, config, timing=False)
-    assert all(np.isnan(off.ms_per_frame)) and _equal(off.runs[1], r.runs[1]) == []
 
 
 def test_cli_sweep_writes_csv_json_png(small, tmp_path, capsys):
