@@ -601,9 +601,19 @@ def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0,
     here, before anything compiles."""
     cameras = list(cameras)
     s = _setup(scene, config, check_budgets=False)
+    budgets, errors, default_pe = resolve_settings(s, configs_or_budgets, len(cameras), pixel_error)
+    if not budgets:
+        return None
+    return batched_call(s, budgets, errors, cameras, default_pe, devices, check)
+
+
+def resolve_settings(s: _Setup, configs_or_budgets, frames: int, pixel_error=1.0):
+    """Each setting of a sweep as (StreamingBudgets, pixel errors (frames,)), checked against
+    the static settings of `s`; returns (budgets list, pixel-error list, the default pixel
+    errors)."""
     config, tables_np, static = s.config, s.tables_np, s.static
     items, errors = [], []
-    default_pe = _pixel_errors(pixel_error, len(cameras), "the pixel_error argument")
+    default_pe = _pixel_errors(pixel_error, frames, "the pixel_error argument")
     for i, b in enumerate(configs_or_budgets):
         pe = default_pe
         if isinstance(b, StreamingConfig):
@@ -613,17 +623,20 @@ def sweep_call(scene, configs_or_budgets, cameras, config=None, pixel_error=1.0,
         elif isinstance(b, dict):
             b = dict(b)
             if "pixel_error" in b:
-                pe = _pixel_errors(b.pop("pixel_error"), len(cameras), f"setting {i}")
+                pe = _pixel_errors(b.pop("pixel_error"), frames, f"setting {i}")
             b = config.budgets(**b)
         elif not isinstance(b, StreamingBudgets):
             raise ValueError(f"sweep: setting {i} must be StreamingBudgets, a StreamingConfig or a dict, got {type(b).__name__}")
         _check_budgets(b, static)
         items.append(b)
         errors.append(pe)
-    if not items:
-        return None
-    stacked = (jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items), np.stack(errors))
-    replicated = (s.arrays, s.tables, s.carry, frame_inputs(cameras, default_pe, config))
+    return items, errors, default_pe
+
+
+def batched_call(s: _Setup, budgets, errors, cameras, default_pe, devices=None, check: bool = False):
+    """The sharded (or plain, one device) vmapped call over resolved settings."""
+    stacked = (jax.tree_util.tree_map(lambda *x: jnp.stack(x), *budgets), np.stack(errors))
+    replicated = (s.arrays, s.tables, s.carry, frame_inputs(list(cameras), default_pe, s.config))
     extra = {"check": True} if check else {}  # off: exactly the unchecked call (and its compile cache)
-    return batch_call(_sweep_batch, _sweep, replicated, stacked, devices=devices, static=static, shape=s.shape,
+    return batch_call(_sweep_batch, _sweep, replicated, stacked, devices=devices, static=s.static, shape=s.shape,
                       **extra)

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import jax
 import numpy as np
 
-from ..runtime.streaming import StreamingBudgets, StreamingConfig
-from .streamer import _check_budgets, _pixel_errors, _replay, _setup, finish_stats, frame_inputs, sweep
+from ..runtime.streaming import StreamingConfig
+from .streamer import _replay, _setup, batched_call, finish_stats, frame_inputs, resolve_settings
 
 __all__ = ["TimedSweep", "timed_sweep"]
 
@@ -42,16 +42,6 @@ class TimedSweep:
     backend: str = ""
 
 
-def _setting_budgets(config: StreamingConfig, setting) -> tuple[StreamingBudgets, object]:
-    if isinstance(setting, dict):
-        s = dict(setting)
-        pe = s.pop("pixel_error", None)
-        return config.budgets(**s), pe
-    if isinstance(setting, StreamingConfig):
-        return setting.budgets(), None
-    return setting, None
-
-
 def timed_sweep(
     scene,
     settings,
@@ -62,33 +52,34 @@ def timed_sweep(
     timing: bool = True,
     progress: bool = False,
 ) -> TimedSweep:
-    """`sweep(scene, settings, cameras, config, pixel_error)` and, with `timing`, each
-    setting's own compiled replay timed `repeat` times (see the module docstring)."""
+    """The vmapped sweep of `settings` (what `sweep(scene, settings, cameras, config,
+    pixel_error)` returns) and, with `timing`, each setting's own compiled replay timed
+    `repeat` times (see the module docstring). The scene is set up once for both."""
     if repeat < 1:
         raise ValueError(f"timed_sweep: repeat must be >= 1, got {repeat}")
-    settings, cameras = list(settings), list(cameras)
-    config = config or StreamingConfig()
+    cameras = list(cameras)
+    frames = len(cameras)
+    s = _setup(scene, config or StreamingConfig(), check_budgets=False)  # once, for the sweep and the replays
+    budgets, errors, default_pe = resolve_settings(s, settings, frames, pixel_error)
     t = time.perf_counter()
-    runs = sweep(scene, settings, cameras, config=config, pixel_error=pixel_error)
+    runs = []
+    if budgets:
+        call = batched_call(s, budgets, errors, cameras, default_pe)
+        raw = call.results(call())
+        runs = [finish_stats({k: v[i] for k, v in raw.items()}) for i in range(call.n)]
     sweep_seconds = time.perf_counter() - t
     dev = jax.devices()[0]
     backend = f"{jax.default_backend()} ({dev.device_kind})"
     if not timing or not runs:
         return TimedSweep(runs, [float("nan")] * len(runs), sweep_seconds, 0.0, [], backend)
-    s = _setup(scene, config, check_budgets=False)
-    frames = len(cameras)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(settings), unit="setting", desc="timing")
+        bar = tqdm(total=len(runs), unit="setting", desc="timing")
     ms, mismatched, compile_s = [], [], 0.0
-    for i, setting in enumerate(settings):
-        budgets, pe = _setting_budgets(config, setting)
-        _check_budgets(budgets, s.static)
-        pe = _pixel_errors(pixel_error if pe is None else pe, frames, f"setting {i}")
-        inputs = frame_inputs(cameras, pe, config)
-        args = (s.arrays, s.tables, s.carry, inputs, budgets)
+    for i, (b, pe) in enumerate(zip(budgets, errors)):
+        args = (s.arrays, s.tables, s.carry, frame_inputs(cameras, pe, s.config), b)
         if i == 0:
             t = time.perf_counter()
             jax.block_until_ready(_replay(*args, s.static, s.shape))  # compiles (once for all)
