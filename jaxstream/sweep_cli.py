@@ -16,41 +16,24 @@ __all__ = ["add_parser"]
 MIB = 1 << 20
 
 
-def _floats(option: str, positive: bool = True, minimum: float | None = None):
-    """An argparse type: comma-separated finite numbers, each > 0 (or >= minimum)."""
+def _numbers(option: str, kind=float, minimum=None):
+    """An argparse type: comma-separated numbers of `kind` (float: finite and > 0, unless a
+    `minimum` is given; int: whole numbers >= `minimum`), none repeated."""
 
-    def parse(text: str) -> list[float]:
+    def parse(text: str) -> list:
         values = []
-        for part in text.split(","):
-            part = part.strip()
+        for part in (p.strip() for p in text.split(",")):
             try:
-                v = float(part)
+                v = kind(part)
             except ValueError:
-                raise argparse.ArgumentTypeError(f"{option}: {part!r} is not a number") from None
-            if not math.isfinite(v):
+                what = "a number" if kind is float else "a whole number"
+                raise argparse.ArgumentTypeError(f"{option}: {part!r} is not {what}") from None
+            if kind is float and not math.isfinite(v):
                 raise argparse.ArgumentTypeError(f"{option}: {part!r} is not a finite number")
-            if positive and v <= 0:
+            if minimum is None and v <= 0:
                 raise argparse.ArgumentTypeError(f"{option}: {part} must be > 0")
             if minimum is not None and v < minimum:
                 raise argparse.ArgumentTypeError(f"{option}: {part} must be >= {minimum:g}")
-            values.append(v)
-        if len(set(values)) != len(values):
-            raise argparse.ArgumentTypeError(f"{option}: {text!r} repeats a value")
-        return values
-
-    return parse
-
-
-def _ints(option: str, minimum: int):
-    def parse(text: str) -> list[int]:
-        values = []
-        for part in text.split(","):
-            try:
-                v = int(part.strip())
-            except ValueError:
-                raise argparse.ArgumentTypeError(f"{option}: {part.strip()!r} is not a whole number") from None
-            if v < minimum:
-                raise argparse.ArgumentTypeError(f"{option}: {v} must be >= {minimum}")
             values.append(v)
         if len(set(values)) != len(values):
             raise argparse.ArgumentTypeError(f"{option}: {text!r} repeats a value")
@@ -72,16 +55,16 @@ def add_parser(sub, path_options, build_options) -> None:
     path_options(s)
     s.add_argument("--frames", type=int, default=120, help="frames of the camera path (default 120: a grid of settings takes a while on a CPU)")
     s.add_argument("--out", default="jaxstream_out", help="folder for sweep.csv, sweep.json, accuracy.png (default jaxstream_out)")
-    s.add_argument("--pixel-error", type=_floats("--pixel-error"), default=[0.25, 0.5, 1.0, 2.0, 4.0, 8.0],
+    s.add_argument("--pixel-error", type=_numbers("--pixel-error"), default=[0.25, 0.5, 1.0, 2.0, 4.0, 8.0],
                    help="target LoD errors in pixels, comma separated (default 0.25,0.5,1,2,4,8)")  # fmt: skip
-    s.add_argument("--geometry-mb", type=_floats("--geometry-mb"), default=None,
+    s.add_argument("--geometry-mb", type=_numbers("--geometry-mb"), default=None,
                    help="geometry storage budgets in MiB, comma separated (default 2048, the sample's; 16,2048 for "
                    "the demo scene, whose 16 binds)")  # fmt: skip
-    s.add_argument("--transfer-mb", type=_floats("--transfer-mb"), default=[32.0],
+    s.add_argument("--transfer-mb", type=_numbers("--transfer-mb"), default=[32.0],
                    help="upload budgets per frame in MiB, comma separated (default 32)")  # fmt: skip
-    s.add_argument("--max-loads", type=_ints("--max-loads", 1), default=[128],
+    s.add_argument("--max-loads", type=_numbers("--max-loads", int, 1), default=[128],
                    help="loads per frame, comma separated; the largest sets the load list's capacity (default 128)")  # fmt: skip
-    s.add_argument("--age-threshold", type=_ints("--age-threshold", 1), default=[16],
+    s.add_argument("--age-threshold", type=_numbers("--age-threshold", int, 1), default=[16],
                    help="frames unused before a group may unload, comma separated (default 16)")  # fmt: skip
     s.add_argument("--latency", type=int, default=2, help="frames between a request and the host reading it (default 2)")
     s.add_argument("--async-transfer", action="store_true", help="uploads take transfer-bandwidth time (default: off)")
@@ -94,7 +77,7 @@ def add_parser(sub, path_options, build_options) -> None:
     s.add_argument("--ray-tracing", choices=("allocator", "compaction"),
                    help="also simulate ray tracing's CLAS memory with this scheme (default: raster only)")  # fmt: skip
     s.add_argument("--clas-mb", type=float, default=2048.0, help="CLAS budget in MiB with --ray-tracing (default 2048)")
-    s.add_argument("--cut", type=_floats("--cut"), default=[],
+    s.add_argument("--cut", type=_numbers("--cut"), default=[],
                    help="camera cuts: playback positions in (0, 1) where the camera jumps back to the path's first "
                    "keyframe, comma separated; frames to settle after each are measured (default: none)")  # fmt: skip
     s.add_argument("--repeat", type=int, default=1, help="timed replays per setting, the median taken (default 1)")
