@@ -356,6 +356,22 @@ def switch_table(sw: dict) -> list[str]:
     return bp.md_table(head, rows, right=set(range(2, len(head))))
 
 
+def _log_axes(ax, xlabel: str, ylabel: str, xbase: float = 10) -> None:
+    ax.set_xscale("log", base=xbase)
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="both", alpha=0.3)
+
+
+def _finish(plt, fig, axes, legend_size: int, title: str, path: Path) -> None:
+    axes[0].legend(fontsize=legend_size)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def plots(runs: list[dict], docs: Path) -> list[str]:
     """accuracy_cost.png and accuracy_pareto.png from the run with the most scenes (the CPU's
     when it measured as many); the names written and the run they show."""
@@ -374,16 +390,8 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
         for ax, key in zip(axes, ("ms_per_frame", "resident_mib_peak", "transfer_mib_per_frame")):
             ax.plot(pes, [at[p][key] for p in pes], marker="o", label=s["scene"])
     for ax, label in zip(axes, ("ms per frame", "peak resident MiB", "transfer MiB per frame")):
-        ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
-        ax.set_xlabel("target pixel error (px)")
-        ax.set_ylabel(label)
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"What accuracy costs (ample budget), {run_['info']['device_kind']}")
-    fig.tight_layout()
-    fig.savefig(docs / "accuracy_cost.png", dpi=100)
-    plt.close(fig)
+        _log_axes(ax, "target pixel error (px)", label, xbase=2)
+    _finish(plt, fig, axes, 7, f"What accuracy costs (ample budget), {run_['info']['device_kind']}", docs / "accuracy_cost.png")
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for s in run_["scenes"]:
@@ -396,16 +404,9 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
                                label=f"{s['scene']}, {budget}")  # fmt: skip
                 ax.annotate(f"{pes[0]:g}", (at[pes[0]][key], err[0]), fontsize=6, color=line[0].get_color())
     for ax, label in zip(axes, ("ms per frame", "peak resident MiB")):
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel(label)
-        ax.set_ylabel("delivered error, mean px (over frames and clusters)")
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(fontsize=6)
-    fig.suptitle(f"Mean delivered error against time and memory, pixel error 0.25 (marked) to 16 px, {run_['info']['device_kind']}")
-    fig.tight_layout()
-    fig.savefig(docs / "accuracy_pareto.png", dpi=100)
-    plt.close(fig)
+        _log_axes(ax, label, "delivered error, mean px (over frames and clusters)")
+    _finish(plt, fig, axes, 6, "Mean delivered error against time and memory, pixel error 0.25 (marked) to 16 px, "
+            f"{run_['info']['device_kind']}", docs / "accuracy_pareto.png")  # fmt: skip
     return ["accuracy_cost.png", "accuracy_pareto.png"], run_
 
 

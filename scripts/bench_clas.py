@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -42,6 +41,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import jax  # noqa: E402
 
 import bench_traversal as bt  # noqa: E402
+import benchpage as bp  # noqa: E402
 from bench_streaming import compile_replay  # noqa: E402
 import jaxstream as js  # noqa: E402
 from jaxstream.runtime import RuntimeConfig, scene_arrays, scene_shape  # noqa: E402
@@ -172,18 +172,7 @@ def child_raster(args) -> None:
 
 
 def machine() -> dict:
-    d = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device_kind": d.device_kind,
-        "cpu": bt._cpu_name(),
-        "cores": os.cpu_count(),
-        "jax": jax.__version__,
-        "python": platform.python_version(),
-        "date": time.strftime("%Y-%m-%d"),
-        "code": bt.code_version(),
-        "lod_error_metric": bt._lod_metric(),
-    }
+    return bp.machine()  # the shared record of a run (machine, backend, code, LoD metric)
 
 
 def clas_rules() -> dict:

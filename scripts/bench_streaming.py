@@ -32,8 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -47,6 +45,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 import jax  # noqa: E402
 
 import bench_traversal as bt  # noqa: E402  (scenes, the asset cache, the CPU's name)
+import benchpage as bp  # noqa: E402
 import jaxstream as js  # noqa: E402
 from jaxstream.host.streamer import (  # noqa: E402
     StreamingError,
@@ -360,21 +359,10 @@ def state_memory(streamer) -> dict:
 
 
 def machine() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device_kind": dev.device_kind,
-        "devices": jax.device_count(),
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-        "cpu": bt._cpu_name(),
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "date": time.strftime("%Y-%m-%d"),
-        "code": bt.code_version(),
-        "lod_error_metric": bt._lod_metric(),
-        "chunks": list(dataclasses.astuple(RuntimeConfig().resolved()))[2:],
-    }
+    """The shared record of a run (benchpage.machine) and the traversal's chunk sizes."""
+    info = bp.machine()
+    info["chunks"] = list(dataclasses.astuple(RuntimeConfig().resolved()))[2:]
+    return info
 
 
 def run(args) -> dict:
