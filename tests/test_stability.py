@@ -480,6 +480,7 @@ def corruptions(st, c, t):
         "task_slots": _with(c, "host.slots", done_units=_set(h.slots.done_units, free_slot, 7)),
         "requests": _with(c, "host.requests", load_count=_set(h.requests.load_count, 0, -1)),
         "device_host": _with(c, "host", host_rid=_set(_set(h.host_rid, g1, h.host_rid[g2]), g2, h.host_rid[g1])),
+        "active_copy": _with(c, "host", active=_set(h.active, 0, h.active[1]), active_pos=_set(h.active_pos, r_act, 1)),
         "adaptive": _with(c, "host", ema=np.float32(np.nan)),
         "storage_blocks": _with(c, "host.storage", r_size=_set(h.storage.r_size, region, h.storage.r_size[region] + 1)),
         "cluster_ranges": _with(c, "host.ranges", run_len=_set(h.ranges.run_len, run_, h.ranges.run_len[run_] + 1)),

@@ -59,6 +59,7 @@ INVARIANTS = {
     "task_slots": "slots: applied + queued tasks fit the slots, free slots hold nothing to free",
     "requests": "request ring: counts >= 0, frames already run and distinct, listed entries valid group ids",
     "device_host": "the device's resident table, with the queued tasks applied, is the host's table",
+    "active_copy": "the host's copy of the active list (count, entries, places) is the device's",
     "adaptive": "the load-factor EMA and the pixel error are finite, the pixel error >= 0",
     "storage_blocks": "storage blocks: free regions and allocations tile the live blocks",
     "cluster_ranges": "cluster ids: in-table ranges and free runs tile the id space",
@@ -72,7 +73,7 @@ INVARIANT_BITS = {
     for k, name in enumerate((
         "frame", "address_range", "address_table", "resident_table", "resident_ids_unique", "active_list",
         "persistent_resident", "resident_count", "age_range", "level", "host_ids", "free_list", "groups_used",
-        "clusters_used", "task_queue", "adaptive", "budgets",
+        "clusters_used", "task_queue", "adaptive", "budgets", "active_copy",
     ))
 }  # fmt: skip
 
@@ -221,6 +222,11 @@ def check_invariants(scene, carry, tables, static, budgets, last: dict | None) -
         need(dev == host_table, "device_host",
              f"device + queued tasks hold {len(dev)} groups, the host's table {len(host_table)} "
              f"(first differing: {sorted(set(dev.items()) ^ set(host_table.items()))[:3]})")  # fmt: skip
+
+    hn = int(h.active_count)
+    ok = hn == n and 0 <= n <= R and np.array_equal(h.active[:n], s.active[:n])
+    need(ok and np.array_equal(h.active_pos, s.resident_active_pos), "active_copy",
+         f"the host's active list ({hn} entries) is not the device's ({n})")  # fmt: skip
 
     need(np.isfinite(h.ema) and np.isfinite(h.pixel_error) and float(h.pixel_error) >= 0, "adaptive",
          f"ema {float(h.ema)}, pixel_error {float(h.pixel_error)}")  # fmt: skip
@@ -374,6 +380,8 @@ def invariant_bits(carry, tables, static, budgets, stats) -> jax.Array:
     bits["task_queue"] = ((h.q_head < 0) | (h.q_head >= Q) | (h.q_size < 0) | (h.q_size > Q)
                           | jnp.any(ql & ((h.q_unload_count[qk] < 0) | (h.q_unload_count[qk] > static.max_unloads)
                                           | (h.q_load_count[qk] < 0) | (h.q_load_count[qk] > static.max_loads))))  # fmt: skip
+    bits["active_copy"] = ((h.active_count != n) | jnp.any(live & (h.active != s.active))
+                           | jnp.any(h.active_pos != pos))  # fmt: skip
     bits["adaptive"] = ~jnp.isfinite(h.ema) | ~jnp.isfinite(h.pixel_error) | ~(h.pixel_error >= 0)
     over = (stats["loads_served"] > budgets.loads_per_frame) | (stats["unloads_served"] > budgets.unloads_per_frame)
     over = over | (stats["transfer_units"] > budgets.transfer_units) | (stats["geometry_units"] > budgets.geometry_units)

@@ -56,6 +56,9 @@ class HostState:
       storage                                   storage.BlockStorage (storage_model "blocks") or None
       ranges                                    storage.ClusterRanges (cluster_ids "ranges") or None
       slots                                     HostSlots (task_model "slots") or None
+      active (R,), active_pos (R,), active_count ()  the device's active list as the applied
+                                                tasks leave it (the sample's host keeps it and
+                                                uploads the places an unload changed)
     """
 
     in_table: jax.Array
@@ -80,6 +83,9 @@ class HostState:
     requests: Request
     ema: jax.Array
     pixel_error: jax.Array
+    active: jax.Array
+    active_pos: jax.Array
+    active_count: jax.Array
     clas: object = None  # HostClas (ray tracing)
     storage: object = None  # BlockStorage (the sample's storage blocks)
     ranges: object = None  # ClusterRanges (the sample's cluster id ranges)
@@ -195,6 +201,9 @@ def init_host(tables: SceneTables, static: StreamingStatic, pixel_error: float =
         requests=jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (static.request_ring,) + x.shape), req),
         ema=jnp.float32(0.0),
         pixel_error=jnp.float32(pixel_error),
+        active=jnp.zeros(R, jnp.int32),
+        active_pos=jnp.full(R, -1, jnp.int32),
+        active_count=jnp.int32(0),
         clas=None if static.clas is None else init_host_clas(static),
         storage=None if static.storage_model != "blocks" else S.init_block_storage(
             static.storage_regions, R, Q, TS - 1 if slots else L, static.max_unloads),  # applied tasks: TS or L + 1
@@ -676,14 +685,19 @@ def host_begin(
         )
     host = dataclasses.replace(host, storage=st)
 
+    a_nu = jnp.where(apply, a["nu"], 0)
+    a_nl = jnp.where(apply, a["nl"], 0)
+    host, patch_pos, patch_rid = _active_list_apply(host, a["ur"], a_nu, a["lr"], a_nl)
     task = UpdateTask(
         unload_group=a["ug"],
         unload_rid=a["ur"],
-        unload_count=jnp.where(apply, a["nu"], 0),
+        unload_count=a_nu,
         load_group=a["lg"],
         load_rid=a["lr"],
-        load_count=jnp.where(apply, a["nl"], 0),
+        load_count=a_nl,
         clas_reserved_blocks=None if cs is None else _task_reserved(hclas, apply, a["reserved"], cs),
+        active_patch_pos=patch_pos,
+        active_patch_rid=patch_rid,
     )
     if cs is not None:
         aslot = f % (L + 1)
@@ -765,6 +779,37 @@ def host_begin(
     if st is not None or rs is not None:
         stats["refused_ideal_fits"] = ideal[2]
     return host, task, stats
+
+
+def _active_list_apply(host: HostState, u_rid, nu, l_rid, nl):
+    """The applied task's changes to the active list, on the host's copy (as the sample's host
+    `removeGroup` and `addGroup` do): each unload's id swapped out with the list's last entry,
+    in task order (sequential: a later unload may move an entry an earlier one moved), then
+    the loads appended. Returns (host, the place each unload wrote, that place's final entry):
+    what `update_scene` scatters."""
+    i32 = jnp.int32
+    U = u_rid.shape[0]
+
+    def swap_remove(k, c):
+        act, pos, n, wrote = c
+        r = u_rid[k]
+        p = pos[r]
+        last = act[n - 1]
+        act = act.at[p].set(last)
+        pos = pos.at[last].set(p).at[r].set(-1)
+        return act, pos, n - 1, wrote.at[k].set(p)
+
+    act, pos, n, wrote = jax.lax.fori_loop(
+        0, nu, swap_remove, (host.active, host.active_pos, host.active_count, jnp.zeros(U, i32))
+    )
+    final = jnp.where(jnp.arange(U) < nu, act[wrote], 0)
+    R = act.shape[0]
+    kl = jnp.arange(l_rid.shape[0], dtype=i32) < nl
+    place = n + jnp.arange(l_rid.shape[0], dtype=i32)
+    act = act.at[jnp.where(kl, place, R)].set(l_rid, mode="drop")
+    pos = pos.at[jnp.where(kl, l_rid, R)].set(place, mode="drop")
+    host = dataclasses.replace(host, active=act, active_pos=pos, active_count=n + nl)
+    return host, wrote, final
 
 
 def _task_reserved(c, apply, task_reserved, cs):

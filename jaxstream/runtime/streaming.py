@@ -518,6 +518,11 @@ class UpdateTask:
     load_rid: jax.Array
     load_count: jax.Array
     clas_reserved_blocks: object = None  # ray tracing: the CLAS buffer size from this frame on (a floor)
+    # The active list's changes from the unloads, made by the host (as the sample's host does,
+    # uploading the changed range): for unload k, the place its swap-remove wrote and what
+    # that place holds once every unload of the task is done. (max_unloads,) each.
+    active_patch_pos: object = None
+    active_patch_rid: object = None
 
 
 def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
@@ -551,42 +556,47 @@ def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
 
 
 def update_scene(state: StreamingState, task: UpdateTask, tables: SceneTables) -> StreamingState:
-    """`stream_update_scene`: apply a task's patches, unloads before loads, in task order.
+    """`stream_update_scene`: apply a task's patches, a thread per patch: scatters, unloads
+    before loads.
 
-    Sequential on purpose (the active list fills each unload's hole with its last element,
-    so the order matters); a `while_loop` over the patches actually present."""
-
-    def unload(k, s):
-        g, r = task.unload_group[k], task.unload_rid[k]
-        p = s.resident_active_pos[r]
-        last = s.active[s.active_count - 1]
-        active = s.active.at[p].set(last)
-        pos = s.resident_active_pos.at[last].set(p).at[r].set(-1)
-        return dataclasses.replace(
-            s,
-            address=s.address.at[g].set(-1),
-            resident_group=s.resident_group.at[r].set(-1),
-            active=active,
-            resident_active_pos=pos,
-            active_count=s.active_count - 1,
-        )
-
-    def load(k, s):
-        g, r = task.load_group[k], task.load_rid[k]
-        n = s.active_count
-        return dataclasses.replace(
-            s,
-            address=s.address.at[g].set(r),
-            resident_group=s.resident_group.at[r].set(g),
-            resident_age=s.resident_age.at[r].set(0),
-            resident_level=s.resident_level.at[r].set(tables.group_level[g]),
-            active=s.active.at[n].set(r),
-            resident_active_pos=s.resident_active_pos.at[r].set(n),
-            active_count=n + 1,
-        )
-
-    state = jax.lax.fori_loop(0, task.unload_count, unload, state)
-    return jax.lax.fori_loop(0, task.load_count, load, state)
+    The active list's holes were filled on the host, as the sample's host does (its
+    `removeGroup` swaps the last entry into the hole and uploads the changed places): the task
+    carries each changed place and its final entry (`active_patch_pos`, `active_patch_rid`).
+    The loads are appended after the unloads' survivors, load k at place
+    `active_count - unload_count + k`."""
+    i32 = jnp.int32
+    G = state.address.shape[0]
+    R = state.resident_group.shape[0]
+    U = task.unload_group.shape[0]
+    Lc = task.load_group.shape[0]
+    ku = jnp.arange(U, dtype=i32) < task.unload_count
+    kl = jnp.arange(Lc, dtype=i32) < task.load_count
+    ug = jnp.where(ku, task.unload_group, G)
+    ur = jnp.where(ku, task.unload_rid, R)
+    base = state.active_count - task.unload_count
+    pp = jnp.where(ku, task.active_patch_pos, R)
+    # Unloads: addresses and table entries cleared, the holes' final entries written, the
+    # moved survivors told their places, the unloaded ids taken off the list.
+    address = state.address.at[ug].set(-1, mode="drop")
+    resident_group = state.resident_group.at[ur].set(-1, mode="drop")
+    active = state.active.at[pp].set(task.active_patch_rid, mode="drop")
+    moved = jnp.where(ku & (task.active_patch_pos < base), task.active_patch_rid, R)
+    pos = state.resident_active_pos.at[moved].set(task.active_patch_pos, mode="drop")
+    pos = pos.at[ur].set(-1, mode="drop")
+    # Loads: each group's address, table entry, age, level and place at the list's end.
+    lg = jnp.where(kl, task.load_group, G)
+    lr = jnp.where(kl, task.load_rid, R)
+    place = base + jnp.arange(Lc, dtype=i32)
+    return dataclasses.replace(
+        state,
+        address=address.at[lg].set(task.load_rid, mode="drop"),
+        resident_group=resident_group.at[lr].set(task.load_group, mode="drop"),
+        resident_age=state.resident_age.at[lr].set(0, mode="drop"),
+        resident_level=state.resident_level.at[lr].set(tables.group_level[jnp.where(kl, task.load_group, 0)], mode="drop"),
+        active=active.at[jnp.where(kl, place, R)].set(task.load_rid, mode="drop"),
+        resident_active_pos=pos.at[lr].set(place, mode="drop"),
+        active_count=base + task.load_count,
+    )
 
 
 def agefilter_groups(
