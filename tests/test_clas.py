@@ -4,6 +4,7 @@ sequences (hypothesis, fixed shapes), its edge cases, compaction, and the effect
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import chex
 import jax
@@ -14,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxstream as js
+from jaxstream.host.invariants import check_gap_summary
 from jaxstream.host.streamer import check_clas
 from jaxstream.lod import build_lod
 from jaxstream.lod import procedural as P
@@ -28,6 +30,8 @@ from jaxstream.runtime.clas import (
     allocator_build_freegaps,
     allocator_freegaps_insert,
     allocator_load_groups,
+    allocator_prepare,
+    allocator_rescan_sectors,
     allocator_setup_insertion,
     allocator_unload_groups,
     compaction_append,
@@ -48,8 +52,12 @@ M = CS.max_allocation
 LOADS = 8
 
 
+CS_FULL = dataclasses.replace(CS, gaps="full")
+GAPS = pytest.mark.parametrize("cs", [CS, CS_FULL], ids=["sectors", "full"])
+
+
 def empty_state(cs=CS, reserved=None) -> ClasState:
-    return ClasState(
+    state = ClasState(
         offset=jnp.full(R, -1, jnp.int32),
         alloc=jnp.zeros(R, jnp.int32),
         reserved_blocks=jnp.int32(cs.initial_blocks if reserved is None else reserved),
@@ -58,6 +66,18 @@ def empty_state(cs=CS, reserved=None) -> ClasState:
         bitmap=jnp.zeros(cs.words, jnp.uint32) if cs.scheme == "allocator" else None,
         max_sized_left=jnp.int32(0) if cs.scheme == "allocator" else None,
     )
+    if not cs.summary:
+        return state
+    nS, K, NB = cs.sectors, cs.sector_piece_capacity, cs.bins
+    state = dataclasses.replace(
+        state,
+        gap_offset=jnp.zeros((nS, K), jnp.int32),
+        gap_size=jnp.full((nS, K), M + 1, jnp.int32),
+        gap_counts=jnp.zeros(NB, jnp.int32),
+        gap_block_counts=jnp.zeros((NB, cs.summary_blocks), jnp.int32),
+        gap_dirty=jnp.arange(nS) < int(state.reserved_blocks) // cs.sector_blocks,
+    )
+    return jax.jit(allocator_rescan_sectors, static_argnames="static")(state, static=cs)
 
 
 def tables_for(units, blocks=None) -> ClasTables:
@@ -66,21 +86,35 @@ def tables_for(units, blocks=None) -> ClasTables:
     return ClasTables(blocks=jnp.asarray(blocks), units=jnp.asarray(units), worst_blocks=jnp.asarray(np.full(R, M, np.int32)))
 
 
-@jax.jit
-def _unload(state, rids, count, tables):
-    return allocator_unload_groups(state, rids, count, tables.blocks[rids], CS)
+@partial(jax.jit, static_argnames="cs")
+def _unload(state, rids, count, tables, cs=CS):
+    return allocator_unload_groups(state, rids, count, tables.blocks[rids], cs)
 
 
-@jax.jit
-def _scan(state):
-    gaps = allocator_build_freegaps(state, CS)
-    bins = allocator_freegaps_insert(gaps, allocator_setup_insertion(gaps), CS)
-    return gaps, bins
+@partial(jax.jit, static_argnames="cs")
+def _prepare(state, cs=CS):
+    return allocator_prepare(state, jnp.bool_(True), cs)
 
 
-@jax.jit
-def _load(state, bins, rids, count, tables):
-    return allocator_load_groups(state, bins, rids, rids, count, tables, CS)
+def _scan(state, cs=CS):
+    """The frame's free pieces: (state with its status, bins or None, the pieces as sorted
+    (offset, size) pairs, pieces per size)."""
+    state, bins = _prepare(state, cs)
+    if cs.summary:
+        size = np.asarray(state.gap_size).ravel()
+        keep = size <= M
+        pieces = sorted(zip(np.asarray(state.gap_offset).ravel()[keep].tolist(), size[keep].tolist()))
+        counts = np.asarray(state.gap_counts)
+    else:
+        counts = np.asarray(bins.counts)
+        start, binned = np.asarray(bins.start), np.asarray(bins.binned)
+        pieces = sorted((int(binned[start[b] + i]), b + MIN_ALLOCATION) for b in range(counts.size) for i in range(counts[b]))
+    return state, bins, pieces, counts
+
+
+@partial(jax.jit, static_argnames="cs")
+def _load(state, bins, rids, count, tables, cs=CS):
+    return allocator_load_groups(state, bins, rids, rids, count, tables, cs)
 
 
 def pad(xs, n):
@@ -175,17 +209,18 @@ frames = st.lists(
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(frames)
-def test_allocator_random_sequences(seq):
-    """Random load/unload sequences: after every frame the set bits are the allocations, no
-    two overlap, none crosses a sector or leaves the buffer, the scan's pieces are the
-    sequential reference's, and a load never fails while the status promised a piece."""
-    state = empty_state()
+@given(frames, st.sampled_from([CS, CS_FULL]))
+def test_allocator_random_sequences(seq, cs):
+    """Random load/unload sequences, with either way of finding the pieces: after every frame
+    the set bits are the allocations, no two overlap, none crosses a sector or leaves the
+    buffer, the pieces are the sequential reference's, and a load never fails while the
+    status promised a piece. With gaps="sectors" the summary holds every invariant too."""
+    state = empty_state(cs)
     units = np.zeros(R, np.int32)
     blocks = np.zeros(R, np.int32)
     resident: list[int] = []
-    gaps, bins = _scan(state)
-    status = int(gaps.counts[M - MIN_ALLOCATION])
+    state, bins, _, counts = _scan(state, cs)
+    status = int(counts[M - MIN_ALLOCATION])
     for unload_picks, sizes in seq:
         gone = sorted({resident[i % len(resident)] for i in unload_picks}) if resident else []
         resident = [r for r in resident if r not in gone]
@@ -197,50 +232,64 @@ def test_allocator_random_sequences(seq):
             blocks[r] = min(b, M)
             units[r] = max(MIN_ALLOCATION, blocks[r])
         tables = tables_for(units, blocks)
-        state = _unload(state, *pad(gone, 8), tables)
-        gaps, bins = _scan(state)
-        assert sorted(
-            zip(np.asarray(gaps.offset)[: int(gaps.count)].tolist(), np.asarray(gaps.size)[: int(gaps.count)].tolist())
-        ) == free_pieces(bits_of(state), int(state.reserved_blocks))
-        assert int(gaps.counts.sum()) == int(gaps.count)
-        state, out = _load(state, bins, *pad(new, LOADS), tables)
+        state = _unload(state, *pad(gone, 8), tables, cs)
+        state, bins, pieces, counts = _scan(state, cs)
+        assert pieces == free_pieces(bits_of(state), int(state.reserved_blocks))
+        assert int(counts.sum()) == len(pieces)
+        if cs.summary:
+            assert not np.asarray(state.gap_dirty).any()
+            assert_summary(state, cs)
+        state, out = _load(state, bins, *pad(new, LOADS), tables, cs)
         assert int(out["failed"]) == 0
         resident += new
         check_state(state, tables, resident)
+        if cs.summary:  # the loads' sectors are dirty, the others still exact
+            assert_summary(state, cs)
         status = int(state.max_sized_left)
     # freeing everything returns an empty bitmap
     for k in range(0, len(resident), 8):
-        state = _unload(state, *pad(resident[k : k + 8], 8), tables)
+        state = _unload(state, *pad(resident[k : k + 8], 8), tables, cs)
     assert not bits_of(state).any() and int(state.alloc_blocks) == 0 and int(state.used_blocks) == 0
 
 
-def test_free_everything_returns_an_empty_bitmap():
-    state = empty_state()
+def assert_summary(state, cs):
+    """The summary's invariants: host/invariants.py's check of it names no problem."""
+    problems = []
+    check_gap_summary(jax.device_get(state), cs, problems.append)
+    assert problems == []
+
+
+@GAPS
+def test_free_everything_returns_an_empty_bitmap(cs):
+    state = empty_state(cs)
     units = np.array([40, 96, 33, 57, 32, 90, 64, 81] + [0] * (R - 8), np.int32)
     tables = tables_for(units)
-    _, bins = _scan(state)
-    state, out = _load(state, bins, *pad(list(range(8)), LOADS), tables)
+    state, bins, _, _ = _scan(state, cs)
+    state, out = _load(state, bins, *pad(list(range(8)), LOADS), tables, cs)
     assert int(out["failed"]) == 0 and bits_of(state).sum() == int(state.alloc_blocks) >= units.sum()
     check_state(state, tables, list(range(8)))
-    state = _unload(state, *pad(list(range(8)), 8), tables)
+    state = _unload(state, *pad(list(range(8)), 8), tables, cs)
     assert not bits_of(state).any()
     assert int(state.alloc_blocks) == 0 and int(state.used_blocks) == 0
     assert (np.asarray(state.offset) == -1).all()
-    gaps, _ = _scan(state)
-    assert int(gaps.empty_sectors) == CS.sectors  # every sector takes the shortcut again
-    assert int(gaps.counts[M - MIN_ALLOCATION]) == CS.sectors * (CS.sector_units // M)
+    state, _, pieces, counts = _scan(state, cs)
+    assert int(counts[M - MIN_ALLOCATION]) == CS.sectors * (CS.sector_units // M)
+    assert pieces == free_pieces(np.zeros(CS.max_units, bool), CS.max_units)
+    if not cs.summary:
+        assert int(allocator_build_freegaps(state, cs).empty_sectors) == CS.sectors  # all take the shortcut
 
 
 # ----------------------------------------------------------------------------- edge cases
 
 
-def test_full_buffer_and_exactly_one_max_piece_left():
+@GAPS
+def test_full_buffer_and_exactly_one_max_piece_left(cs):
     """Each 256-unit sector yields pieces 96, 96 and 64. With 7 of the 8 maximum-size pieces
     taken, one is left: a 70-unit group finds no piece of 70..85, its batch tries 70 (102 is
     over M), so it takes that last piece, absorbing the leftover of 26. With every piece
     taken the buffer is full (not one bit free) and any load fails, which is why the host
     never schedules one past the status."""
-    state = empty_state()
+    state = empty_state(cs)
     n_max = CS.sectors * (CS.sector_units // M)  # 8
     units = np.zeros(R, np.int32)
     units[: n_max - 1] = M
@@ -250,71 +299,74 @@ def test_full_buffer_and_exactly_one_max_piece_left():
     tables = tables_for(units)
     rids = list(range(n_max - 1))
     for k in range(0, len(rids), LOADS):
-        _, bins = _scan(state)
-        state, out = _load(state, bins, *pad(rids[k : k + LOADS], LOADS), tables)
+        state, bins, _, _ = _scan(state, cs)
+        state, out = _load(state, bins, *pad(rids[k : k + LOADS], LOADS), tables, cs)
         assert int(out["failed"]) == 0
-    gaps, bins = _scan(state)
-    assert int(gaps.counts[M - MIN_ALLOCATION]) == 1 and int(state.max_sized_left) == 1
-    state, out = _load(state, bins, *pad([n_max - 1], LOADS), tables)
+    state, bins, _, counts = _scan(state, cs)
+    assert int(counts[M - MIN_ALLOCATION]) == 1 and int(state.max_sized_left) == 1
+    state, out = _load(state, bins, *pad([n_max - 1], LOADS), tables, cs)
     assert int(out["failed"]) == 0 and int(state.alloc[n_max - 1]) == M  # 26 units absorbed
     assert int(state.max_sized_left) == 0
     rids.append(n_max - 1)
     # the four 64-unit remainders: exact matches
-    _, bins = _scan(state)
+    state, bins, _, _ = _scan(state, cs)
     more = list(range(n_max, n_max + CS.sectors))
-    state, out = _load(state, bins, *pad(more, LOADS), tables)
+    state, out = _load(state, bins, *pad(more, LOADS), tables, cs)
     assert int(out["failed"]) == 0
     rids += more
     check_state(state, tables, rids)
     assert bits_of(state).all()  # full
-    gaps, bins = _scan(state)
-    assert int(gaps.count) == 0
-    state2, out = _load(state, bins, *pad([n_max + CS.sectors], LOADS), tables)
+    state, bins, pieces, _ = _scan(state, cs)
+    assert pieces == []
+    state2, out = _load(state, bins, *pad([n_max + CS.sectors], LOADS), tables, cs)
     assert int(out["failed"]) == 1
     assert np.array_equal(bits_of(state2), bits_of(state))  # a failed group sets no bit
 
 
-def test_leftover_rules_of_the_maximum_size_fallback():
+@GAPS
+def test_leftover_rules_of_the_maximum_size_fallback(cs):
     """Stage 3: a leftover of 32 units or fewer is absorbed, a larger one stays free."""
     # one sector reserved, filled so that only one maximum-size piece is left
-    cs = CS
-    state = empty_state(reserved=cs.sector_units)
+    state = empty_state(cs, reserved=cs.sector_units)
     units = np.zeros(R, np.int32)
     units[0], units[1] = M, 64  # the sector: [96 | 96 free | 64] after this
     tables = tables_for(units)
-    _, bins = _scan(state)
-    state, _ = _load(state, bins, *pad([0, 1], LOADS), tables)
-    gaps, bins = _scan(state)
-    assert int(gaps.counts[M - MIN_ALLOCATION]) == 1 and int(gaps.count) == 1
+    state, bins, _, _ = _scan(state, cs)
+    state, _ = _load(state, bins, *pad([0, 1], LOADS), tables, cs)
+    state, bins, pieces, counts = _scan(state, cs)
+    assert int(counts[M - MIN_ALLOCATION]) == 1 and len(pieces) == 1
     # a 40-unit group: no piece of 40..55, batch 40, 72 (no), fallback: leftover 56 stays free
     units[2] = 40
-    s2, out = _load(state, bins, *pad([2], LOADS), tables_for(units))
+    s2, out = _load(state, bins, *pad([2], LOADS), tables_for(units), cs)
     assert int(out["failed"]) == 0 and int(s2.alloc[2]) == 40
     assert bits_of(s2).sum() == M + 64 + 40
     # a 70-unit group: leftover 26 is absorbed into its allocation
     units[2] = 70
-    s3, out = _load(state, bins, *pad([2], LOADS), tables_for(units))
+    s3, out = _load(state, bins, *pad([2], LOADS), tables_for(units), cs)
     assert int(out["failed"]) == 0 and int(s3.alloc[2]) == M
     # nothing left: one more would fail (the error the host's rule prevents)
     units[3] = 40
-    _, bins4 = _scan(s3)
-    s4, out = _load(s3, bins4, *pad([3], LOADS), tables_for(units))
+    s3, bins4, _, _ = _scan(s3, cs)
+    s4, out = _load(s3, bins4, *pad([3], LOADS), tables_for(units), cs)
     assert int(out["failed"]) == 1
 
 
-def test_batches_share_one_piece_and_the_last_takes_the_leftover():
+@GAPS
+def test_batches_share_one_piece_and_the_last_takes_the_leftover(cs):
     """Groups of 32, 33 and 32 units in an empty sector (pieces 96, 96, 64) find no piece of
-    their size (+15). In load order they form batches of at most 96: [32, 33] and [32]. The
-    first tries 65 (97 is over M) and takes a maximum-size piece, its leftover of 31 absorbed
-    by its last group; the second tries 32, then 64: the remainder piece, taken whole."""
-    state = empty_state(reserved=CS.sector_units)
+    their size (+15). In load order they form batches of at most 96: [32, 33] and [32]. In
+    the first round of batch tries the first asks for 65, the second for 32: neither exists;
+    in the second the first asks for 97 (over M), the second for 64 and takes the remainder
+    piece whole; in the last round the first takes a maximum-size piece, its leftover of 31
+    absorbed by its last group."""
+    state = empty_state(cs, reserved=CS.sector_units)
     units = np.zeros(R, np.int32)
     units[:3] = [32, 33, 32]
     blocks = units.copy()
     blocks[0] = 30
     tables = tables_for(units, blocks)
-    _, bins = _scan(state)
-    state, out = _load(state, bins, *pad([0, 1, 2], LOADS), tables)
+    state, bins, _, _ = _scan(state, cs)
+    state, out = _load(state, bins, *pad([0, 1, 2], LOADS), tables, cs)
     assert int(out["failed"]) == 0
     off, alloc = np.asarray(state.offset), np.asarray(state.alloc)
     assert (off[0], off[1], off[2]) == (0, 32, 192)
@@ -322,18 +374,40 @@ def test_batches_share_one_piece_and_the_last_takes_the_leftover():
     check_state(state, tables, [0, 1, 2])
 
 
-def test_group_at_max_allocation_and_one_cluster_group():
+@GAPS
+def test_rounds_serve_earlier_tries_first(cs):
+    """The rounds' order (docs/streaming_model.md): in one sector (pieces 96, 96, 64) a group
+    of 63 units tries 63..78 and finds nothing; a later group of 64 finds its exact piece in
+    the first round, before the first group's second try would have taken it (a sequential
+    walk of the groups would give the first group that piece). The first group, alone in its
+    batch, tries 63 and 95 (no piece), then takes a maximum-size piece, whose leftover of 33
+    (over 32) stays free."""
+    state = empty_state(cs, reserved=CS.sector_units)
+    units = np.zeros(R, np.int32)
+    units[:2] = [63, 64]
+    tables = tables_for(units)
+    state, bins, _, _ = _scan(state, cs)
+    state, out = _load(state, bins, *pad([0, 1], LOADS), tables, cs)
+    assert int(out["failed"]) == 0
+    off, alloc = np.asarray(state.offset), np.asarray(state.alloc)
+    assert (off[1], alloc[1]) == (192, 64)  # the remainder piece, in round 0
+    assert (off[0], alloc[0]) == (0, 63)  # a maximum-size piece, its leftover of 33 left free
+    check_state(state, tables, [0, 1])
+
+
+@GAPS
+def test_group_at_max_allocation_and_one_cluster_group(cs):
     """A group of exactly max_allocation units takes a piece of exactly that size; a group of
     one small cluster (3 blocks) still asks for 32 units and here gets the 64-unit remainder
     (its batch's second try), 61 blocks wasted."""
-    state = empty_state(reserved=CS.sector_units)
+    state = empty_state(cs, reserved=CS.sector_units)
     units = np.zeros(R, np.int32)
     blocks = np.zeros(R, np.int32)
     units[0] = blocks[0] = M
     blocks[1], units[1] = 3, MIN_ALLOCATION
     tables = tables_for(units, blocks)
-    _, bins = _scan(state)
-    state, out = _load(state, bins, *pad([0, 1], LOADS), tables)
+    state, bins, _, _ = _scan(state, cs)
+    state, out = _load(state, bins, *pad([0, 1], LOADS), tables, cs)
     assert int(out["failed"]) == 0
     assert (int(state.offset[0]), int(state.alloc[0])) == (0, M)
     assert int(state.alloc[1]) == 64

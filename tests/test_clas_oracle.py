@@ -21,12 +21,13 @@ from jaxstream.reference.streaming import BLOCK_STATS_KEYS, RANGE_STATS_KEYS, ST
 from jaxstream.runtime import RuntimeConfig
 from jaxstream.runtime.clas import (
     ClasSizeModel,
-    ClasState,
     ClasStatic,
     ClasTables,
     clas_after_traversal,
     clas_before_traversal,
+    init_clas,
 )
+from jaxstream.host.invariants import check_gap_summary
 from jaxstream.runtime.streaming import StreamingConfig, UpdateTask
 from streaming_paths import moving_cameras, assert_same_frame
 
@@ -196,9 +197,11 @@ def _pad(xs, size):
 
 
 @pytest.mark.parametrize(
-    "scheme, order", [("allocator", "race"), ("compaction", "race"), ("compaction", "thread"), ("compaction", "address")]
-)
-def test_passes_match_oracle_on_random_tasks(scheme, order):
+    "scheme, order, gaps",
+    [("allocator", "race", "sectors"), ("allocator", "race", "full"), ("compaction", "race", "sectors"),
+     ("compaction", "thread", "sectors"), ("compaction", "address", "sectors")],
+)  # fmt: skip
+def test_passes_match_oracle_on_random_tasks(scheme, order, gaps):
     """The CLAS passes alone (no traversal, no host) on random tasks over 64 groups: sectors of
     512 units, allocations of at most 256 (so a lone 32-unit group finds the maximum piece at
     its 8th try), many groups at the 32-unit minimum, the buffer growing now and then. Loads
@@ -215,18 +218,15 @@ def test_passes_match_oracle_on_random_tasks(scheme, order):
     )  # fmt: skip
     static = ClasStatic(
         scheme=scheme, unit_blocks=1, sector_units=512, max_allocation=256, max_blocks=2048, grow_blocks=512,
-        initial_blocks=1024, worst_blocks=32, compaction_order=order,
+        initial_blocks=1024, worst_blocks=32, compaction_order=order, gaps=gaps,
     )  # fmt: skip
     ct = ClasTables(blocks=jnp.asarray(blocks, jnp.int32), units=jnp.asarray(units, jnp.int32),
                     worst_blocks=jnp.full(G, 256, jnp.int32))  # fmt: skip
     dev = ClasDevice(s, [], G)  # resident id = group id
     j = jnp.asarray
-    state = ClasState(
-        offset=j(np.full(G, -1, np.int32)), alloc=j(np.zeros(G, np.int32)), reserved_blocks=j(np.int32(1024)),
-        used_blocks=j(np.int32(0)), alloc_blocks=j(np.int32(0)),
-        bitmap=j(np.zeros(2048 // 32, np.uint32)) if scheme == "allocator" else None,
-        max_sized_left=j(np.int32(dev.max_sized_left)) if scheme == "allocator" else None,
-    )  # fmt: skip
+    state = init_clas(None, static, G)
+    if scheme == "allocator":
+        assert int(state.max_sized_left) == dev.max_sized_left
     resident = np.full(G, -1)
     active, pos = [], np.full(G, -1, np.int32)
     reserved = 1024
@@ -287,6 +287,10 @@ def test_passes_match_oracle_on_random_tasks(scheme, order):
         if scheme == "allocator":
             assert np.array_equal(bits_of(state.bitmap), dev.bitmap), f
             assert int(state.max_sized_left) == dev.max_sized_left, f
+            if static.summary:  # exact for every sector not changed since its last rescan
+                problems = []
+                check_gap_summary(jax.device_get(state), static, problems.append)
+                assert problems == [], f
     assert counts["loads"] > 200 and counts["unloads"] > 150 and counts["grown"] > 0
     e = dev.events
     if scheme == "allocator":

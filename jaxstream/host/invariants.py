@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..runtime.clas import MIN_ALLOCATION, SUMMARY_BLOCK
 from ..runtime.streaming import AGE_MAX, TASK_SLOTS, UNIT_BYTES
 from .storage import check_storage
 
@@ -23,6 +24,7 @@ __all__ = [
     "StreamingError",
     "check_invariants",
     "check_clas",
+    "check_gap_summary",
     "invariant_bits",
     "describe_invariant_bits",
 ]
@@ -317,6 +319,58 @@ def check_clas(s, t, cs, last, fail) -> None:
             fail("CLAS: the bitmap's set bits are not exactly the allocations")
     if last is not None and last.get("clas_alloc_failures", 0):
         fail("CLAS: a newly loaded group found no place (the host's guarantee broke)")
+    if cs.summary:
+        check_gap_summary(c, cs, fail)
+
+
+def _sector_pieces_np(free_units, M):
+    """The pieces of one sector from its free units (bool), by a walk of its runs: (offset in
+    the sector, size) pairs sorted by size, then offset."""
+    d = np.diff(np.concatenate([[0], free_units.astype(np.int8), [0]]))
+    out = []
+    for a, e in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):
+        n = int(e - a)
+        out += [(int(a) + i * M, M) for i in range(n // M)]
+        if n % M >= MIN_ALLOCATION:
+            out.append((int(a) + n // M * M, n % M))
+    return sorted(out, key=lambda x: (x[1], x[0]))
+
+
+def check_gap_summary(c, cs, fail) -> None:
+    """The allocator's per-sector summary (gaps="sectors"): its shapes and dtypes; every clean
+    reserved sector's row is exactly the pieces of a scan of its bits (sorted by size, then
+    address; the unused slots at size max_allocation + 1, offset 0); sectors past the buffer
+    have none; the counts per size and per (size, block) are the rows' tallies."""
+    nS, K, NB, M = cs.sectors, cs.sector_piece_capacity, cs.bins, cs.max_allocation
+    want = {"gap_offset": ((nS, K), np.int32), "gap_size": ((nS, K), np.int32), "gap_counts": ((NB,), np.int32),
+            "gap_block_counts": ((NB, cs.summary_blocks), np.int32), "gap_dirty": ((nS,), np.bool_)}  # fmt: skip
+    for name, (shape, dtype) in want.items():
+        v = np.asarray(getattr(c, name))
+        if v.shape != shape or v.dtype != dtype:
+            fail(f"CLAS: the summary's {name} is {v.dtype}{list(v.shape)}, not {np.dtype(dtype)}{list(shape)}")
+    off, size, dirty = np.asarray(c.gap_offset), np.asarray(c.gap_size), np.asarray(c.gap_dirty)
+    bits = np.unpackbits(np.asarray(c.bitmap).astype("<u4").view(np.uint8), bitorder="little").astype(bool)
+    S = cs.sector_units
+    live = int(c.reserved_blocks) // cs.sector_blocks
+    for sec in range(nS):
+        if dirty[sec]:
+            continue
+        pieces = _sector_pieces_np(~bits[sec * S : (sec + 1) * S], M) if sec < live else []
+        n = len(pieces)
+        got_o, got_s = off[sec], size[sec]
+        if n > K or [(int(o) - sec * S, int(z)) for o, z in zip(got_o[:n], got_s[:n])] != pieces or (
+            np.any(got_s[n:] != M + 1) or np.any(got_o[n:] != 0)
+        ):
+            fail(f"CLAS: the summary of sector {sec} is not a scan of its bits")
+    valid = size <= M
+    b = np.where(valid, size - MIN_ALLOCATION, 0)
+    if not np.array_equal(np.bincount(b[valid], minlength=NB), np.asarray(c.gap_counts)):
+        fail("CLAS: the summary's counts per size are not its rows' tally")
+    blk = np.broadcast_to((np.arange(nS) // SUMMARY_BLOCK)[:, None], size.shape)
+    per = np.zeros((NB, cs.summary_blocks), np.int64)
+    np.add.at(per, (b[valid], blk[valid]), 1)
+    if not np.array_equal(per, np.asarray(c.gap_block_counts)):
+        fail("CLAS: the summary's counts per size and block are not its rows' tally")
 
 
 def invariant_bits(carry, tables, static, budgets, stats) -> jax.Array:

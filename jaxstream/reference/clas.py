@@ -44,17 +44,18 @@ jaxstream/host/plan.py make the same ones; tests/test_clas_oracle.py checks that
   the remainder, kept when at least 32 units; the pieces are binned by size, in address order
   within a bin; the status (`max_sized_left`) becomes the number of maximum-size pieces.
   After the traversal (when there are loads):
-  1. each new group in load order takes the lowest-addressed piece of the first non-empty
-     bin among its size and the 15 sizes above it (16 tries growing by one unit, none above
-     `max_allocation`); the whole piece is its allocation;
+  1. each new group alone, in 16 rounds: in round t (0..15) each group still without a piece,
+     in load order, takes the lowest-addressed piece left of its size + t if that bin has one
+     (none above `max_allocation`); the whole piece is its allocation;
   2. the groups still without a place, in load order, form batches: a group joins the
      current batch when the batch's total plus its size stays within `max_allocation`,
-     otherwise it opens a new one; each batch in order tries its total and the 7 sizes above
-     growing by 32 (the whole piece is taken), then one maximum-size piece, of which it takes
-     everything when the leftover is 32 units or fewer and its total otherwise (the leftover
-     stays free, for the next scan); its groups sit one after another in the piece in load
-     order, the last one's allocation including the absorbed leftover; a batch finding no
-     piece fails with all its groups (never, with the host's guarantee);
+     otherwise it opens a new one; in 8 rounds, in round t each batch still without a piece,
+     in batch order, takes a piece of its total + 32 t if there is one (the whole piece);
+     then, in batch order, each batch still without one takes a maximum-size piece, of which
+     it takes everything when the leftover is 32 units or fewer and its total otherwise (the
+     leftover stays free, for the next scan); its groups sit one after another in the piece
+     in load order, the last one's allocation including the absorbed leftover; a batch
+     finding no piece fails with all its groups (never, with the host's guarantee);
   3. the status becomes the maximum-size pieces left in the bins.
   Pieces are not re-binned within a frame (a batch's leftover becomes a piece at the next
   scan). Without loads and unloads the status stays as it was.
@@ -455,15 +456,10 @@ class ClasDevice:
             self.used_blocks += b
             self.built += b
 
-    def _take(self, size: int, tries: int, growth: int):
-        """The first non-empty bin among size, size + growth, ... (`tries`, none above the
-        largest allocation): (its lowest-addressed piece, the bin's size), or None."""
-        for t in range(tries):
-            want = size + growth * t
-            if want > self.s.max_allocation:
-                return None
-            if self._bins[want]:
-                return self._bins[want].popleft(), want
+    def _take(self, size: int):
+        """The lowest-addressed piece left of exactly `size` units, or None."""
+        if MIN_ALLOCATION <= size <= self.s.max_allocation and self._bins[size]:
+            return self._bins[size].popleft()
         return None
 
     def _allocator_load(self, loads) -> None:
@@ -471,42 +467,52 @@ class ClasDevice:
         M = s.max_allocation
         need = [s.group_units[g] for g, _ in loads]
         place = {}  # load index -> (unit offset, units)
-        # 1. each group alone
-        waiting = []
-        for k in range(len(loads)):
-            got = self._take(need[k], STAGE1_TRIES, STAGE1_GROWTH)
-            if got is None:
-                waiting.append(k)
-            else:
-                place[k] = got
-                self.events["stage1"] += 1
+        # 1. each group alone: in round t, every group still without a piece tries its size + t
+        for t in range(STAGE1_TRIES):
+            for k in range(len(loads)):
+                if k in place:
+                    continue
+                piece = self._take(need[k] + STAGE1_GROWTH * t)
+                if piece is not None:
+                    place[k] = (piece, need[k] + STAGE1_GROWTH * t)
+                    self.events["stage1"] += 1
         # 2. batches of the rest, in load order
+        waiting = [k for k in range(len(loads)) if k not in place]
         batches = []
         for k in waiting:
             if not batches or sum(need[j] for j in batches[-1]) + need[k] > M:
                 batches.append([])
             batches[-1].append(k)
-        for batch in batches:
-            total = sum(need[k] for k in batch)
+        totals = [sum(need[k] for k in batch) for batch in batches]
+        got = {}  # batch index -> (piece, units taken)
+        for t in range(BATCH_TRIES):  # round t: every batch still without a piece tries its total + 32 t
+            for i, total in enumerate(totals):
+                if i in got:
+                    continue
+                piece = self._take(total + BATCH_GROWTH * t)
+                if piece is not None:
+                    got[i] = (piece, total + BATCH_GROWTH * t)
+                    self.events["batch_tries"] += 1
+        for i, total in enumerate(totals):  # the last round: a maximum-size piece
+            if i in got:
+                continue
+            piece = self._take(M)
+            if piece is None:
+                continue  # no place: its groups fail
+            if M - total <= MIN_ALLOCATION:  # the leftover is absorbed
+                got[i] = (piece, M)
+                self.events["batch_max_absorbed"] += 1
+            else:  # the leftover stays free
+                got[i] = (piece, total)
+                self.events["batch_max_split"] += 1
+        for i, batch in enumerate(batches):
             self.events["batches"] += 1
             self.events["batch_groups"] += len(batch)
-            got = self._take(total, BATCH_TRIES, BATCH_GROWTH)
-            if got is not None:
-                piece, size = got
-                self.events["batch_tries"] += 1
-            elif self._bins[M]:
-                piece = self._bins[M].popleft()
-                if M - total <= MIN_ALLOCATION:  # the leftover is absorbed
-                    size = M
-                    self.events["batch_max_absorbed"] += 1
-                else:  # the leftover stays free
-                    size = total
-                    self.events["batch_max_split"] += 1
-            else:
-                continue  # no place: its groups fail
-            pos = piece
-            for i, k in enumerate(batch):
-                n = need[k] + (size - total if i == len(batch) - 1 else 0)
+            if i not in got:
+                continue
+            pos, size = got[i]
+            for j, k in enumerate(batch):
+                n = need[k] + (size - totals[i] if j == len(batch) - 1 else 0)
                 place[k] = (pos, n)
                 pos += need[k]
         # set the bits, record the CLAS

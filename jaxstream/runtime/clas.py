@@ -43,6 +43,7 @@ __all__ = [
     "CLAS_GROWTH",
     "COMPACTION_ORDERS",
     "CLAS_LOADS",
+    "CLAS_GAPS",
     "CLAS_HEADROOM_TASKS",
     "ClasSizeModel",
     "Effects",
@@ -58,6 +59,9 @@ __all__ = [
     "allocator_setup_insertion",
     "allocator_freegaps_insert",
     "allocator_load_groups",
+    "allocator_rescan_sectors",
+    "allocator_prepare",
+    "sector_pieces",
     "compaction_unload_groups",
     "compaction_pack",
     "compaction_pack_active",
@@ -86,6 +90,12 @@ COMPACTION_ORDERS = ("race", "thread", "address")
 # sample's): consumed maximum-size pieces, (reserved - left) / maximum; "allocated": the
 # allocated blocks over the largest buffer. Compaction uses its packed size either way.
 CLAS_LOADS = ("pieces", "allocated")
+# How the allocator finds its free pieces. "sectors": a summary of each sector's pieces is kept
+# in the state and only the sectors whose bits changed since (unloads, loads, growth) are
+# rescanned; "full" (the sample's): every reserved sector is scanned on every frame that loads
+# or unloads. Both give the same pieces, so the same placements, bit for bit.
+CLAS_GAPS = ("sectors", "full")
+SUMMARY_BLOCK = 8  # sectors per block of the summary's second level (counts per size and block)
 CLAS_HEADROOM_TASKS = 3  # the sample's task slots per kind: the growth headroom is 3 x max_loads
 STAGE1_TRIES, STAGE1_GROWTH = 16, 1  # a group alone: its size, then up to 15 more, +1 each
 BATCH_TRIES, BATCH_GROWTH = 8, 32  # a batch of groups: its size, then 7 more, +32 each
@@ -171,6 +181,7 @@ class ClasStatic:
       growth          "ahead" or "on_demand" (CLAS_GROWTH)
       compaction_order  "race", "thread" or "address" (COMPACTION_ORDERS)
       load            the adaptive load factor's CLAS part: "pieces" or "allocated" (CLAS_LOADS)
+      gaps            "sectors" or "full": how the allocator finds its free pieces (CLAS_GAPS)
       persistent_blocks  the persistent groups' CLAS, exactly: kept in a buffer of their own
                       (the sample's low-detail buffer), outside this one
     """
@@ -187,9 +198,11 @@ class ClasStatic:
     compaction_order: str = "race"
     load: str = "pieces"
     persistent_blocks: int = 0
+    gaps: str = "sectors"
 
     def __post_init__(self) -> None:
-        for name, allowed in (("growth", CLAS_GROWTH), ("compaction_order", COMPACTION_ORDERS), ("load", CLAS_LOADS)):
+        for name, allowed in (("growth", CLAS_GROWTH), ("compaction_order", COMPACTION_ORDERS), ("load", CLAS_LOADS),
+                              ("gaps", CLAS_GAPS)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ClasStatic: {name} must be one of {allowed}, got {getattr(self, name)!r}")
 
@@ -213,6 +226,34 @@ class ClasStatic:
     def pieces_per_sector(self) -> int:
         """Maximum-size pieces an empty sector yields."""
         return self.sector_units // self.max_allocation
+
+    @property
+    def bins(self) -> int:
+        """Piece sizes 32 .. max_allocation: one bin each."""
+        return self.max_allocation - MIN_ALLOCATION + 1
+
+    @property
+    def summary(self) -> bool:
+        """The allocator keeps per-sector summaries of its free pieces (gaps="sectors")."""
+        return self.scheme == "allocator" and self.gaps == "sectors"
+
+    @property
+    def sector_piece_capacity(self) -> int:
+        """Most pieces one sector can hold: each is at least 32 units, and a sector's free runs
+        (at most (S + 32) // 64 of 32 units or more, 32 used units or more between two) each
+        yield their maximum-size pieces plus at most one remainder."""
+        S = self.sector_units
+        return min(S // MIN_ALLOCATION, (S + MIN_ALLOCATION) // 64 + S // self.max_allocation)
+
+    @property
+    def sector_run_capacity(self) -> int:
+        """Most free runs of any length in one sector (an allocation of 32 units or more between two)."""
+        S = self.sector_units
+        return (S + MIN_ALLOCATION) // (MIN_ALLOCATION + 1)
+
+    @property
+    def summary_blocks(self) -> int:
+        return -(-self.sectors // SUMMARY_BLOCK)
 
     def pieces_of(self, blocks):
         """Maximum-size pieces of the whole sectors of a buffer of `blocks` (the sample's
@@ -245,6 +286,17 @@ class ClasState:
       alloc_blocks    ()   int32  blocks allocated (compaction: the append pointer)
       bitmap          (W,) uint32 allocator only (None for compaction): bit u of word w is unit 32w+u
       max_sized_left  ()   int32  allocator only: maximum-size pieces left after the last scan
+
+    With gaps="sectors" (nS sectors, K = `sector_piece_capacity`, NB = `bins`, NK summary
+    blocks of SUMMARY_BLOCK sectors), the summary of the free pieces, else None:
+
+      gap_offset       (nS, K) int32  each sector's pieces (first unit), sorted by size, then address
+      gap_size         (nS, K) int32  their sizes in units; max_allocation + 1 in unused slots
+      gap_counts       (NB,)   int32  pieces of each size 32 .. max_allocation, over every sector
+      gap_block_counts (NB, NK) int32 the same per block of SUMMARY_BLOCK sectors
+      gap_dirty        (nS,)   bool   the sector's bits changed since its summary was made
+                                      (rescanned before the next loads); a clean sector's
+                                      summary is exactly a scan of its bits
     """
 
     offset: jax.Array
@@ -254,6 +306,11 @@ class ClasState:
     alloc_blocks: jax.Array
     bitmap: object = None
     max_sized_left: object = None
+    gap_offset: object = None
+    gap_size: object = None
+    gap_counts: object = None
+    gap_block_counts: object = None
+    gap_dirty: object = None
 
 
 @pytree_dataclass
@@ -314,6 +371,7 @@ def clas_static(config, tables_np) -> ClasStatic | None:
         compaction_order=config.compaction_order,
         load=config.clas_load,
         persistent_blocks=persistent_blocks,
+        gaps=config.clas_gaps,
     )
 
 
@@ -367,7 +425,8 @@ def device_clas_tables(t: ClasTablesNP) -> ClasTables:
 
 def init_clas(tables_np, static: ClasStatic, resident_capacity: int) -> ClasState:
     """An empty buffer: the persistent groups' CLAS live apart (`ClasStatic.persistent_blocks`),
-    so the allocator starts with every piece free; its status comes from a first scan."""
+    so the allocator starts with every piece free; its status (and with gaps="sectors" its
+    summary) comes from a first scan."""
     R = resident_capacity
     j = jnp.asarray
     state = ClasState(
@@ -381,12 +440,28 @@ def init_clas(tables_np, static: ClasStatic, resident_capacity: int) -> ClasStat
         return state
     words = np.zeros(static.words, np.uint32)
     state = dataclasses.replace(state, bitmap=j(words), max_sized_left=j(np.int32(0)))
+    if static.summary:
+        nS, K, NB = static.sectors, static.sector_piece_capacity, static.bins
+        state = dataclasses.replace(
+            state,
+            gap_offset=j(np.zeros((nS, K), np.int32)),
+            gap_size=j(np.full((nS, K), static.max_allocation + 1, np.int32)),
+            gap_counts=j(np.zeros(NB, np.int32)),
+            gap_block_counts=j(np.zeros((NB, static.summary_blocks), np.int32)),
+            gap_dirty=j(np.arange(nS) < static.initial_blocks // static.sector_blocks),
+        )
+        state = _init_rescan(state, static)
+        return dataclasses.replace(state, max_sized_left=state.gap_counts[static.max_allocation - MIN_ALLOCATION])
     gaps = _init_scan(state, static)
     return dataclasses.replace(state, max_sized_left=gaps.counts[static.max_allocation - MIN_ALLOCATION])
 
 
 def _init_scan(state, static):
     return jax.jit(allocator_build_freegaps, static_argnames=("static",))(state, static=static)
+
+
+def _init_rescan(state, static):
+    return jax.jit(allocator_rescan_sectors, static_argnames=("static",))(state, static=static)
 
 
 # ----------------------------------------------------------------------------- bit helpers
@@ -469,8 +544,33 @@ def _piece_capacity(static: ClasStatic, R: int) -> int:
     return _run_capacity(static, R) + static.sectors + static.max_units // static.max_allocation + 1
 
 
+def _ranges_into(bitmap, starts, lengths, valid, span: int, clear: bool):
+    """Set (or, with `clear`, clear) the bits of disjoint unit ranges [start, start + length)
+    in place: one scatter-add of each range's word masks (set: the bits were clear; clear:
+    they were set, so subtracting the masks clears exactly them). `span` as `range_masks`."""
+    words = bitmap.shape[0]
+    starts = jnp.asarray(starts, jnp.int32)
+    ends = starts + jnp.asarray(lengths, jnp.int32)
+    w = (starts // 32)[:, None] + jnp.arange(span, dtype=jnp.int32)[None, :]
+    lo = jnp.clip(starts[:, None] - 32 * w, 0, 32)
+    hi = jnp.clip(ends[:, None] - 32 * w, 0, 32)
+    mask = _low_mask(hi) & ~_low_mask(lo)
+    ok = valid[:, None] & (hi > lo)
+    if clear:
+        mask = ~mask + jnp.uint32(1)  # -mask, modulo 2**32
+    idx = jnp.where(ok, w, words).reshape(-1)
+    return bitmap.at[idx].add(jnp.where(ok, mask, jnp.uint32(0)).reshape(-1), mode="drop")
+
+
+def _mark_dirty(dirty, units, valid, static: ClasStatic):
+    """The sectors of these unit offsets are dirty (their summaries are rescanned before use)."""
+    nS = static.sectors
+    return dirty.at[jnp.where(valid, units // static.sector_units, nS)].set(True, mode="drop")
+
+
 def allocator_unload_groups(clas: ClasState, rids, count, tables_blocks_of_rid, static: ClasStatic) -> ClasState:
-    """Clear the bits of the unloaded groups' allocations; forget their CLAS."""
+    """Clear the bits of the unloaded groups' allocations; forget their CLAS (and with
+    gaps="sectors" mark their sectors dirty)."""
     n = rids.shape[0]
     live = jnp.arange(n) < count
     r = jnp.where(live, rids, 0)
@@ -478,17 +578,132 @@ def allocator_unload_groups(clas: ClasState, rids, count, tables_blocks_of_rid, 
     starts = clas.offset[r] // ub
     lengths = clas.alloc[r] // ub
     span = -(-static.max_allocation // 32) + 1
-    clear = range_masks(starts, lengths, live, static.words, span)
+    has = live & (lengths > 0)
     R = clas.offset.shape[0]
     gone = jnp.where(live, r, R)
-    return dataclasses.replace(
+    clas = dataclasses.replace(
         clas,
-        bitmap=clas.bitmap & ~clear,
+        bitmap=_ranges_into(clas.bitmap, starts, lengths, has, span, clear=True),
         offset=clas.offset.at[gone].set(-1, mode="drop"),
         alloc=clas.alloc.at[gone].set(0, mode="drop"),
         used_blocks=clas.used_blocks - jnp.sum(jnp.where(live, tables_blocks_of_rid, 0), dtype=jnp.int32),
         alloc_blocks=clas.alloc_blocks - jnp.sum(jnp.where(live, clas.alloc[r], 0), dtype=jnp.int32),
     )
+    if static.summary:
+        clas = dataclasses.replace(clas, gap_dirty=_mark_dirty(clas.gap_dirty, starts, has, static))
+    return clas
+
+
+# ----------------------------------------------------------------------------- per-sector summaries
+
+
+def _rows_owner(cnt, n):
+    """Row-wise `_owner_of_rank`: for (D, m) counts, the owner column of each rank 0..n-1 of
+    each row and each column's first rank."""
+    D, m = cnt.shape
+    first = jnp.cumsum(cnt, axis=1) - cnt
+    col = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32), (D, m))
+    row = jnp.broadcast_to(jnp.arange(D, dtype=jnp.int32)[:, None], (D, m))
+    mark = jnp.zeros((D, n), jnp.int32).at[row, jnp.where(cnt > 0, first, n)].set(col, mode="drop")
+    return jax.lax.cummax(mark, axis=1), first
+
+
+def sector_pieces(bits, live, static: ClasStatic):
+    """The free pieces of whole sectors from their bits ((D, words per sector) uint32; a sector
+    not `live` has none): its free runs (never crossing the sector), each cut from its start
+    into pieces of `max_allocation` units and a remainder kept when at least 32 units. Returns
+    (offset within the sector, size), (D, K) int32 each, sorted by size, then offset; unused
+    slots have size max_allocation + 1 (and offset 0)."""
+    S, M = static.sector_units, static.max_allocation
+    K, NRs = static.sector_piece_capacity, static.sector_run_capacity
+    D = bits.shape[0]
+    free = jnp.where(live[:, None], ~bits, jnp.uint32(0))
+    z = jnp.zeros((D, 1), jnp.uint32)
+    prev_top = jnp.concatenate([z, free[:, :-1] >> 31], axis=1)
+    next_low = jnp.concatenate([free[:, 1:] & 1, z], axis=1)
+    starts = free & ~((free << 1) | prev_top)
+    lasts = free & ~((free >> 1) | (next_low << 31))
+    r = jnp.arange(NRs, dtype=jnp.int32)
+
+    def rth_bit(marks):
+        cnt = jax.lax.population_count(marks).astype(jnp.int32)
+        word, first = _rows_owner(cnt, NRs)
+        k = r[None, :] - jnp.take_along_axis(first, word, axis=1)
+        return word * 32 + select_bit(jnp.take_along_axis(marks, word, axis=1), k), jnp.sum(cnt, axis=1)
+
+    run_start, n_runs = rth_bit(starts)
+    run_last, _ = rth_bit(lasts)  # runs do not nest: the r-th last ends the r-th run
+    run_len = jnp.where(r[None, :] < n_runs[:, None], run_last - run_start + 1, 0)
+    q = run_len // M
+    rem = run_len - q * M
+    per = q + (rem >= MIN_ALLOCATION).astype(jnp.int32)
+    run, pfirst = _rows_owner(per, K)
+    p = jnp.arange(K, dtype=jnp.int32)[None, :]
+    i = p - jnp.take_along_axis(pfirst, run, axis=1)
+    ok = p < jnp.sum(per, axis=1)[:, None]
+    off = jnp.take_along_axis(run_start, run, axis=1) + i * M
+    size = jnp.where(i < jnp.take_along_axis(q, run, axis=1), M, jnp.take_along_axis(rem, run, axis=1))
+    size = jnp.where(ok, size, M + 1)
+    off = jnp.where(ok, off, 0)
+    if (M + 2) * S < 2**31:
+        key = jnp.sort(size * S + off, axis=1)
+        return key % S, key // S
+    size, off = jax.lax.sort((size, off), dimension=1, num_keys=2)
+    return off, size
+
+
+def _summary_add(counts, block_counts, size, sector, valid, sign, static: ClasStatic):
+    """Add (sign +1) or remove (-1) pieces of `size` in `sector` to the summary's counts."""
+    NB = static.bins
+    b = jnp.where(valid, size - MIN_ALLOCATION, NB).reshape(-1)
+    k = jnp.broadcast_to(sector // SUMMARY_BLOCK, size.shape).reshape(-1)
+    v = jnp.where(valid, jnp.int32(sign), 0).reshape(-1)
+    return counts.at[b].add(v, mode="drop"), block_counts.at[b, k].add(v, mode="drop")
+
+
+def _rescan_some(clas: ClasState, static: ClasStatic, D: int) -> ClasState:
+    """Rescan the first D dirty sectors (all of them: the caller picks D >= their number)."""
+    nS, wps, M = static.sectors, static.sector_units // 32, static.max_allocation
+    dl = jnp.nonzero(clas.gap_dirty, size=D, fill_value=nS)[0].astype(jnp.int32)
+    ok = dl < nS
+    sec = jnp.minimum(dl, nS - 1)
+    live = ok & (sec < clas.reserved_blocks // static.sector_blocks)
+    bits = clas.bitmap[sec[:, None] * wps + jnp.arange(wps, dtype=jnp.int32)[None, :]]
+    off, size = sector_pieces(bits, live, static)
+    off = jnp.where(size <= M, off + sec[:, None] * static.sector_units, 0)
+    old = clas.gap_size[sec]
+    counts, blocks = _summary_add(clas.gap_counts, clas.gap_block_counts, old, sec[:, None], ok[:, None] & (old <= M),
+                                  -1, static)  # fmt: skip
+    counts, blocks = _summary_add(counts, blocks, size, sec[:, None], ok[:, None] & (size <= M), 1, static)
+    return dataclasses.replace(
+        clas,
+        gap_offset=clas.gap_offset.at[dl].set(off, mode="drop"),
+        gap_size=clas.gap_size.at[dl].set(size, mode="drop"),
+        gap_counts=counts,
+        gap_block_counts=blocks,
+        gap_dirty=jnp.zeros_like(clas.gap_dirty),
+    )
+
+
+def _rescan_capacities(static: ClasStatic) -> tuple:
+    """The static sizes of the dirty list a rescan may run with (the smallest that holds the
+    frame's dirty sectors is picked): work follows the sectors that changed."""
+    nS = static.sectors
+    return tuple(sorted({min(c, nS) for c in (4, 16, 64, 256)} | {nS}))
+
+
+def allocator_rescan_sectors(clas: ClasState, static: ClasStatic) -> ClasState:
+    """gaps="sectors": rescan the dirty sectors' bits into their summaries (the counts follow),
+    with the smallest static capacity that holds them; nothing when none is dirty."""
+    caps = _rescan_capacities(static)
+    n = jnp.sum(clas.gap_dirty, dtype=jnp.int32)
+    pick = jnp.sum(jnp.asarray(caps, jnp.int32) < n, dtype=jnp.int32)
+    branches = [lambda c: c] + [lambda c, D=D: _rescan_some(c, static, D) for D in caps]
+    return jax.lax.switch(jnp.where(n == 0, 0, pick + 1), branches, clas)
+
+
+
+# ----------------------------------------------------------------------------- gaps="full": the scan of every sector
 
 
 def allocator_build_freegaps(clas: ClasState, static: ClasStatic) -> FreeGaps:
@@ -586,112 +801,195 @@ def allocator_freegaps_insert(gaps: FreeGaps, start: jax.Array, static: ClasStat
     return Bins(binned=binned, start=start, counts=gaps.counts, taken=jnp.zeros_like(gaps.counts))
 
 
-def _take(bins: Bins, size, tries, growth, M, enabled):
-    """Try bins size, size + growth, ... (`tries` of them, none above M); take the first
-    non-empty one's next piece. Returns (bins, found, offset, size found)."""
-    t = jnp.arange(tries, dtype=jnp.int32)
-    sizes = size + growth * t
-    b = jnp.clip(sizes - MIN_ALLOCATION, 0, M - MIN_ALLOCATION)
-    avail = (sizes <= M) & (sizes >= MIN_ALLOCATION) & (bins.counts[b] - bins.taken[b] > 0)
-    found = enabled & jnp.any(avail)
-    pick = jnp.argmax(avail)
-    s = sizes[pick]
-    bi = b[pick]
-    off = bins.binned[jnp.clip(bins.start[bi] + bins.taken[bi], 0, bins.binned.shape[0] - 1)]
-    taken = bins.taken.at[bi].add(found.astype(jnp.int32))
-    return dataclasses.replace(bins, taken=taken), found, off, s
+# ----------------------------------------------------------------------------- placement
 
 
-def allocator_load_groups(clas: ClasState, bins: Bins, rids, groups, count, tables, static: ClasStatic):
-    """Place the newly loaded groups (in load order) and set their bits.
+def _rank_within(key, active):
+    """For each active item, how many active items before it (in list order) share its key."""
+    n = key.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int32)
+    big = jnp.iinfo(jnp.int32).max
+    sk, si = jax.lax.sort((jnp.where(active, key, big), idx), num_keys=2)
+    first = jnp.concatenate([jnp.ones(1, bool), sk[1:] != sk[:-1]])
+    start = jax.lax.cummax(jnp.where(first, idx, 0))
+    return jnp.zeros(n, jnp.int32).at[si].set(idx - start)
 
-    1. each group alone: a piece of exactly its size, else up to 15 more sizes growing by 1;
-       the whole piece is its allocation (the leftover, under 16 units, is absorbed);
-    2. groups still without a place, in order, form batches whose sizes sum to at most
-       `max_allocation`; each batch tries its total, then 7 more sizes growing by 32 (the
-       whole piece is taken), and last a maximum-size piece, of which a leftover of 32 units
-       or fewer is absorbed while a larger one stays free; the groups sit one after another
-       in the batch's piece, the last one takes the absorbed leftover;
+
+def _take_round(counts, taken, want, active, static: ClasStatic):
+    """One round of tries: each active item asks for a piece of size `want`; those asking for
+    the same size are served in list order while the bin has pieces. Returns (taken, served,
+    each served item's rank in its bin, in address order)."""
+    NB = static.bins
+    b = jnp.clip(want - MIN_ALLOCATION, 0, NB - 1)
+    act = active & (want <= static.max_allocation) & (want >= MIN_ALLOCATION)
+    rank = taken[b] + _rank_within(b, act)
+    win = act & (rank < counts[b])
+    return taken.at[jnp.where(win, b, NB)].add(1, mode="drop"), win, rank
+
+
+def _rounds(counts, taken, base, growth, tries, active, static: ClasStatic):
+    """`tries` rounds: in round t every item still without a piece tries size base + growth t
+    (the sample's threads try in lockstep; the order within a round is the list order).
+    Returns (taken, found, bin size found, rank in that bin)."""
+    n = base.shape[0]
+    zi = jnp.zeros(n, jnp.int32)
+
+    def body(t, c):
+        taken, found, size, rank = c
+        want = base + growth * t
+        taken, win, r = _take_round(counts, taken, want, active & ~found, static)
+        return taken, found | win, jnp.where(win, want, size), jnp.where(win, r, rank)
+
+    return jax.lax.fori_loop(0, tries, body, (taken, jnp.zeros(n, bool), zi, zi))
+
+
+def _next_fit(need, fresh, M):
+    """Batches of the `fresh` items in list order: an item joins the current batch while the
+    batch's total stays within M, else opens the next one (the rule of one sequential walk,
+    computed in parallel: each start's successor by a binary search of the prefix sums, the
+    chain of starts from the first by pointer doubling). Returns, per item, its batch (-1 when
+    not fresh), its offset in the batch, whether it is its batch's last, and per batch its
+    total and the number of batches."""
+    n = need.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int32)
+    fpos = jnp.cumsum(fresh.astype(jnp.int32)) - fresh.astype(jnp.int32)
+    nf = jnp.sum(fresh, dtype=jnp.int32)
+    slot = jnp.where(fresh, fpos, n)
+    fneed = jnp.zeros(n, jnp.int32).at[slot].set(need, mode="drop")  # the fresh items, compacted
+    E = jnp.concatenate([jnp.zeros(1, jnp.int32), jnp.cumsum(fneed, dtype=jnp.int32)])  # (n + 1,)
+    # the batch starting at i ends before the first j with E[j + 1] - E[i] > M (needs >= 32 > 0)
+    nxt = jnp.searchsorted(E, E[:n] + M, side="right").astype(jnp.int32) - 1
+    nxt = jnp.concatenate([nxt, jnp.full(1, n, jnp.int32)])
+    jump = jnp.where(jnp.arange(n + 1) < nf, jnp.minimum(nxt, nf), nf)  # nf (the end) is its own successor
+    pos = jnp.zeros(n, jnp.int32)  # the t-th batch's start, for t = 0 .. n-1
+    level = jump
+    for bit in range(max(1, n.bit_length())):
+        pos = jnp.where((idx >> bit) & 1 == 1, level[pos], pos)
+        level = level[level]
+    is_start = jnp.zeros(n + 1, bool).at[jnp.where(pos < nf, pos, n)].set(True)[:n]
+    fb = jnp.cumsum(is_start.astype(jnp.int32)) - 1  # batch of each compacted item
+    fin = idx < nf
+    nb = jnp.sum(is_start & fin, dtype=jnp.int32)
+    totals = jnp.zeros(n, jnp.int32).at[jnp.where(fin, fb, n)].add(fneed, mode="drop")
+    bstart = jnp.zeros(n, jnp.int32).at[jnp.where(fin & is_start, fb, n)].set(E[:n], mode="drop")
+    finoff = E[:n] - bstart[jnp.maximum(fb, 0)]
+    flast = fin & (jnp.concatenate([is_start[1:], jnp.ones(1, bool)]) | (idx == nf - 1))
+    src = jnp.clip(fpos, 0, n - 1)
+    bid = jnp.where(fresh, fb[src], -1)
+    return bid, jnp.where(fresh, finoff[src], 0), fresh & flast[src], totals, nb
+
+
+def _piece_at_full(bins, size, rank):
+    """gaps="full": the rank-th piece (by address) of each size from the binned scan."""
+    b = jnp.clip(size - MIN_ALLOCATION, 0, bins.counts.shape[0] - 1)
+    return bins.binned[jnp.clip(bins.start[b] + rank, 0, bins.binned.shape[0] - 1)]
+
+
+def _lower_bound(rows, sec, v, K):
+    """First slot of row `sec` of `rows` (each sorted ascending, K slots) not below v."""
+    lo = jnp.zeros(v.shape, jnp.int32)
+    hi = jnp.full(v.shape, K, jnp.int32)
+    for _ in range(K.bit_length()):
+        mid = (lo + hi) // 2
+        open_ = lo < hi
+        less = rows[sec, jnp.minimum(mid, K - 1)] < v
+        lo = jnp.where(open_ & less, mid + 1, lo)
+        hi = jnp.where(open_ & ~less, mid, hi)
+    return lo
+
+
+def _piece_at_sectors(clas: ClasState, size, rank, static: ClasStatic):
+    """gaps="sectors": the rank-th piece (by address) of each size, from the summary: the
+    block of sectors holding it (a prefix sum over the blocks' counts of that size), the
+    sector in the block (its rows' counts of that size, by binary search) and the slot."""
+    NB, K, nS, NK, SB = static.bins, static.sector_piece_capacity, static.sectors, static.summary_blocks, SUMMARY_BLOCK
+    b = jnp.clip(size - MIN_ALLOCATION, 0, NB - 1)
+    per_block = clas.gap_block_counts[b]  # (Q, NK)
+    incl = jnp.cumsum(per_block, axis=1)
+    blk = jnp.minimum(jnp.sum(incl <= rank[:, None], axis=1), NK - 1)
+    rank_b = rank - (jnp.take_along_axis(incl, blk[:, None], axis=1)[:, 0]
+                     - jnp.take_along_axis(per_block, blk[:, None], axis=1)[:, 0])  # fmt: skip
+    secs = blk[:, None] * SB + jnp.arange(SB, dtype=jnp.int32)[None, :]
+    in_range = secs < nS
+    secs = jnp.minimum(secs, nS - 1)
+    s = jnp.broadcast_to(size[:, None], secs.shape)
+    lo = _lower_bound(clas.gap_size, secs, s, K)
+    hi = _lower_bound(clas.gap_size, secs, s + 1, K)
+    cnt = jnp.where(in_range, hi - lo, 0)
+    incl2 = jnp.cumsum(cnt, axis=1)
+    k = jnp.minimum(jnp.sum(incl2 <= rank_b[:, None], axis=1), SB - 1)[:, None]
+    within = rank_b - (jnp.take_along_axis(incl2, k, axis=1)[:, 0] - jnp.take_along_axis(cnt, k, axis=1)[:, 0])
+    sec = jnp.take_along_axis(secs, k, axis=1)[:, 0]
+    slot = jnp.clip(jnp.take_along_axis(lo, k, axis=1)[:, 0] + within, 0, K - 1)
+    return clas.gap_offset[sec, slot]
+
+
+def allocator_load_groups(clas: ClasState, bins, rids, groups, count, tables, static: ClasStatic):
+    """Place the newly loaded groups and set their bits (`bins`: the frame's binned scan with
+    gaps="full", None with "sectors", whose summary is read from `clas`).
+
+    1. each group alone: a piece of exactly its size, else up to 15 more sizes growing by 1,
+       in 16 rounds: in round t each group still without a piece tries its size + t, those
+       trying one size served in load order, each the lowest-addressed piece left of it; the
+       whole piece is its allocation (the leftover, under 16 units, is absorbed);
+    2. groups still without a place, in load order, form batches whose sizes sum to at most
+       `max_allocation`; in 8 rounds each batch still without a piece tries its total + 32 t
+       (the whole piece is taken; batches in order within a round), then in a last round a
+       maximum-size piece, of which a leftover of 32 units or fewer is absorbed while a larger
+       one stays free; the groups sit one after another in the batch's piece, the last one
+       takes the absorbed leftover;
     3. the status: maximum-size pieces left.
-    Returns (clas, stats dict: built blocks, failed groups)."""
-    M = static.max_allocation
+    Every round is one pass over the whole list (ranks within a size by a sort). Returns
+    (clas, stats dict: built blocks, failed groups)."""
+    M, NB = static.max_allocation, static.bins
     n = rids.shape[0]
     live = jnp.arange(n) < count
     g = jnp.where(live, groups, 0)
     need = tables.units[g]
-
-    def stage1(k, c):
-        bins, found, off, size = c
-        bins, f, o, s = _take(bins, need[k], STAGE1_TRIES, STAGE1_GROWTH, M, True)
-        return bins, found.at[k].set(f), off.at[k].set(o), size.at[k].set(s)
-
-    zi = jnp.zeros(n, jnp.int32)
-    bins, found, off, size = jax.lax.fori_loop(0, count, stage1, (bins, jnp.zeros(n, bool), zi, zi))
-
-    # batches of the groups still without a place
-    def batch_of(k, c):
-        bid, inoff, cur, nb, totals = c
-        fresh = live[k] & ~found[k]
-        opens = fresh & ((nb == 0) | (cur + need[k] > M))
-        nb = nb + opens.astype(jnp.int32)
-        cur = jnp.where(opens, 0, cur)
-        b = jnp.maximum(nb - 1, 0)
-        bid = bid.at[k].set(jnp.where(fresh, b, -1))
-        inoff = inoff.at[k].set(jnp.where(fresh, cur, 0))
-        add = jnp.where(fresh, need[k], 0)
-        return bid, inoff, cur + add, nb, totals.at[b].add(add)
-
-    bid, inoff, _, nb, totals = jax.lax.fori_loop(
-        0, count, batch_of, (jnp.full(n, -1, jnp.int32), zi, jnp.int32(0), jnp.int32(0), zi)
-    )
-
-    def place_batch(b, c):
-        bins, bpos, bsize, bok = c
-        T = totals[b]
-        bins, f, o, s = _take(bins, T, BATCH_TRIES, BATCH_GROWTH, M, True)
-        bins, f2, o2, _ = _take(bins, M, 1, 0, M, ~f)
-        s2 = jnp.where(T + MIN_ALLOCATION >= M, M, T)
-        return (
-            bins,
-            bpos.at[b].set(jnp.where(f, o, o2)),
-            bsize.at[b].set(jnp.where(f, s, s2)),
-            bok.at[b].set(f | f2),
-        )
-
-    bins, bpos, bsize, bok = jax.lax.fori_loop(0, nb, place_batch, (bins, zi, zi, jnp.zeros(n, bool)))
+    counts = bins.counts if bins is not None else clas.gap_counts
+    taken = jnp.zeros(NB, jnp.int32)
+    taken, found, size1, rank1 = _rounds(counts, taken, need, STAGE1_GROWTH, STAGE1_TRIES, live, static)
+    bid, inoff, last, totals, nb = _next_fit(need, live & ~found, M)
+    has_batch = jnp.arange(n) < nb
+    taken, bfound, bsize, brank = _rounds(counts, taken, totals, BATCH_GROWTH, BATCH_TRIES, has_batch, static)
+    rest = has_batch & ~bfound
+    taken, win, rrank = _take_round(counts, taken, jnp.full(n, M, jnp.int32), rest, static)
+    bpiece = jnp.where(bfound, bsize, M)  # the size of the bin each batch took from
+    brank = jnp.where(bfound, brank, rrank)
+    bsize = jnp.where(bfound, bsize, jnp.where(totals + MIN_ALLOCATION >= M, M, totals))
+    bok = bfound | win
+    # the pieces: every group of stage 1, then every batch
+    qsize = jnp.concatenate([size1, bpiece])
+    qrank = jnp.concatenate([rank1, brank])
+    if bins is not None:
+        pos = _piece_at_full(bins, qsize, qrank)
+    else:
+        pos = _piece_at_sectors(clas, qsize, qrank, static)
+    pos1, bpos = pos[:n], pos[n:]
     in_batch = bid >= 0
     bb = jnp.maximum(bid, 0)
-    last_in_batch = in_batch & (jnp.arange(n) == _last_index_of(bid, n))
-    waste = bsize[bb] - totals[bb]
-    off = jnp.where(in_batch, bpos[bb] + inoff, off)
-    size = jnp.where(in_batch, need + jnp.where(last_in_batch, waste, 0), size)
+    off = jnp.where(in_batch, bpos[bb] + inoff, pos1)
+    size = jnp.where(in_batch, need + jnp.where(last, bsize[bb] - totals[bb], 0), size1)
     placed = live & (found | (in_batch & bok[bb]))
     failed = jnp.sum(live & ~placed, dtype=jnp.int32)
 
     span = -(-M // 32) + 1
-    setm = range_masks(off, size, placed, static.words, span)
     ub = static.unit_blocks
     R = clas.offset.shape[0]
     dst = jnp.where(placed, rids, R)
     actual = jnp.where(placed, tables.blocks[g], 0)
     clas = dataclasses.replace(
         clas,
-        bitmap=clas.bitmap | setm,
+        bitmap=_ranges_into(clas.bitmap, off, size, placed, span, clear=False),
         offset=clas.offset.at[dst].set(off * ub, mode="drop"),
         alloc=clas.alloc.at[dst].set(size * ub, mode="drop"),
         used_blocks=clas.used_blocks + jnp.sum(actual, dtype=jnp.int32),
         alloc_blocks=clas.alloc_blocks + jnp.sum(jnp.where(placed, size * ub, 0), dtype=jnp.int32),
-        max_sized_left=bins.counts[M - MIN_ALLOCATION] - bins.taken[M - MIN_ALLOCATION],
+        max_sized_left=counts[M - MIN_ALLOCATION] - taken[M - MIN_ALLOCATION],
     )
+    if static.summary:
+        clas = dataclasses.replace(clas, gap_dirty=_mark_dirty(clas.gap_dirty, off, placed, static))
     return clas, {"built": jnp.sum(actual, dtype=jnp.int32), "failed": failed}
-
-
-def _last_index_of(bid, n):
-    """For each k, the largest index k' with bid[k'] == bid[k] (-1 entries: anything)."""
-    nb = n
-    b = jnp.where(bid >= 0, bid, nb)
-    last = jnp.full(nb + 1, -1, jnp.int32).at[b].max(jnp.arange(n, dtype=jnp.int32))
-    return last[b]
 
 
 # ----------------------------------------------------------------------------- compaction
@@ -789,6 +1087,7 @@ def clas_before_traversal(
     nu = task.unload_count
     ug = resident_group_before[jnp.where(jnp.arange(urid.shape[0]) < nu, urid, 0)]
     ublocks = ct.blocks[jnp.maximum(ug, 0)]
+    before_blocks = clas.reserved_blocks
     clas = dataclasses.replace(clas, reserved_blocks=jnp.maximum(clas.reserved_blocks, task.clas_reserved_blocks))
     if static.scheme == "compaction":
         clas = compaction_unload_groups(clas, urid, nu, ublocks)
@@ -802,20 +1101,35 @@ def clas_before_traversal(
 
         clas, moved = jax.lax.cond(nu > 0, pack, lambda c: (c, jnp.int32(0)), clas)
         return clas, None, {"moved": moved}
+    if static.summary:  # sectors the buffer grew by are rescanned (empty: their pieces, at once)
+        sb = static.sector_blocks
+        sec = jnp.arange(static.sectors)
+        grown = (sec >= before_blocks // sb) & (sec < clas.reserved_blocks // sb)
+        clas = dataclasses.replace(clas, gap_dirty=clas.gap_dirty | grown)
     clas = jax.lax.cond(
         nu > 0,
         lambda c: allocator_unload_groups(c, urid, nu, ublocks, static),
         lambda c: c,
         clas,
     )
-    gaps = allocator_build_freegaps_if(clas, nu + task.load_count > 0, static)
-    start = allocator_setup_insertion(gaps)
-    bins = allocator_freegaps_insert(gaps, start, static)
-    status = jnp.where(
-        nu + task.load_count > 0, gaps.counts[static.max_allocation - MIN_ALLOCATION], clas.max_sized_left
-    )
-    clas = dataclasses.replace(clas, max_sized_left=status)
+    clas, bins = allocator_prepare(clas, nu + task.load_count > 0, static)
     return clas, bins, {"moved": jnp.int32(0)}
+
+
+def allocator_prepare(clas: ClasState, pred, static: ClasStatic):
+    """The free pieces for this frame's loads, when `pred` (anything loaded or unloaded), and
+    the status (`max_sized_left`: the maximum-size pieces) from them; otherwise the status
+    stays. gaps="full": the scan of every sector, binned (returns (clas, bins));
+    "sectors": the dirty sectors rescanned into the summary (returns (clas, None))."""
+    M = static.max_allocation - MIN_ALLOCATION
+    if static.summary:
+        clas = jax.lax.cond(pred, lambda c: allocator_rescan_sectors(c, static), lambda c: c, clas)
+        status = jnp.where(pred, clas.gap_counts[M], clas.max_sized_left)
+        return dataclasses.replace(clas, max_sized_left=status), None
+    gaps = allocator_build_freegaps_if(clas, pred, static)
+    bins = allocator_freegaps_insert(gaps, allocator_setup_insertion(gaps), static)
+    status = jnp.where(pred, gaps.counts[M], clas.max_sized_left)
+    return dataclasses.replace(clas, max_sized_left=status), bins
 
 
 def allocator_build_freegaps_if(clas, pred, static):

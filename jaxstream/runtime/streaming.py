@@ -19,6 +19,7 @@ import numpy as np
 
 from ..lod.config import LodConfig
 from .clas import (
+    CLAS_GAPS,
     CLAS_GROWTH,
     CLAS_LOADS,
     COMPACTION_ORDERS,
@@ -153,6 +154,7 @@ class StreamingConfig:
     clas_growth: str = "ahead"  # "ahead" (the sample's) or "on_demand" (runtime.clas.CLAS_GROWTH)
     compaction_order: str = "race"  # "race" (the sample's), "thread" or "address" (COMPACTION_ORDERS)
     clas_load: str = "pieces"  # the adaptive load factor's CLAS part: "pieces" or "allocated" (CLAS_LOADS)
+    clas_gaps: str = "sectors"  # allocator: rescan only changed sectors ("sectors") or every one ("full"), same result
     clas_model: ClasSizeModel = ClasSizeModel()  # CLAS bytes from cluster triangle/vertex counts
     # Frustum culling: raster drops what is out of view; ray tracing keeps out-of-view
     # instances, traversed with `culled_error_scale` (the default of a frame's inputs; traced).
@@ -200,7 +202,7 @@ class StreamingConfig:
             raise ValueError(f"StreamingConfig: culling must be True or False, got {self.culling!r}")
         check_culled_error_scale("StreamingConfig", self.culled_error_scale)
         for name, allowed in (("adaptive_timing", ADAPTIVE_TIMINGS), ("clas_growth", CLAS_GROWTH),
-                              ("compaction_order", COMPACTION_ORDERS), ("clas_load", CLAS_LOADS),
+                              ("compaction_order", COMPACTION_ORDERS), ("clas_load", CLAS_LOADS), ("clas_gaps", CLAS_GAPS),
                               ("storage_model", STORAGE_MODELS), ("cluster_ids", CLUSTER_IDS),
                               ("persistent", PERSISTENT_RULES)):  # fmt: skip
             if getattr(self, name) not in allowed:
