@@ -50,11 +50,14 @@ from jaxstream.runtime.streaming import StreamingConfig, scene_tables  # noqa: E
 SPACING = 2.2 * 1.45
 WASTE_TARGET = 0.10
 RT_COST_TARGET = 1.5
+ALLOCATOR_COST_TARGET = 1.25  # the allocator with its per-sector summaries (issue 14)
 VARIANTS = {
     "raster": dict(),
-    "allocator": dict(ray_tracing=True, clas_scheme="allocator"),
+    "allocator": dict(ray_tracing=True, clas_scheme="allocator"),  # clas_gaps="sectors", the default
+    "allocator (full scan)": dict(ray_tracing=True, clas_scheme="allocator", clas_gaps="full"),
     "compaction": dict(ray_tracing=True, clas_scheme="compaction"),
 }
+RT_VARIANTS = tuple(v for v in VARIANTS if v != "raster")
 
 
 def scenes(big, quick):
@@ -171,6 +174,16 @@ def child_raster(args) -> None:
     print("CHILD " + json.dumps({"compile_s": compile_s, "run_s": float(np.median(runs)), "runs": runs}), flush=True)
 
 
+def clas_state_bytes(scene, cfg) -> dict:
+    """Bytes of the allocator's CLAS state: the bitmap and the per-sector summary."""
+    from jaxstream.host import streamer as S
+
+    static = cfg.static(scene_tables(scene, to_device=False, config=cfg))
+    c = S.initial_carry(scene_arrays(scene), scene_tables(scene, config=cfg), static).state.clas
+    leaves = {k: getattr(c, k) for k in ("bitmap", "gap_offset", "gap_size", "gap_counts", "gap_block_counts", "gap_dirty")}
+    return {k: int(v.size * v.dtype.itemsize) for k, v in leaves.items() if v is not None}
+
+
 def machine() -> dict:
     return bp.machine()  # the shared record of a run (machine, backend, code, LoD metric)
 
@@ -184,7 +197,7 @@ def clas_rules() -> dict:
 
 def run(args) -> dict:
     info = machine()
-    info.update(frames=args.frames, repeat=args.repeat, clas_rules=clas_rules())
+    info.update(frames=args.frames, repeat=args.repeat, clas_rules=clas_rules(), load_avg_start=os.getloadavg()[0])
     print(info, flush=True)
     big = bt.asset("demo100k", 100_000)
     rows = []
@@ -198,6 +211,7 @@ def run(args) -> dict:
             row["variants"][v] = {"compile_s": c, "runs": []}
             if v == "allocator":
                 row["size_model"] = size_model(scene, cfg)
+                row["state_bytes"] = clas_state_bytes(scene, cfg)
         # alternate the variants (noisy machine): each round times every variant once
         for _ in range(args.repeat):
             for v in VARIANTS:
@@ -219,7 +233,7 @@ def run(args) -> dict:
                 d["allocated_per_frame"] = st["clas_allocated_bytes"].astype(np.int64).tolist()
                 d["used_per_frame"] = st["clas_used_bytes"].astype(np.int64).tolist()
             print(name, v, {k: x for k, x in d.items() if not k.endswith("_per_frame")}, flush=True)
-        for v in ("allocator", "compaction"):
+        for v in RT_VARIANTS:
             row["variants"][v]["over_raster"] = float(
                 np.median(np.array(row["variants"][v]["runs"]) / np.array(row["variants"]["raster"]["runs"]))
             )
@@ -228,6 +242,7 @@ def run(args) -> dict:
             row["baseline"]["raster_now_over_before"] = row["variants"]["raster"]["run_s"] / row["baseline"]["run_s"]
             print(name, "baseline", row["baseline"], flush=True)
         rows.append(row)
+    info["load_avg_end"] = os.getloadavg()[0]
     return {"machine": info, "scenes": rows}
 
 
@@ -262,6 +277,13 @@ def _rules_text(rules) -> str:
             f"{rules['compaction_order']!r}.")  # fmt: skip
 
 
+def _load_text(m) -> str:
+    if "load_avg_start" not in m:
+        return ""
+    shared = " (a shared, noisy machine: other work ran beside it)" if m["backend"] == "cpu" else ""
+    return f" Load average (1 min) {m['load_avg_start']:.1f} at the start, {m['load_avg_end']:.1f} at the end{shared}."
+
+
 def render(docs: Path) -> str:
     runs = [json.loads(p.read_text()) for p in sorted(docs.glob("clas_*.json"))]
     runs.sort(key=lambda r: r["machine"]["backend"] != "cpu")
@@ -287,7 +309,8 @@ def render(docs: Path) -> str:
             f"## {m['backend'].upper()}: {m['device_kind']}, {m['cpu']} ({m['cores']} cores), jax {m['jax']}, {m['date']}, "
             f"code {m.get('code', 'unrecorded')}, LoD error {m.get('lod_error_metric', 'unrecorded')}",
             "",
-            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds. {_rules_text(m.get('clas_rules'))}",
+            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds. {_rules_text(m.get('clas_rules'))}"
+            + _load_text(m),
             "",
             "| scene | variant | compile s | replay s | fps | x raster | loads | unloads | peak allocated | peak reserved "
             "| waste at peak | worst waste | moved total | moved / frame (mean, max) | frames moving | built total "
@@ -321,6 +344,12 @@ def render(docs: Path) -> str:
                     f"per cluster, {sm['worst_over_actual_mean']:.2f}x the actual on average; maximum allocation "
                     f"{sm['max_allocation_units']} units."
                 )
+            sb = row.get("state_bytes")
+            if sb:
+                body.append(
+                    f"- {row['scene']}: the allocator's CLAS state beyond the per-id offsets: "
+                    + ", ".join(f"{k} {_mb(v)}" for k, v in sb.items()) + "."
+                )
             b = row.get("baseline")
             if b:
                 body.append(
@@ -337,11 +366,12 @@ def render(docs: Path) -> str:
                 f"{co['summary']['moved_mean'] / 2**10:.0f} KiB a frame on average, {_mb(co['summary']['moved_max'])} at most | "
                 f"<= 10% | {_verdict(w <= WASTE_TARGET)} |"
             )
-            for v in ("allocator", "compaction"):
+            for v in (x for x in RT_VARIANTS if x in row["variants"]):
                 q = row["variants"][v]["over_raster"]
+                lim = ALLOCATOR_COST_TARGET if v == "allocator" and "allocator (full scan)" in row["variants"] else RT_COST_TARGET
                 tgt.append(
-                    f"| ray-traced replay ({v}) vs raster-only | {mname} | {row['scene']} | {q:.2f}x | <= 1.5x | "
-                    f"{_verdict(q <= RT_COST_TARGET)} |"
+                    f"| ray-traced replay ({v}) vs raster-only | {mname} | {row['scene']} | {q:.2f}x | <= {lim:g}x | "
+                    f"{_verdict(q <= lim)} |"
                 )
             if b:
                 q = b["raster_now_over_before"]

@@ -575,6 +575,40 @@ def test_check_names_a_broken_clas_invariant(scene):
         s.check()
 
 
+def test_check_names_a_stale_gap_summary(scene):
+    """The per-sector summary (gaps="sectors"): its leaves' shapes and dtypes, and the check
+    names a summary that is not a scan of its sector's bits, or counts that are not its
+    rows' tally."""
+    s = js.Streamer(scene, small_rt("allocator"))
+    for cam in cams_for(scene, 12):
+        s.step(cam)
+    s.check()
+    c, cs = s.carry.state.clas, s.static.clas
+    nS, K, NB = cs.sectors, cs.sector_piece_capacity, cs.bins
+    chex.assert_shape([c.gap_offset, c.gap_size], (nS, K))
+    chex.assert_shape(c.gap_counts, (NB,))
+    chex.assert_shape(c.gap_block_counts, (NB, cs.summary_blocks))
+    chex.assert_shape(c.gap_dirty, (nS,))
+    chex.assert_type([c.gap_offset, c.gap_size, c.gap_counts, c.gap_block_counts], jnp.int32)
+    chex.assert_type(c.gap_dirty, bool)
+    assert int(c.gap_counts.sum()) > 0
+    clean = int(np.flatnonzero(~np.asarray(c.gap_dirty) & (np.arange(nS) < int(c.reserved_blocks) // cs.sector_blocks))[0])
+
+    def broken(**changes):
+        bad = dataclasses.replace(c, **changes)
+        s.carry = dataclasses.replace(s.carry, state=dataclasses.replace(s.carry.state, clas=bad))
+        return pytest.raises(js.StreamingError, match=r"invariant broken: (.*; )?clas: CLAS: the summary")
+
+    with broken(gap_size=c.gap_size.at[clean, 0].add(1)):  # a row no longer the scan of its bits
+        s.check()
+    with broken(gap_counts=c.gap_counts.at[NB - 1].add(1)):
+        s.check()
+    with broken(gap_block_counts=c.gap_block_counts.at[NB - 1, 0].add(1)):
+        s.check()
+    with broken(gap_dirty=c.gap_dirty.astype(jnp.int32)):
+        s.check()
+
+
 def test_no_retrace_across_frames_and_budgets(scene):
     from jaxstream.host.streamer import device_step_packed, host_step
 

@@ -13,16 +13,22 @@ The passes, named after the sample's shaders (docs/clas.md gives the exact rules
   compaction  `compaction_unload_groups` + `compaction_pack_active`
               (or `compaction_pack`, address order)             before the traversal
               `compaction_append`                                after it
-  allocator   `allocator_unload_groups`, `allocator_build_freegaps`,
-              `allocator_setup_insertion` + `allocator_freegaps_insert`    before
+  allocator   `allocator_unload_groups`, then `allocator_prepare`: with
+              clas_gaps="sectors" `allocator_rescan_sectors` (only the sectors
+              changed since their last scan, into the per-sector summary), with
+              "full" `allocator_build_freegaps`, `allocator_setup_insertion` +
+              `allocator_freegaps_insert` (every sector)                   before
               `allocator_load_groups` (and the status the host reads)      after
 
 Orders where the GPU's are arbitrary (fixed here, and in the NumPy oracle): free pieces are
-binned by size and, within a size, by address; a group takes the lowest-addressed piece of
-a bin; groups are served in the update task's load order; failed groups form batches in
-that order over the whole task (the sample batches within each 32-thread subgroup);
-compaction packs the surviving CLAS in active-list order (the sample's threads race for the
-new addresses; `compaction_order="race"` counts every survivor as moved, as that race does).
+binned by size and, within a size, by address; a group takes the lowest-addressed piece left
+of a bin; the groups try in lockstep rounds (round t: every group still without a piece tries
+its size + t), served in the update task's load order within a round; failed groups form
+batches in that order over the whole task (the sample batches within each 32-thread
+subgroup), which try in rounds the same way; compaction packs the surviving CLAS in
+active-list order (the sample's threads race for the new addresses; `compaction_order="race"`
+counts every survivor as moved, as that race does). Every pass is whole-list scatters, sorts
+and prefix sums; the rounds are a `fori_loop` of 16 (8) such passes.
 """
 
 from __future__ import annotations
