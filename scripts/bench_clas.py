@@ -180,7 +180,7 @@ def clas_state_bytes(scene, cfg) -> dict:
 
     static = cfg.static(scene_tables(scene, to_device=False, config=cfg))
     c = S.initial_carry(scene_arrays(scene), scene_tables(scene, config=cfg), static).state.clas
-    leaves = {k: getattr(c, k) for k in ("bitmap", "gap_offset", "gap_size", "gap_counts", "gap_block_counts", "gap_dirty")}
+    leaves = {k: getattr(c, k) for k in ("bitmap", "gap_offset", "gap_size", "gap_counts", "gap_block_counts", "gap_dirty", "gap_runs")}
     return {k: int(v.size * v.dtype.itemsize) for k, v in leaves.items() if v is not None}
 
 

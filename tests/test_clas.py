@@ -76,6 +76,7 @@ def empty_state(cs=CS, reserved=None) -> ClasState:
         gap_counts=jnp.zeros(NB, jnp.int32),
         gap_block_counts=jnp.zeros((NB, cs.summary_blocks), jnp.int32),
         gap_dirty=jnp.arange(nS) < int(state.reserved_blocks) // cs.sector_blocks,
+        gap_runs=(jnp.arange(nS) < int(state.reserved_blocks) // cs.sector_blocks).astype(jnp.int32),
     )
     return jax.jit(allocator_rescan_sectors, static_argnames="static")(state, static=cs)
 
@@ -588,8 +589,8 @@ def test_check_names_a_stale_gap_summary(scene):
     chex.assert_shape([c.gap_offset, c.gap_size], (nS, K))
     chex.assert_shape(c.gap_counts, (NB,))
     chex.assert_shape(c.gap_block_counts, (NB, cs.summary_blocks))
-    chex.assert_shape(c.gap_dirty, (nS,))
-    chex.assert_type([c.gap_offset, c.gap_size, c.gap_counts, c.gap_block_counts], jnp.int32)
+    chex.assert_shape([c.gap_dirty, c.gap_runs], (nS,))
+    chex.assert_type([c.gap_offset, c.gap_size, c.gap_counts, c.gap_block_counts, c.gap_runs], jnp.int32)
     chex.assert_type(c.gap_dirty, bool)
     assert int(c.gap_counts.sum()) > 0
     clean = int(np.flatnonzero(~np.asarray(c.gap_dirty) & (np.arange(nS) < int(c.reserved_blocks) // cs.sector_blocks))[0])
@@ -606,6 +607,8 @@ def test_check_names_a_stale_gap_summary(scene):
     with broken(gap_block_counts=c.gap_block_counts.at[NB - 1, 0].add(1)):
         s.check()
     with broken(gap_dirty=c.gap_dirty.astype(jnp.int32)):
+        s.check()
+    with broken(gap_runs=c.gap_runs.at[clean].add(1)):  # a clean sector's run count is exact
         s.check()
 
 

@@ -343,19 +343,25 @@ def check_gap_summary(c, cs, fail) -> None:
     have none; the counts per size and per (size, block) are the rows' tallies."""
     nS, K, NB, M = cs.sectors, cs.sector_piece_capacity, cs.bins, cs.max_allocation
     want = {"gap_offset": ((nS, K), np.int32), "gap_size": ((nS, K), np.int32), "gap_counts": ((NB,), np.int32),
-            "gap_block_counts": ((NB, cs.summary_blocks), np.int32), "gap_dirty": ((nS,), np.bool_)}  # fmt: skip
+            "gap_block_counts": ((NB, cs.summary_blocks), np.int32), "gap_dirty": ((nS,), np.bool_),
+            "gap_runs": ((nS,), np.int32)}  # fmt: skip
     for name, (shape, dtype) in want.items():
         v = np.asarray(getattr(c, name))
         if v.shape != shape or v.dtype != dtype:
             fail(f"CLAS: the summary's {name} is {v.dtype}{list(v.shape)}, not {np.dtype(dtype)}{list(shape)}")
-    off, size, dirty = np.asarray(c.gap_offset), np.asarray(c.gap_size), np.asarray(c.gap_dirty)
+    off, size, dirty, runs = np.asarray(c.gap_offset), np.asarray(c.gap_size), np.asarray(c.gap_dirty), np.asarray(c.gap_runs)
     bits = np.unpackbits(np.asarray(c.bitmap).astype("<u4").view(np.uint8), bitorder="little").astype(bool)
     S = cs.sector_units
     live = int(c.reserved_blocks) // cs.sector_blocks
     for sec in range(nS):
+        free = ~bits[sec * S : (sec + 1) * S] if sec < live else np.zeros(S, bool)
+        n_runs = int(np.sum(np.diff(np.concatenate([[0], free.astype(np.int8)])) == 1))
+        if runs[sec] < n_runs or (not dirty[sec] and runs[sec] != n_runs):
+            fail(f"CLAS: the summary's run count of sector {sec} ({runs[sec]}) is not {'at least ' * bool(dirty[sec])}"
+                 f"its {n_runs} free runs")  # fmt: skip
         if dirty[sec]:
             continue
-        pieces = _sector_pieces_np(~bits[sec * S : (sec + 1) * S], M) if sec < live else []
+        pieces = _sector_pieces_np(free, M)
         n = len(pieces)
         got_o, got_s = off[sec], size[sec]
         if n > K or [(int(o) - sec * S, int(z)) for o, z in zip(got_o[:n], got_s[:n])] != pieces or (

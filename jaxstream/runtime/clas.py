@@ -303,6 +303,9 @@ class ClasState:
       gap_dirty        (nS,)   bool   the sector's bits changed since its summary was made
                                       (rescanned before the next loads); a clean sector's
                                       summary is exactly a scan of its bits
+      gap_runs         (nS,)   int32  a bound on the sector's free runs: exact at its last
+                                      scan, +1 for each allocation set or cleared in it since
+                                      (either splits or adds at most one run)
     """
 
     offset: jax.Array
@@ -317,6 +320,7 @@ class ClasState:
     gap_counts: object = None
     gap_block_counts: object = None
     gap_dirty: object = None
+    gap_runs: object = None
 
 
 @pytree_dataclass
@@ -455,6 +459,7 @@ def init_clas(tables_np, static: ClasStatic, resident_capacity: int) -> ClasStat
             gap_counts=j(np.zeros(NB, np.int32)),
             gap_block_counts=j(np.zeros((NB, static.summary_blocks), np.int32)),
             gap_dirty=j(np.arange(nS) < static.initial_blocks // static.sector_blocks),
+            gap_runs=j((np.arange(nS) < static.initial_blocks // static.sector_blocks).astype(np.int32)),  # empty: one run
         )
         state = _init_rescan(state, static)
         return dataclasses.replace(state, max_sized_left=state.gap_counts[static.max_allocation - MIN_ALLOCATION])
@@ -568,10 +573,15 @@ def _ranges_into(bitmap, starts, lengths, valid, span: int, clear: bool):
     return bitmap.at[idx].add(jnp.where(ok, mask, jnp.uint32(0)).reshape(-1), mode="drop")
 
 
-def _mark_dirty(dirty, units, valid, static: ClasStatic):
-    """The sectors of these unit offsets are dirty (their summaries are rescanned before use)."""
-    nS = static.sectors
-    return dirty.at[jnp.where(valid, units // static.sector_units, nS)].set(True, mode="drop")
+def _mark_dirty(clas: ClasState, units, valid, static: ClasStatic) -> ClasState:
+    """Allocations at these unit offsets were set or cleared: their sectors are dirty (their
+    summaries are rescanned before use) and may have one more free run each."""
+    sec = jnp.where(valid, units // static.sector_units, static.sectors)
+    return dataclasses.replace(
+        clas,
+        gap_dirty=clas.gap_dirty.at[sec].set(True, mode="drop"),
+        gap_runs=clas.gap_runs.at[sec].add(1, mode="drop"),
+    )
 
 
 def allocator_unload_groups(clas: ClasState, rids, count, tables_blocks_of_rid, static: ClasStatic) -> ClasState:
@@ -596,7 +606,7 @@ def allocator_unload_groups(clas: ClasState, rids, count, tables_blocks_of_rid, 
         alloc_blocks=clas.alloc_blocks - jnp.sum(jnp.where(live, clas.alloc[r], 0), dtype=jnp.int32),
     )
     if static.summary:
-        clas = dataclasses.replace(clas, gap_dirty=_mark_dirty(clas.gap_dirty, starts, has, static))
+        clas = _mark_dirty(clas, starts, has, static)
     return clas
 
 
@@ -614,14 +624,21 @@ def _rows_owner(cnt, n):
     return jax.lax.cummax(mark, axis=1), first
 
 
-def sector_pieces(bits, live, static: ClasStatic):
+def sector_pieces(bits, live, static: ClasStatic, runs: int | None = None):
     """The free pieces of whole sectors from their bits ((D, words per sector) uint32; a sector
     not `live` has none): its free runs (never crossing the sector), each cut from its start
     into pieces of `max_allocation` units and a remainder kept when at least 32 units. Returns
     (offset within the sector, size), (D, K) int32 each, sorted by size, then offset; unused
-    slots have size max_allocation + 1 (and offset 0)."""
+    slots have size max_allocation + 1 (and offset 0), and the number of free runs (D,).
+    `runs`: a smaller run capacity, for sectors known to hold at most that many runs (then
+    the rows have at most runs + S // max_allocation pieces, the rest padded)."""
     S, M = static.sector_units, static.max_allocation
     K, NRs = static.sector_piece_capacity, static.sector_run_capacity
+    if runs is not None and runs < NRs:
+        NRs, K_full = runs, K
+        K = min(K, runs + S // M)
+    else:
+        K_full = K
     D = bits.shape[0]
     free = jnp.where(live[:, None], ~bits, jnp.uint32(0))
     z = jnp.zeros((D, 1), jnp.uint32)
@@ -653,9 +670,13 @@ def sector_pieces(bits, live, static: ClasStatic):
     off = jnp.where(ok, off, 0)
     if (M + 2) * S < 2**31:
         key = jnp.sort(size * S + off, axis=1)
-        return key % S, key // S
-    size, off = jax.lax.sort((size, off), dimension=1, num_keys=2)
-    return off, size
+        off, size = key % S, key // S
+    else:
+        size, off = jax.lax.sort((size, off), dimension=1, num_keys=2)
+    if K < K_full:
+        off = jnp.pad(off, ((0, 0), (0, K_full - K)))
+        size = jnp.pad(size, ((0, 0), (0, K_full - K)), constant_values=M + 1)
+    return off, size, n_runs
 
 
 def _summary_add(counts, block_counts, size, sector, valid, sign, static: ClasStatic):
@@ -667,15 +688,16 @@ def _summary_add(counts, block_counts, size, sector, valid, sign, static: ClasSt
     return counts.at[b].add(v, mode="drop"), block_counts.at[b, k].add(v, mode="drop")
 
 
-def _rescan_some(clas: ClasState, static: ClasStatic, D: int) -> ClasState:
-    """Rescan the first D dirty sectors (all of them: the caller picks D >= their number)."""
+def _rescan_some(clas: ClasState, static: ClasStatic, D: int, runs: int | None = None) -> ClasState:
+    """Rescan the first D dirty sectors (all of them: the caller picks D >= their number),
+    with the run capacity `runs` (None: a sector's most)."""
     nS, wps, M = static.sectors, static.sector_units // 32, static.max_allocation
     dl = jnp.nonzero(clas.gap_dirty, size=D, fill_value=nS)[0].astype(jnp.int32)
     ok = dl < nS
     sec = jnp.minimum(dl, nS - 1)
     live = ok & (sec < clas.reserved_blocks // static.sector_blocks)
     bits = clas.bitmap[sec[:, None] * wps + jnp.arange(wps, dtype=jnp.int32)[None, :]]
-    off, size = sector_pieces(bits, live, static)
+    off, size, n_runs = sector_pieces(bits, live, static, runs)
     off = jnp.where(size <= M, off + sec[:, None] * static.sector_units, 0)
     old = clas.gap_size[sec]
     counts, blocks = _summary_add(clas.gap_counts, clas.gap_block_counts, old, sec[:, None], ok[:, None] & (old <= M),
@@ -688,25 +710,35 @@ def _rescan_some(clas: ClasState, static: ClasStatic, D: int) -> ClasState:
         gap_counts=counts,
         gap_block_counts=blocks,
         gap_dirty=jnp.zeros_like(clas.gap_dirty),
+        gap_runs=clas.gap_runs.at[dl].set(n_runs, mode="drop"),
     )
 
 
+SMALL_RUNS = 128  # the rescan's run capacity while every dirty sector is known to hold no more
+
+
 def _rescan_capacities(static: ClasStatic) -> tuple:
-    """The static sizes of the dirty list a rescan may run with (the smallest that holds the
-    frame's dirty sectors is picked): work follows the sectors that changed."""
+    """The static sizes of the dirty list a rescan with the small run capacity may run with
+    (the smallest that holds the frame's dirty sectors is picked): work follows the sectors
+    that changed."""
     nS = static.sectors
-    return tuple(sorted({min(c, nS) for c in (4, 16, 64, 256)} | {nS}))
+    return tuple(sorted({min(c, nS) for c in (4, 16, 64)} | {nS}))
 
 
 def allocator_rescan_sectors(clas: ClasState, static: ClasStatic) -> ClasState:
     """gaps="sectors": rescan the dirty sectors' bits into their summaries (the counts follow),
-    with the smallest static capacity that holds them; nothing when none is dirty."""
+    with the smallest static capacity that holds them, and while none may hold more than
+    SMALL_RUNS free runs (`gap_runs`) a run capacity of that many; else every dirty sector
+    with a sector's full run capacity. Nothing when none is dirty."""
     caps = _rescan_capacities(static)
+    small = min(SMALL_RUNS, static.sector_run_capacity)
     n = jnp.sum(clas.gap_dirty, dtype=jnp.int32)
+    few = jnp.max(jnp.where(clas.gap_dirty, clas.gap_runs, 0)) <= small
     pick = jnp.sum(jnp.asarray(caps, jnp.int32) < n, dtype=jnp.int32)
-    branches = [lambda c: c] + [lambda c, D=D: _rescan_some(c, static, D) for D in caps]
-    return jax.lax.switch(jnp.where(n == 0, 0, pick + 1), branches, clas)
-
+    branches = [lambda c: c] + [lambda c, D=D: _rescan_some(c, static, D, small) for D in caps]
+    branches.append(lambda c: _rescan_some(c, static, static.sectors))
+    index = jnp.where(n == 0, 0, jnp.where(few, pick + 1, len(caps) + 1))
+    return jax.lax.switch(index, branches, clas)
 
 
 # ----------------------------------------------------------------------------- gaps="full": the scan of every sector
@@ -994,7 +1026,7 @@ def allocator_load_groups(clas: ClasState, bins, rids, groups, count, tables, st
         max_sized_left=counts[M - MIN_ALLOCATION] - taken[M - MIN_ALLOCATION],
     )
     if static.summary:
-        clas = dataclasses.replace(clas, gap_dirty=_mark_dirty(clas.gap_dirty, off, placed, static))
+        clas = _mark_dirty(clas, off, placed, static)
     return clas, {"built": jnp.sum(actual, dtype=jnp.int32), "failed": failed}
 
 
@@ -1111,7 +1143,7 @@ def clas_before_traversal(
         sb = static.sector_blocks
         sec = jnp.arange(static.sectors)
         grown = (sec >= before_blocks // sb) & (sec < clas.reserved_blocks // sb)
-        clas = dataclasses.replace(clas, gap_dirty=clas.gap_dirty | grown)
+        clas = dataclasses.replace(clas, gap_dirty=clas.gap_dirty | grown, gap_runs=jnp.where(grown, 1, clas.gap_runs))
     clas = jax.lax.cond(
         nu > 0,
         lambda c: allocator_unload_groups(c, urid, nu, ublocks, static),
