@@ -10,12 +10,15 @@ streaming benchmark (carry it to a GPU machine).
 
 In one run, per scene, over the same camera path (a flythrough that loads and unloads a lot):
 
-- three compiled replays (`_replay`, one `lax.scan`, lowered and compiled apart, then the
+- four compiled replays (`_replay`, one `lax.scan`, lowered and compiled apart, then the
   compiled call timed, median of `--repeat` runs): raster only, ray tracing with the
-  persistent allocator, ray tracing with compaction; default `StreamingConfig()` otherwise;
+  persistent allocator (per-sector gap summaries, and again with the full scan), ray tracing
+  with compaction; default `StreamingConfig()` otherwise;
 - what each scheme did: bytes moved per frame (compaction's packing; both schemes also copy
   every new CLAS once from scratch, reported as built bytes), waste (allocated minus actual)
   against used bytes, peak CLAS memory, growth, maximum-size pieces left, failures;
+- the allocator with `clas_gaps="full"` beside the default "sectors" (same results, the cost
+  of the scan of every sector);
 - the raster replay of the code before the CLAS work (`--baseline-ref`, a git worktree run in
   a subprocess on the same scene and path), for "raster costs the same with or without it".
 """
@@ -219,6 +222,8 @@ def run(args) -> dict:
                 row["variants"][v]["runs"].append(t)
                 row["variants"][v].setdefault("stats", stats)
         base = row["variants"]["raster"]["stats"]
+        a, f = row["variants"]["allocator"]["stats"], row["variants"]["allocator (full scan)"]["stats"]
+        row["sectors_equal_full"] = bool(set(a) == set(f) and all(np.array_equal(a[k], f[k]) for k in a))
         for v, d in row["variants"].items():
             d["run_s"] = float(np.median(d["runs"]))
             d["fps"] = args.frames / d["run_s"]
@@ -292,9 +297,13 @@ def render(docs: Path) -> str:
         "",
         "Written by `scripts/bench_clas.py` (`--report` re-renders it from the `docs/clas_*.json` present). "
         "Scenes from the streaming benchmark (the cached 100k-triangle demo asset), flown through with "
-        "`CameraPath.flythrough` of their bounds, which loads and unloads a lot. Three compiled replays per scene, "
+        "`CameraPath.flythrough` of their bounds, which loads and unloads a lot. Compiled replays per scene, "
         "default `StreamingConfig()` and budgets: raster only, ray tracing with the persistent "
-        "allocator, ray tracing with compaction; the three alternated `repeat` times, medians. CLAS sizes come from "
+        "allocator (its default `clas_gaps=\"sectors\"`: only the sectors changed since their last scan are rescanned), "
+        "the allocator with `clas_gaps=\"full\"` (every sector scanned on every frame that loads or unloads, as the "
+        "sample; the same placements bit for bit), ray tracing with compaction; alternated `repeat` times, medians "
+        "(x raster: the median of the rounds' ratios). Runs recorded before the full-scan variant existed show three. "
+        "CLAS sizes come from "
         "`ClasSizeModel` (docs/design.md explains it). Moved bytes: existing CLAS moved by compaction's "
         "packing; both schemes also copy each new CLAS once from its build scratch (built bytes). Each run below "
         "says which CLAS rules it ran (docs/streaming_model.md, last section).",
@@ -343,6 +352,11 @@ def render(docs: Path) -> str:
                     f"{sm['bytes_per_triangle']:.1f} B per triangle; the host's worst case {sm['worst_cluster_bytes']} B "
                     f"per cluster, {sm['worst_over_actual_mean']:.2f}x the actual on average; maximum allocation "
                     f"{sm['max_allocation_units']} units."
+                )
+            if "sectors_equal_full" in row:
+                body.append(
+                    f"- {row['scene']}: the allocator's every per-frame statistic with per-sector summaries equals the "
+                    f"full scan's: {'yes' if row['sectors_equal_full'] else '**no**'}."
                 )
             sb = row.get("state_bytes")
             if sb:
