@@ -10,12 +10,15 @@ streaming benchmark (carry it to a GPU machine).
 
 In one run, per scene, over the same camera path (a flythrough that loads and unloads a lot):
 
-- three compiled replays (`_replay`, one `lax.scan`, lowered and compiled apart, then the
+- four compiled replays (`_replay`, one `lax.scan`, lowered and compiled apart, then the
   compiled call timed, median of `--repeat` runs): raster only, ray tracing with the
-  persistent allocator, ray tracing with compaction; default `StreamingConfig()` otherwise;
+  persistent allocator (per-sector gap summaries, and again with the full scan), ray tracing
+  with compaction; default `StreamingConfig()` otherwise;
 - what each scheme did: bytes moved per frame (compaction's packing; both schemes also copy
   every new CLAS once from scratch, reported as built bytes), waste (allocated minus actual)
   against used bytes, peak CLAS memory, growth, maximum-size pieces left, failures;
+- the allocator with `clas_gaps="full"` beside the default "sectors" (same results, the cost
+  of the scan of every sector);
 - the raster replay of the code before the CLAS work (`--baseline-ref`, a git worktree run in
   a subprocess on the same scene and path), for "raster costs the same with or without it".
 """
@@ -50,11 +53,14 @@ from jaxstream.runtime.streaming import StreamingConfig, scene_tables  # noqa: E
 SPACING = 2.2 * 1.45
 WASTE_TARGET = 0.10
 RT_COST_TARGET = 1.5
+ALLOCATOR_COST_TARGET = 1.25  # the allocator with its per-sector summaries (issue 14)
 VARIANTS = {
     "raster": dict(),
-    "allocator": dict(ray_tracing=True, clas_scheme="allocator"),
+    "allocator": dict(ray_tracing=True, clas_scheme="allocator"),  # clas_gaps="sectors", the default
+    "allocator (full scan)": dict(ray_tracing=True, clas_scheme="allocator", clas_gaps="full"),
     "compaction": dict(ray_tracing=True, clas_scheme="compaction"),
 }
+RT_VARIANTS = tuple(v for v in VARIANTS if v != "raster")
 
 
 def scenes(big, quick):
@@ -171,6 +177,16 @@ def child_raster(args) -> None:
     print("CHILD " + json.dumps({"compile_s": compile_s, "run_s": float(np.median(runs)), "runs": runs}), flush=True)
 
 
+def clas_state_bytes(scene, cfg) -> dict:
+    """Bytes of the allocator's CLAS state: the bitmap and the per-sector summary."""
+    from jaxstream.host import streamer as S
+
+    static = cfg.static(scene_tables(scene, to_device=False, config=cfg))
+    c = S.initial_carry(scene_arrays(scene), scene_tables(scene, config=cfg), static).state.clas
+    leaves = {k: getattr(c, k) for k in ("bitmap", "gap_offset", "gap_size", "gap_counts", "gap_block_counts", "gap_dirty", "gap_runs")}
+    return {k: int(v.size * v.dtype.itemsize) for k, v in leaves.items() if v is not None}
+
+
 def machine() -> dict:
     return bp.machine()  # the shared record of a run (machine, backend, code, LoD metric)
 
@@ -184,7 +200,7 @@ def clas_rules() -> dict:
 
 def run(args) -> dict:
     info = machine()
-    info.update(frames=args.frames, repeat=args.repeat, clas_rules=clas_rules())
+    info.update(frames=args.frames, repeat=args.repeat, clas_rules=clas_rules(), load_avg_start=os.getloadavg()[0])
     print(info, flush=True)
     big = bt.asset("demo100k", 100_000)
     rows = []
@@ -198,6 +214,7 @@ def run(args) -> dict:
             row["variants"][v] = {"compile_s": c, "runs": []}
             if v == "allocator":
                 row["size_model"] = size_model(scene, cfg)
+                row["state_bytes"] = clas_state_bytes(scene, cfg)
         # alternate the variants (noisy machine): each round times every variant once
         for _ in range(args.repeat):
             for v in VARIANTS:
@@ -205,6 +222,8 @@ def run(args) -> dict:
                 row["variants"][v]["runs"].append(t)
                 row["variants"][v].setdefault("stats", stats)
         base = row["variants"]["raster"]["stats"]
+        a, f = row["variants"]["allocator"]["stats"], row["variants"]["allocator (full scan)"]["stats"]
+        row["sectors_equal_full"] = bool(set(a) == set(f) and all(np.array_equal(a[k], f[k]) for k in a))
         for v, d in row["variants"].items():
             d["run_s"] = float(np.median(d["runs"]))
             d["fps"] = args.frames / d["run_s"]
@@ -219,7 +238,7 @@ def run(args) -> dict:
                 d["allocated_per_frame"] = st["clas_allocated_bytes"].astype(np.int64).tolist()
                 d["used_per_frame"] = st["clas_used_bytes"].astype(np.int64).tolist()
             print(name, v, {k: x for k, x in d.items() if not k.endswith("_per_frame")}, flush=True)
-        for v in ("allocator", "compaction"):
+        for v in RT_VARIANTS:
             row["variants"][v]["over_raster"] = float(
                 np.median(np.array(row["variants"][v]["runs"]) / np.array(row["variants"]["raster"]["runs"]))
             )
@@ -228,6 +247,7 @@ def run(args) -> dict:
             row["baseline"]["raster_now_over_before"] = row["variants"]["raster"]["run_s"] / row["baseline"]["run_s"]
             print(name, "baseline", row["baseline"], flush=True)
         rows.append(row)
+    info["load_avg_end"] = os.getloadavg()[0]
     return {"machine": info, "scenes": rows}
 
 
@@ -262,6 +282,13 @@ def _rules_text(rules) -> str:
             f"{rules['compaction_order']!r}.")  # fmt: skip
 
 
+def _load_text(m) -> str:
+    if "load_avg_start" not in m:
+        return ""
+    shared = " (a shared, noisy machine: other work ran beside it)" if m["backend"] == "cpu" else ""
+    return f" Load average (1 min) {m['load_avg_start']:.1f} at the start, {m['load_avg_end']:.1f} at the end{shared}."
+
+
 def render(docs: Path) -> str:
     runs = [json.loads(p.read_text()) for p in sorted(docs.glob("clas_*.json"))]
     runs.sort(key=lambda r: r["machine"]["backend"] != "cpu")
@@ -270,9 +297,13 @@ def render(docs: Path) -> str:
         "",
         "Written by `scripts/bench_clas.py` (`--report` re-renders it from the `docs/clas_*.json` present). "
         "Scenes from the streaming benchmark (the cached 100k-triangle demo asset), flown through with "
-        "`CameraPath.flythrough` of their bounds, which loads and unloads a lot. Three compiled replays per scene, "
+        "`CameraPath.flythrough` of their bounds, which loads and unloads a lot. Compiled replays per scene, "
         "default `StreamingConfig()` and budgets: raster only, ray tracing with the persistent "
-        "allocator, ray tracing with compaction; the three alternated `repeat` times, medians. CLAS sizes come from "
+        "allocator (its default `clas_gaps=\"sectors\"`: only the sectors changed since their last scan are rescanned), "
+        "the allocator with `clas_gaps=\"full\"` (every sector scanned on every frame that loads or unloads, as the "
+        "sample; the same placements bit for bit), ray tracing with compaction; alternated `repeat` times, medians "
+        "(x raster: the median of the rounds' ratios). Runs recorded before the full-scan variant existed show three. "
+        "CLAS sizes come from "
         "`ClasSizeModel` (docs/design.md explains it). Moved bytes: existing CLAS moved by compaction's "
         "packing; both schemes also copy each new CLAS once from its build scratch (built bytes). Each run below "
         "says which CLAS rules it ran (docs/streaming_model.md, last section).",
@@ -287,7 +318,8 @@ def render(docs: Path) -> str:
             f"## {m['backend'].upper()}: {m['device_kind']}, {m['cpu']} ({m['cores']} cores), jax {m['jax']}, {m['date']}, "
             f"code {m.get('code', 'unrecorded')}, LoD error {m.get('lod_error_metric', 'unrecorded')}",
             "",
-            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds. {_rules_text(m.get('clas_rules'))}",
+            f"{m['frames']} frames per replay, {m['repeat']} alternated rounds. {_rules_text(m.get('clas_rules'))}"
+            + _load_text(m),
             "",
             "| scene | variant | compile s | replay s | fps | x raster | loads | unloads | peak allocated | peak reserved "
             "| waste at peak | worst waste | moved total | moved / frame (mean, max) | frames moving | built total "
@@ -321,6 +353,17 @@ def render(docs: Path) -> str:
                     f"per cluster, {sm['worst_over_actual_mean']:.2f}x the actual on average; maximum allocation "
                     f"{sm['max_allocation_units']} units."
                 )
+            if "sectors_equal_full" in row:
+                body.append(
+                    f"- {row['scene']}: the allocator's every per-frame statistic with per-sector summaries equals the "
+                    f"full scan's: {'yes' if row['sectors_equal_full'] else '**no**'}."
+                )
+            sb = row.get("state_bytes")
+            if sb:
+                body.append(
+                    f"- {row['scene']}: the allocator's CLAS state beyond the per-id offsets: "
+                    + ", ".join(f"{k} {_mb(v)}" for k, v in sb.items()) + "."
+                )
             b = row.get("baseline")
             if b:
                 body.append(
@@ -337,11 +380,12 @@ def render(docs: Path) -> str:
                 f"{co['summary']['moved_mean'] / 2**10:.0f} KiB a frame on average, {_mb(co['summary']['moved_max'])} at most | "
                 f"<= 10% | {_verdict(w <= WASTE_TARGET)} |"
             )
-            for v in ("allocator", "compaction"):
+            for v in (x for x in RT_VARIANTS if x in row["variants"]):
                 q = row["variants"][v]["over_raster"]
+                lim = ALLOCATOR_COST_TARGET if v == "allocator" and "allocator (full scan)" in row["variants"] else RT_COST_TARGET
                 tgt.append(
-                    f"| ray-traced replay ({v}) vs raster-only | {mname} | {row['scene']} | {q:.2f}x | <= 1.5x | "
-                    f"{_verdict(q <= RT_COST_TARGET)} |"
+                    f"| ray-traced replay ({v}) vs raster-only | {mname} | {row['scene']} | {q:.2f}x | <= {lim:g}x | "
+                    f"{_verdict(q <= lim)} |"
                 )
             if b:
                 q = b["raster_now_over_before"]
