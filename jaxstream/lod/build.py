@@ -77,6 +77,24 @@ class _Vertices:
         return ids, moved
 
 
+class _Stages:
+    """Wall seconds per build stage, for `build_info["stage_seconds"]`: `lap(name)` charges
+    the time since the previous lap to `name`; `add` charges seconds measured elsewhere (the
+    parts of group simplification, timed where they run, in a worker process or not)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.add(name, now - self._last)
+        self._last = now
+
+    def add(self, name: str, seconds: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+
+
 def _progress(enabled: bool, total_triangles: int):
     if not enabled:
         return None
@@ -105,10 +123,15 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     Either way E(X) is then multiplied by (1 + error_margin) and rounded up to float32, so
     errors strictly grow up the DAG where they are non-zero; terminal groups get the largest
     float32.
+
+    `build_info["stage_seconds"]` says where the time went: wall seconds of each stage of the
+    main process (they sum to about `build_seconds`), and, under "simplify/...", the parts of
+    the group simplifications (summed over groups, in whichever process ran them).
     """
     if not isinstance(config, LodConfig):
         raise TypeError(f"config must be a LodConfig, got {type(config).__name__}")
     t_start = time.perf_counter()
+    stages = _Stages()
     digest = mesh_digest(vertices, faces)
     positions, tris, repairs = prepare_mesh(vertices, faces)
     store = _Vertices(positions)
@@ -116,10 +139,12 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     scale = float(np.linalg.norm(hi - lo)) or 1.0
 
     bar = _progress(progress, tris.shape[0])
+    stages.lap("weld")
     workers = _Workers(config.processes)
+    stages.lap("workers")
     try:
         return _build_levels(
-            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start
+            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages
         )
     finally:
         workers.close()
@@ -127,7 +152,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
             bar.close()
 
 
-def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start) -> LodAsset:
+def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages) -> LodAsset:
     """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
     cl_tris, cl_tri_count, cl_group, cl_gen = [], [], [], []
@@ -137,6 +162,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
     # Level 0 has no previous groups; clusters still stay inside connected components (small
     # components share one segment so they can fill clusters together).
     level_gen = _component_segments(tris, positions.shape[0], config.cluster_triangles)
+    stages.lap("components")
     notes: list[str] = []
     stuck_reasons: dict[str, int] = {}
     throwaway = 0
@@ -152,6 +178,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         tri_count = np.bincount(cl_of_tri, minlength=n_cl)
         first_tri = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
         gen_of_cl = level_gen[first_tri] if level else np.full(n_cl, -1, dtype=np.int64)
+        stages.lap("clusterize")
         # 2. Group clusters that share many edges.
         centre = np.zeros((n_cl, 3))
         np.add.at(centre, cl_of_tri, pts[level_tris].mean(axis=1))
@@ -171,6 +198,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         grp_of_cl = grp_of_cl[cl_order]
         grp_of_tri = grp_of_cl[cl_of_tri]
         group_ids = n_groups + np.arange(n_gr)
+        stages.lap("group")
 
         # Group spheres hold the group's vertices and the spheres of the groups that made them.
         gen_has = gen_of_cl >= 0
@@ -188,6 +216,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         if gen_has.any():
             np.maximum.at(child_err, grp_of_cl[gen_has], prev_error[gen_of_cl[gen_has]].astype(np.float64))
         g_tri = np.bincount(grp_of_tri, minlength=n_gr)
+        stages.lap("spheres")
 
         terminal_level = n_cl == 1 or level == config.max_levels - 1
         error = np.full(n_gr, FLT_MAX, dtype=np.float32)
@@ -196,7 +225,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         next_tris, next_gen = [], []
         if not terminal_level:
             results, bounds, subs, new_pts_all = _simplify_level(
-                pts, level_tris, grp_of_tri, n_gr, scale, config, workers
+                pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages
             )
             ok = np.array([r.ok for r in results])
             for r in results:
@@ -252,6 +281,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
                 error[fin] = round_up_f32(err64[fin] * (1.0 + config.error_margin))
         if terminal.any():
             error[terminal] = FLT_MAX
+        stages.lap("level output")
 
         # Record the level.
         cl_tris.append(level_tris.astype(np.int32))
@@ -272,6 +302,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
             break
         level_tris = np.concatenate(next_tris).astype(np.int64)
         level_gen = np.concatenate(next_gen).astype(np.int64)
+        stages.lap("level output")
     return _assemble(
         store.all(),
         cl_tris,
@@ -296,7 +327,8 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
             "triangles_by_sloppy_fallback": sloppy_triangles,
             "edges_overused_by_sloppy_fallback": sloppy_overused,
         },
-        time.perf_counter() - t_start,
+        t_start,
+        stages,
     )
 
 
@@ -320,14 +352,17 @@ def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int)
     return np.where(size[comp] >= min_triangles, comp, -1).astype(np.int64)
 
 
-def _simplify_one(task) -> tuple[GroupResult, float]:
+def _simplify_one(task) -> tuple[GroupResult, float, dict]:
     """Simplify one group and measure its error (run in a worker process when asked).
 
     "sample": the quadric estimate, capped by the edge-length limit. "bound": the deviation
     bound, measured with the new vertices rounded to float32, as the asset stores them; the
-    caller re-measures the rare group whose vertices had to be nudged."""
+    caller re-measures the rare group whose vertices had to be nudged. The third item: seconds
+    of its parts ("decimate", "replay", "sloppy", "error")."""
     p, local, locked, shared, target, centre, scale, agg, stuck_ratio, metric, edge_limit, fallback, factor = task
-    r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio)
+    timings: dict[str, float] = {}
+    r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio, timings=timings)
+    t0 = time.perf_counter()
     if fallback == "sloppy" and (not r.ok or r.faces.shape[0] > target):
         # As the sample's builder: a group above its target is simplified again from its input,
         # by vertex clustering with only the vertices shared with other groups locked.
@@ -336,16 +371,21 @@ def _simplify_one(task) -> tuple[GroupResult, float]:
             r = GroupResult(True, "", s.faces, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), s.root, 0, factor * s.error, s)
         elif not r.ok:
             r.reason = f"{r.reason}, then {s.reason}"
+        t1 = time.perf_counter()
+        timings["sloppy"] = t1 - t0
+        t0 = t1
     if not r.ok:
-        return r, 0.0
+        return r, 0.0, timings
     if metric == "sample":
         error = r.quadric_error
         if edge_limit > 0.0:
             error = min(error, edge_limit * edge_length_limit(p.astype(np.float32).astype(np.float64), local))
-        return r, error
-    out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
-    bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
-    return r, bound * (factor if r.sloppy is not None else 1.0)
+    else:
+        out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
+        bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
+        error = bound * (factor if r.sloppy is not None else 1.0)
+    timings["error"] = timings.get("error", 0.0) + time.perf_counter() - t0
+    return r, error, timings
 
 
 class _Workers:
@@ -375,7 +415,7 @@ class _Workers:
             self.pool.shutdown()
 
 
-def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
+def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages):
     """Simplify every group of a level. Returns (results, deviation bounds, (sub_vertices,
     local_faces) per group, the new points of all groups in group order)."""
     nv = pts.shape[0]
@@ -416,9 +456,14 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
                 config.sloppy_error_factor,
             )
         )
+    stages.lap("split")
     done = workers.map(_simplify_one, tasks)
-    results = [r for r, _ in done]
-    bounds = np.array([b for _, b in done], dtype=np.float64)
+    stages.lap("simplify")
+    for _, _, timings in done:
+        for name, seconds in timings.items():
+            stages.add("simplify/" + name, seconds)
+    results = [r for r, _, _ in done]
+    bounds = np.array([b for _, b, _ in done], dtype=np.float64)
     new_pts = np.concatenate([r.new_points for r in results]) if results else np.zeros((0, 3))
     return results, bounds, subs, new_pts
 
@@ -441,7 +486,8 @@ def _assemble(
     notes,
     stuck_reasons,
     counters,
-    seconds,
+    t_start,
+    stages,
 ) -> LodAsset:
     triangles = np.concatenate(cl_tris)
     tri_count = np.concatenate(cl_tri_count).astype(np.int32)
@@ -452,7 +498,9 @@ def _assemble(
     cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
     vkeys = unique_ints(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
     vert_count = np.bincount(vkeys // vertices.shape[0], minlength=n_cl).astype(np.int32)
+    stages.lap("pack")
     cluster_sphere = face_segment_spheres(vertices, triangles, cl_of_tri, n_cl)
+    stages.lap("cluster spheres")
     group_sphere = np.concatenate(g_sphere)
     group_error = np.concatenate(g_error)
     group_level = np.concatenate(g_level).astype(np.int32)
@@ -461,18 +509,14 @@ def _assemble(
     g_cl_off = np.concatenate([[0], np.cumsum(g_cl_count)[:-1]]).astype(np.int32)
     group_bytes = group_device_bytes(vert_count, tri_count, cluster_group, n_gr)
     nodes = build_hierarchy(group_sphere, group_error, group_level, config.node_width)
+    stages.lap("hierarchy")
     group_terminal = np.concatenate(g_terminal)
     group_stuck = np.concatenate(g_stuck)
     group_tri = np.concatenate(g_tricount).astype(np.int32)
     repairs = dict(repairs)
     repairs.update({k: int(v) for k, v in counters.items()})
-    info = {
-        "repairs": repairs,
-        "notes": notes,
-        "stuck_reasons": stuck_reasons,
-        "build_seconds": round(float(seconds), 4),
-    }
-    return LodAsset(
+    info = {"repairs": repairs, "notes": notes, "stuck_reasons": stuck_reasons}
+    asset = LodAsset(
         vertices=vertices.astype(np.float32),
         triangles=triangles,
         cluster_triangle_offset=tri_off,
@@ -495,3 +539,8 @@ def _assemble(
         build_info=info,
         **nodes,
     )
+    stages.lap("pack")
+    # Filled in last, so that they cover the whole build (the asset holds this dict).
+    info["build_seconds"] = round(time.perf_counter() - t_start, 4)
+    info["stage_seconds"] = {k: round(v, 5) for k, v in stages.seconds.items()}
+    return asset

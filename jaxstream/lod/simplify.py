@@ -24,6 +24,7 @@ done here:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,11 +101,15 @@ def simplify_group(
     scale: float,
     aggressiveness: float,
     stuck_ratio: float,
+    timings: dict | None = None,
 ) -> GroupResult:
     """Simplify a group's welded sub-mesh with its locked vertices kept.
 
-    points (n, 3) float64 object space; faces (f, 3) local ids; locked (n,) bool.
+    points (n, 3) float64 object space; faces (f, 3) local ids; locked (n,) bool. Where
+    `timings` is a dict, the seconds of the library call ("decimate"), of the quadric estimate
+    ("error") and of everything else ("replay": setup, replay and checks) are added to it.
     """
+    t_begin = time.perf_counter()
     n = points.shape[0]
     f_in = faces.shape[0]
     keys, counts = edge_counts(faces, n)
@@ -129,6 +134,7 @@ def simplify_group(
 
     import fast_simplification  # here, not at the top: the runtime imports this package without it
 
+    t_call = time.perf_counter()
     out_pts, out_faces, collapses = fast_simplification.simplify(
         sim_pts,
         sim_faces.astype(np.int32),
@@ -137,6 +143,14 @@ def simplify_group(
         return_collapses=True,
         preserve_border=True,
     )
+    t_done = time.perf_counter()
+
+    def charge(t_err: float = 0.0) -> None:
+        if timings is not None:
+            for name, seconds in (("decimate", t_done - t_call), ("error", t_err),
+                                  ("replay", time.perf_counter() - t_begin - (t_done - t_call) - t_err)):  # fmt: skip
+                timings[name] = timings.get(name, 0.0) + seconds
+
     # Replay the collapses: parent[i1] = i0, then follow chains to the survivor.
     parent = np.arange(n_sim)
     if collapses.size:
@@ -154,6 +168,7 @@ def simplify_group(
     empty = np.zeros((0, 3), dtype=np.int64)
 
     def fail(reason: str) -> GroupResult:
+        charge()
         return GroupResult(False, reason, empty, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), parent[:n], need.size)
 
     if survivors.size != out_pts.shape[0] or not np.array_equal(
@@ -196,7 +211,9 @@ def simplify_group(
     # The quadric estimate, with every surviving vertex at the position the library gave it.
     final = sim_pts.copy()
     final[survivors] = np.asarray(out_pts, dtype=np.float64)
+    t_err = time.perf_counter()
     q_err = quadric_error(local, faces, final, collapse_parent) * scale
+    charge(time.perf_counter() - t_err)
     return GroupResult(True, "", new_id[res_faces], new_points, new_src, new_id[parent[:n]], need.size, q_err)
 
 
