@@ -100,9 +100,14 @@ def face_segment_spheres(
     extra_spheres: np.ndarray | None = None,
     extra_segment: np.ndarray | None = None,
 ) -> np.ndarray:
-    """`segment_spheres` of the vertices of each segment's faces (each vertex once)."""
+    """`segment_spheres` of the vertices of each segment's faces."""
+    seg = np.asarray(face_segment, dtype=np.int64)
+    if seg.size < 2 or np.all(seg[1:] >= seg[:-1]):
+        # NOTE: a vertex counted once per face changes no box and no largest distance, so
+        # sorted segments need no unique pass over their corners (the result is the same).
+        return segment_spheres(positions[np.asarray(faces).reshape(-1)], np.repeat(seg, 3), num_segments, extra_spheres, extra_segment)
     nv = positions.shape[0]
-    keys = unique_ints(np.repeat(np.asarray(face_segment, dtype=np.int64), 3) * nv + np.asarray(faces).reshape(-1))
+    keys = unique_ints(np.repeat(seg, 3) * nv + np.asarray(faces).reshape(-1))
     return segment_spheres(positions[keys % nv], keys // nv, num_segments, extra_spheres, extra_segment)
 
 

@@ -17,7 +17,7 @@ from .clusterize import clusterize
 from .config import LodConfig
 from .group import group_clusters
 from .hierarchy import build_hierarchy
-from .mesh import unique_ints, edge_counts, mesh_digest, prepare_mesh
+from .mesh import edge_counts, mesh_digest, prepare_mesh, stable_argsort, unique_ints
 from .select import FLT_MAX
 from .simplify import GroupResult, deviation_bound, edge_length_limit, simplify_group, sloppy_group
 
@@ -73,7 +73,8 @@ class _Vertices:
         ids = self.count + np.arange(p.shape[0])
         self.chunks.append(p.astype(np.float64))
         self.count += p.shape[0]
-        self.hashes = np.sort(np.concatenate([self.hashes, h]))
+        # NOTE: two sorted runs: the stable sort (timsort) merges them in linear time.
+        self.hashes = np.sort(np.concatenate([self.hashes, np.sort(h)]), kind="stable")
         return ids, moved
 
 
@@ -173,15 +174,16 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         nv = pts.shape[0]
         # 1. Clusterize inside the previous groups' borders.
         cl_of_tri, n_cl = clusterize(pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices)
-        order = np.argsort(cl_of_tri, kind="stable")
+        order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
         tri_count = np.bincount(cl_of_tri, minlength=n_cl)
         first_tri = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
         gen_of_cl = level_gen[first_tri] if level else np.full(n_cl, -1, dtype=np.int64)
         stages.lap("clusterize")
         # 2. Group clusters that share many edges.
-        centre = np.zeros((n_cl, 3))
-        np.add.at(centre, cl_of_tri, pts[level_tris].mean(axis=1))
+        # NOTE: one bincount per axis sums in the same order as np.add.at from zero (same result), faster.
+        tri_centre = pts[level_tris].mean(axis=1)
+        centre = np.stack([np.bincount(cl_of_tri, weights=tri_centre[:, i], minlength=n_cl) for i in range(3)], axis=1)
         centre /= tri_count[:, None]
         grp_of_cl, n_gr = group_clusters(
             level_tris, cl_of_tri, n_cl, gen_of_cl, centre, nv, config.group_clusters
@@ -191,7 +193,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         cl_rank = np.empty(n_cl, dtype=np.int64)
         cl_rank[cl_order] = np.arange(n_cl)
         cl_of_tri = cl_rank[cl_of_tri]
-        order = np.argsort(cl_of_tri, kind="stable")
+        order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
         tri_count = tri_count[cl_order]
         gen_of_cl = gen_of_cl[cl_order]
@@ -379,7 +381,8 @@ def _simplify_one(task) -> tuple[GroupResult, float, dict]:
     if metric == "sample":
         error = r.quadric_error
         if edge_limit > 0.0:
-            error = min(error, edge_limit * edge_length_limit(p.astype(np.float32).astype(np.float64), local))
+            # p holds float32 values already (the vertex store rounds every position).
+            error = min(error, edge_limit * edge_length_limit(p, local))
     else:
         out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
         bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
@@ -419,9 +422,15 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     """Simplify every group of a level. Returns (results, deviation bounds, (sub_vertices,
     local_faces) per group, the new points of all groups in group order)."""
     nv = pts.shape[0]
+    # Every (group, vertex) pair once, sorted: each group's sorted vertex list, as np.unique of
+    # its triangles would give it, and its local numbering (the position in that list).
+    corner_key = np.repeat(grp_of_tri.astype(np.int64), 3) * nv + level_tris.reshape(-1)
+    pair = unique_ints(corner_key)
+    pair_group, pair_vertex = pair // nv, pair % nv
+    pair_start = np.searchsorted(pair_group, np.arange(n_gr + 1))
+    corner_local = (np.searchsorted(pair, corner_key) - np.repeat(pair_start[grp_of_tri], 3)).reshape(-1, 3)
     # Locked vertices: used by two or more groups, or on an open / non-manifold edge of the level.
-    pair = unique_ints(level_tris.reshape(-1).astype(np.int64) * n_gr + np.repeat(grp_of_tri, 3))
-    groups_per_vertex = np.bincount(pair // n_gr, minlength=nv)
+    groups_per_vertex = np.bincount(pair_vertex, minlength=nv)
     shared = groups_per_vertex > 1  # the only locks of the sloppy fallback
     locked = shared.copy()
     keys, counts = edge_counts(level_tris, nv)
@@ -433,8 +442,8 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     subs, tasks = [], []
     for g in range(n_gr):
         ftri = level_tris[tri_start[g] : tri_start[g + 1]]
-        sub_v, local = np.unique(ftri, return_inverse=True)
-        local = local.reshape(-1, 3)
+        sub_v = pair_vertex[pair_start[g] : pair_start[g + 1]]
+        local = corner_local[tri_start[g] : tri_start[g + 1]]
         subs.append((sub_v, local))
         p = pts[sub_v]
         centre = (p.min(axis=0) + p.max(axis=0)) * 0.5

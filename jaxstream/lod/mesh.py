@@ -6,7 +6,7 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["MeshError", "prepare_mesh", "mesh_digest", "weld_positions", "edge_counts", "unique_ints"]
+__all__ = ["MeshError", "prepare_mesh", "mesh_digest", "weld_positions", "edge_counts", "unique_ints", "stable_argsort"]
 
 
 def unique_ints(x: np.ndarray) -> np.ndarray:
@@ -18,6 +18,33 @@ def unique_ints(x: np.ndarray) -> np.ndarray:
     if s.size < 2:
         return s
     return s[np.concatenate([[True], s[1:] != s[:-1]])]
+
+
+def stable_argsort(keys: np.ndarray) -> np.ndarray:
+    """`np.argsort(keys, kind="stable")` of a 1-D integer array, the same permutation.
+
+    NOTE: NumPy's stable sort is a radix sort only for 16-bit types; keys that fit in
+    [0, 65536) (cluster or group ids) are sorted as uint16, several times faster than int64."""
+    keys = np.asarray(keys)
+    if keys.size and keys.dtype.kind in "iu" and int(keys.min()) >= 0 and int(keys.max()) < 1 << 16:
+        return np.argsort(keys.astype(np.uint16), kind="stable")
+    return np.argsort(keys, kind="stable")
+
+
+def first_of_rows(rows: np.ndarray) -> np.ndarray:
+    """Indices of the first occurrence of every distinct row of a non-negative (n, k) int array,
+    in the order `np.unique(rows, axis=0, return_index=True)` gives them (rows sorted)."""
+    n = int(rows.max()) + 1 if rows.size else 1
+    k = rows.shape[1]
+    if n ** k >= 1 << 62:  # the packed key would overflow
+        return np.unique(rows, axis=0, return_index=True)[1]
+    key = np.zeros(rows.shape[0], dtype=np.int64)
+    for j in range(k):
+        key = key * n + rows[:, j]
+    # NOTE: packed int64 keys sort far faster than np.unique(axis=0)'s row views.
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    return order[np.concatenate([[True], ks[1:] != ks[:-1]])] if ks.size else order
 
 
 class MeshError(ValueError):
@@ -124,7 +151,7 @@ def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
 
     # Duplicate faces (same three vertices, either winding): keep the first.
     s = np.sort(f, axis=1)
-    _, first = np.unique(s, axis=0, return_index=True)
+    first = first_of_rows(s)
     keep = np.zeros(f.shape[0], dtype=bool)
     keep[first] = True
     repairs["duplicate_triangles_removed"] = int((~keep).sum())
