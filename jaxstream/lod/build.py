@@ -156,7 +156,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
 def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages) -> LodAsset:
     """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
-    cl_tris, cl_tri_count, cl_group, cl_gen = [], [], [], []
+    cl_tris, cl_tri_count, cl_vert_count, cl_group, cl_gen = [], [], [], [], []
     g_sphere, g_error, g_level, g_terminal, g_stuck, g_tricount = [], [], [], [], [], []
     n_groups = 0
     level_tris = tris
@@ -173,16 +173,19 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         pts = store.all()
         nv = pts.shape[0]
         # 1. Clusterize inside the previous groups' borders.
-        cl_of_tri, n_cl = clusterize(pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices)
+        tri_centre = pts[level_tris].mean(axis=1)
+        cl_of_tri, n_cl, vert_count = clusterize(
+            pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices, tri_centre, True
+        )
         order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
+        tri_centre = tri_centre[order]
         tri_count = np.bincount(cl_of_tri, minlength=n_cl)
         first_tri = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
         gen_of_cl = level_gen[first_tri] if level else np.full(n_cl, -1, dtype=np.int64)
         stages.lap("clusterize")
         # 2. Group clusters that share many edges.
         # NOTE: one bincount per axis sums in the same order as np.add.at from zero (same result), faster.
-        tri_centre = pts[level_tris].mean(axis=1)
         centre = np.stack([np.bincount(cl_of_tri, weights=tri_centre[:, i], minlength=n_cl) for i in range(3)], axis=1)
         centre /= tri_count[:, None]
         grp_of_cl, n_gr = group_clusters(
@@ -196,6 +199,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
         tri_count = tri_count[cl_order]
+        vert_count = vert_count[cl_order]
         gen_of_cl = gen_of_cl[cl_order]
         grp_of_cl = grp_of_cl[cl_order]
         grp_of_tri = grp_of_cl[cl_of_tri]
@@ -288,6 +292,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         # Record the level.
         cl_tris.append(level_tris.astype(np.int32))
         cl_tri_count.append(tri_count)
+        cl_vert_count.append(vert_count)
         cl_group.append(group_ids[grp_of_cl])
         cl_gen.append(gen_of_cl)
         g_sphere.append(sphere)
@@ -309,6 +314,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         store.all(),
         cl_tris,
         cl_tri_count,
+        cl_vert_count,
         cl_group,
         cl_gen,
         g_sphere,
@@ -481,6 +487,7 @@ def _assemble(
     vertices,
     cl_tris,
     cl_tri_count,
+    cl_vert_count,
     cl_group,
     cl_gen,
     g_sphere,
@@ -505,8 +512,7 @@ def _assemble(
     n_cl = tri_count.size
     tri_off = np.concatenate([[0], np.cumsum(tri_count)[:-1]]).astype(np.int32)
     cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
-    vkeys = unique_ints(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
-    vert_count = np.bincount(vkeys // vertices.shape[0], minlength=n_cl).astype(np.int32)
+    vert_count = np.concatenate(cl_vert_count).astype(np.int32)  # distinct vertices, counted by clusterize
     stages.lap("pack")
     cluster_sphere = face_segment_spheres(vertices, triangles, cl_of_tri, n_cl)
     stages.lap("cluster spheres")

@@ -11,13 +11,27 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh import unique_ints
+from .mesh import stable_argsort, unique_ints
 
-__all__ = ["clusterize"]
+__all__ = ["clusterize", "segment_vertex_counts"]
 
 
-def _unique_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int, num_vertices: int) -> np.ndarray:
-    keys = unique_ints(np.repeat(seg.astype(np.int64), 3) * num_vertices + faces.reshape(-1))
+def segment_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int, num_vertices: int) -> np.ndarray:
+    """Distinct vertices of each segment's faces; `seg` (per face) must be sorted."""
+    seg = np.asarray(seg, dtype=np.int64)
+    if faces.shape[0] == 0:
+        return np.zeros(num_segments, dtype=np.int64)
+    cnt = np.bincount(seg, minlength=num_segments)
+    width = int(cnt.max())
+    if width * num_segments <= 2 * faces.shape[0] + 64:
+        # NOTE: segments of similar size (clusters): one row per segment, padded with -1 and
+        # sorted along the row, is several times faster than sorting all (segment, vertex) keys.
+        start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        rows = np.full((num_segments, width, 3), -1, dtype=np.int64)
+        rows[seg, np.arange(seg.size) - start[seg]] = faces
+        rows = np.sort(rows.reshape(num_segments, 3 * width), axis=1)
+        return (rows[:, 1:] != rows[:, :-1]).sum(axis=1) + (rows[:, 0] >= 0)
+    keys = unique_ints(np.repeat(seg, 3) * num_vertices + faces.reshape(-1))
     return np.bincount(keys // num_vertices, minlength=num_segments)
 
 
@@ -27,31 +41,35 @@ def clusterize(
     segment: np.ndarray,
     max_triangles: int,
     max_vertices: int,
-) -> tuple[np.ndarray, int]:
+    centroids: np.ndarray | None = None,
+    return_vertex_counts: bool = False,
+):
     """Assign every triangle to a cluster.
 
-    Returns (cluster_of_triangle (T,) int64, num_clusters). Cluster ids follow the segments'
-    order (segments sorted by id) and, inside a segment, the bisection's left-to-right order,
-    so nearby clusters get nearby ids.
+    Returns (cluster_of_triangle (T,) int64, num_clusters), and with `return_vertex_counts`
+    also the distinct vertices of each cluster. Cluster ids follow the segments' order
+    (segments sorted by id) and, inside a segment, the bisection's left-to-right order, so
+    nearby clusters get nearby ids. `centroids`: the triangles' vertex means, where the caller
+    has them already.
     """
     faces = np.asarray(faces, dtype=np.int64)
     t = faces.shape[0]
-    cent = positions[faces].mean(axis=1)
+    cent = positions[faces].mean(axis=1) if centroids is None else centroids
     _, seg = np.unique(segment, return_inverse=True)
     seg = seg.reshape(-1).astype(np.int64)
     num = int(seg.max()) + 1
     cnt = np.bincount(seg, minlength=num)
-    # Plan enough clusters for both limits (a soup of separate triangles is vertex-bound).
-    verts = _unique_vertex_counts(faces, seg, num, positions.shape[0])
-    k = np.maximum(-(-cnt // max_triangles), -(-verts // max_vertices))
     # Keep triangles sorted by segment: every round's permutation keeps that true, so
     # per-segment boxes are reduceat calls and the result maps back through `perm`.
-    perm = np.argsort(seg, kind="stable")
-    seg, cent, faces_s = seg[perm], cent[perm], faces[perm]
+    perm = stable_argsort(seg)
+    seg, cent = seg[perm], cent[perm]
+    # Plan enough clusters for both limits (a soup of separate triangles is vertex-bound).
+    verts = segment_vertex_counts(faces[perm], seg, num, positions.shape[0])
+    k = np.maximum(-(-cnt // max_triangles), -(-verts // max_vertices))
     while True:
         split = k > 1
         if not split.any():
-            vc = _unique_vertex_counts(faces_s, seg, num, positions.shape[0])
+            vc = segment_vertex_counts(faces[perm], seg, num, positions.shape[0])
             bad = vc > max_vertices
             if not bad.any():
                 break
@@ -68,7 +86,8 @@ def clusterize(
         # instead of a lexsort or a float argsort: several times faster here.
         packed = seg * (1 << 31) + np.clip(key * ((1 << 31) - 1), 0, (1 << 31) - 1).astype(np.int64)
         order = np.argsort(packed, kind="stable")
-        seg, cent, faces_s, perm = seg[order], cent[order], faces_s[order], perm[order]
+        # seg is sorted and the key is segment-major, so seg[order] == seg: only these move.
+        cent, perm = cent[order], perm[order]
         rank = np.arange(t) - start[seg]
         k_left = k // 2
         n_left = np.where(split, np.clip(np.rint(cnt * k_left / np.maximum(k, 1)), 1, np.maximum(cnt - 1, 1)), cnt)
@@ -84,4 +103,4 @@ def clusterize(
         cnt = np.bincount(seg, minlength=num)
     out = np.empty(t, dtype=np.int64)
     out[perm] = seg
-    return out, num
+    return (out, num, vc) if return_vertex_counts else (out, num)
