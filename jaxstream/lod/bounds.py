@@ -80,8 +80,11 @@ def segment_spheres(
     centre = centre32.astype(np.float64)
     dist = np.zeros(num_segments)
     if points.shape[0]:
-        d = np.sqrt(np.einsum("ij,ij->i", points - centre[segment], points - centre[segment]))
-        dist = np.maximum(dist, _segment_reduce(np.maximum, d, segment, num_segments, 0.0))
+        # NOTE: the largest squared distance, then its root: sqrt is monotonic and correctly
+        # rounded, so this equals the largest root, with one root per segment, not per point.
+        diff = points - centre[segment]
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        dist = np.maximum(dist, np.sqrt(_segment_reduce(np.maximum, d2, segment, num_segments, 0.0)))
     if has_extra:
         diff = extra_spheres[:, :3].astype(np.float64) - centre[extra_segment]
         d = np.sqrt(np.einsum("ij,ij->i", diff, diff)) + extra_spheres[:, 3].astype(np.float64)
