@@ -11,7 +11,11 @@ in this one process and interleaved so that machine noise hits every variant ali
 - the two stuck policies ("carry" and "terminal") side by side;
 - `processes=1` against `processes=2` on the two largest meshes;
 - the peak memory of one build, in a fresh subprocess per mesh;
-- quality from the report: level-0 fill, kept fraction per level, stuck triangles, root.
+- quality from the report: level-0 fill, kept fraction per level, stuck triangles, root;
+- where the build's time goes, per stage (`build_info["stage_seconds"]`);
+- the builder of an older commit (`--baseline-ref`, a git worktree served by a child process
+  that builds on request), timed interleaved with this one on the meshes of the time target,
+  and whether its assets are bit-identical to this code's.
 
 It writes a markdown page (`--out`, default docs/build.md) and the same numbers as JSON
 next to it (docs/build.json). The builder is NumPy only, so there is no compile step to
@@ -24,6 +28,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import gc
+import hashlib
 import json
 import os
 import platform
@@ -31,6 +36,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
 from importlib import metadata
@@ -39,7 +45,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
+# The baseline child imports the old package from PYTHONPATH (its worktree), not this checkout.
+if "--baseline-child" not in sys.argv and str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import fast_simplification  # noqa: E402
@@ -53,7 +60,8 @@ DEMO = "demo_mesh()"
 DEMO_TRIANGLES = 100_000
 # The issue's targets.
 RATIO_MESHES = ("nefertiti-lowres.obj", "turbineblade.ply")
-RATIO_LIMIT = 12.0
+RATIO_LIMIT = 8.0  # issue 14: at most 8x one decimation (it was 12x before)
+BASELINE_REF = "3ef51e0"  # the code before the faster build (issue 14)
 FILL_LIMIT = 100  # mean triangles per level-0 cluster, of 128
 KEPT_LIMIT = 0.6
 STUCK_LIMIT = 0.01
@@ -132,8 +140,77 @@ def _quality(asset) -> dict:
     }
 
 
-def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
-    """Decimation, carry build and terminal build of one mesh, interleaved, `repeat` times."""
+def asset_digest(asset) -> str:
+    """sha256 of every array of an asset, in field order: equal digests, bit-identical assets."""
+    import dataclasses
+
+    h = hashlib.sha256()
+    for f in dataclasses.fields(asset):
+        value = getattr(asset, f.name)
+        if isinstance(value, np.ndarray):
+            h.update(f"{f.name}:{value.dtype}:{value.shape}".encode())
+            h.update(np.ascontiguousarray(value).tobytes())
+    return h.hexdigest()
+
+
+class Baseline:
+    """The builder of an older commit, in a child process on a git worktree of it: `build(path)`
+    builds one mesh there with the default LodConfig and returns its times and asset digest, so
+    that the parent can interleave old and new builds in one run."""
+
+    def __init__(self, ref: str):
+        self.ref = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", ref], capture_output=True, text=True).stdout.strip() or ref
+        self.tmp = Path(tempfile.mkdtemp(prefix="jaxstream_build_base_"))
+        self.wt = self.tmp / "wt"
+        r = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(self.wt), ref], capture_output=True, text=True)
+        if r.returncode:
+            raise RuntimeError(f"git worktree add {ref} failed: {r.stderr.strip()}")
+        env = dict(os.environ, PYTHONPATH=str(self.wt))
+        self.proc = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--baseline-child"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=str(self.wt),
+        )  # fmt: skip
+        self.package = self._read("READY")["package"]
+        if not self.package.startswith(str(self.wt)):
+            self.close()
+            raise RuntimeError(f"the baseline child imported {self.package}, not the worktree's package")
+
+    def _read(self, tag: str) -> dict:
+        for line in self.proc.stdout:
+            if line.startswith(tag + " "):
+                return json.loads(line[len(tag) + 1 :])
+        raise RuntimeError(f"the baseline child ended without {tag} (exit code {self.proc.wait()})")
+
+    def build(self, path: Path | None) -> dict:
+        self.proc.stdin.write((str(path) if path else "") + "\n")
+        self.proc.stdin.flush()
+        return self._read("RESULT")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            self.proc.wait()
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(self.wt)], capture_output=True)
+
+
+def _baseline_child() -> None:
+    """Run by `Baseline` with PYTHONPATH at the old worktree: builds the meshes named on stdin."""
+    import jaxstream
+
+    print("READY " + json.dumps({"package": jaxstream.__file__}), flush=True)
+    build_lod(*demo_mesh(3000))  # warm-up, as in the parent
+    meshes: dict = {}
+    for line in sys.stdin:
+        spec = line.strip()
+        if spec not in meshes:
+            meshes[spec] = _load(spec, Path(spec) if spec else None)
+        asset, wall, cpu = _timed(lambda: build_lod(*meshes[spec]))
+        print("RESULT " + json.dumps({"wall": wall, "cpu": cpu, "digest": asset_digest(asset)}), flush=True)
+
+
+def bench_mesh(name: str, path: Path | None, repeat: int, baseline: Baseline | None = None) -> dict:
+    """Decimation, carry build and terminal build of one mesh (and the baseline's build where
+    one is given), interleaved, `repeat` times."""
     out: dict = {"name": name, "file": str(path) if path else None, "load_average": os.getloadavg()[0]}
     try:
         vertices, faces = _load(name, path)
@@ -143,11 +220,13 @@ def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
         return out
     out["file_triangles"] = int(len(faces))
     configs = {"carry": LodConfig(stuck_policy="carry"), "terminal": LodConfig(stuck_policy="terminal")}
-    runs = {"decimate": [], "decimate_cold": [], "carry": [], "terminal": []}
-    cpu = {"decimate": [], "decimate_cold": [], "carry": [], "terminal": []}
+    runs = {"decimate": [], "decimate_cold": [], "carry": [], "terminal": [], "baseline": []}
+    cpu = {"decimate": [], "decimate_cold": [], "carry": [], "terminal": [], "baseline": []}
     assets: dict = {}
+    stage_runs: list[dict] = []
+    baseline_digests: set[str] = set()
     decimated = None
-    steps = ["decimate", "carry", "terminal"]
+    steps = ["decimate", "carry", "terminal"] + (["baseline"] if baseline is not None else [])
     for rep in range(repeat):
         # Alternate the order so that no variant always runs first (or right after another).
         for step in steps if rep % 2 == 0 else steps[::-1]:
@@ -161,9 +240,15 @@ def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
                     cpu["decimate_cold"].append(cpu_cold)
                     result, wall, cpu_s = _timed(lambda: _decimate(points, welded))
                     decimated = result
+                elif step == "baseline":
+                    b = baseline.build(path)
+                    wall, cpu_s = b["wall"], b["cpu"]
+                    baseline_digests.add(b["digest"])
                 else:
                     result, wall, cpu_s = _timed(lambda: build_lod(vertices, faces, config=configs[step]))
                     assets[step] = result
+                    if step == "carry":
+                        stage_runs.append(dict(result.build_info.get("stage_seconds") or {}, total=result.build_info["build_seconds"]))
             except Exception as error:  # noqa: BLE001
                 out.setdefault("errors", {})[step] = f"{type(error).__name__}: {error}"
                 continue
@@ -188,6 +273,20 @@ def bench_mesh(name: str, path: Path | None, repeat: int) -> dict:
         if len(runs["carry"]) == len(runs["decimate"]):
             # Each build against the decimation next to it in time: slow drift of the machine cancels.
             out["ratio_paired"] = statistics.median(b / d for b, d in zip(runs["carry"], runs["decimate"]))
+    if stage_runs:
+        names = list(dict.fromkeys(k for r in stage_runs for k in r))
+        out["stages"] = {k: statistics.median(r.get(k, 0.0) for r in stage_runs) for k in names}
+    if runs["baseline"] and "carry" in t:
+        digest = asset_digest(assets["carry"])
+        out["baseline"] = {
+            "ref": baseline.ref,
+            "timing": _stats(runs["baseline"]),
+            "cpu": _stats(cpu["baseline"]),
+            "ratio": t["baseline"]["median"] / t["decimate"]["median"],
+            "speedup": t["baseline"]["median"] / t["carry"]["median"],
+            "speedup_cpu": out["cpu"]["baseline"]["median"] / out["cpu"]["carry"]["median"],
+            "identical_assets": baseline_digests == {digest},
+        }
     out["welded_triangles"] = int(len(welded))
     return out
 
@@ -335,7 +434,7 @@ def targets(results: list[dict]) -> list[dict]:
     for name in RATIO_MESHES:
         r = by_name.get(name)
         if r is None or "ratio" not in r:
-            unmeasured("build time <= 12x one 50% decimation", name, "<= 12.0x")
+            unmeasured(f"build time <= {RATIO_LIMIT:g}x one 50% decimation", name, f"<= {RATIO_LIMIT:.1f}x")
         else:
             lo, hi = r["ratio_range"]
             note = f"CPU-time ratio {r['ratio_cpu']:.1f}x; single runs pair to {lo:.1f}x-{hi:.1f}x"
@@ -343,7 +442,7 @@ def targets(results: list[dict]) -> list[dict]:
                 note += f" (median of neighbouring pairs {r['ratio_paired']:.1f}x)"
             if lo <= RATIO_LIMIT < hi:
                 note += ", so the verdict is within the noise"
-            row("build time <= 12x one 50% decimation", name, f"{r['ratio']:.1f}x", "<= 12.0x", r["ratio"] <= RATIO_LIMIT, note)
+            row(f"build time <= {RATIO_LIMIT:g}x one 50% decimation", name, f"{r['ratio']:.1f}x", f"<= {RATIO_LIMIT:.1f}x", r["ratio"] <= RATIO_LIMIT, note)
     for r in results:
         q = r.get("quality", {}).get("carry")
         if q is None:
@@ -557,6 +656,89 @@ def anchor_section(a: dict | None) -> list[str]:
     return out
 
 
+# Stages of `build_info["stage_seconds"]`, in build order, with what each one covers.
+STAGES = [
+    ("weld", "input checks, the mesh hash, welding and cleaning (`prepare_mesh`)"),
+    ("workers", "starting the worker pool (processes > 1 only)"),
+    ("components", "connected components of level 0"),
+    ("clusterize", "k-d bisection into clusters, per level, and sorting triangles by cluster"),
+    ("group", "cluster adjacency and the greedy grouping, per level"),
+    ("spheres", "group spheres and child errors, per level"),
+    ("split", "locked vertices and the groups' sub-meshes, per level"),
+    ("simplify", "simplifying every group (wall time of the calls, or of the pool)"),
+    ("simplify/decimate", "of which: fast-simplification's own call"),
+    ("simplify/replay", "of which: setup, collapse replay and checks"),
+    ("simplify/sloppy", "of which: the sloppy fallback"),
+    ("simplify/error", "of which: the error (quadric estimate, edge-length cap)"),
+    ("level output", "new vertices (rounding, nudging), errors, the next level's triangles"),
+    ("pack", "concatenating the levels into the asset"),
+    ("cluster spheres", "the clusters' bounding spheres"),
+    ("hierarchy", "the spatial hierarchy over groups"),
+]
+STAGE_MESHES = RATIO_MESHES + ("koala.obj", DEMO)
+
+
+def stages_section(results: list[dict]) -> list[str]:
+    """Where the build's time goes, per stage, for the meshes of the time target (and two more)."""
+    rows_of = [r for n in STAGE_MESHES for r in results if r["name"] == n and "stages" in r]
+    out = ["", "## Where the time goes", ""]
+    if not rows_of:
+        return out + ["Not measured (none of " + ", ".join(STAGE_MESHES) + " was built).", ""]
+    known = [k for k, _ in STAGES]
+    extra = [k for r in rows_of for k in r["stages"] if k not in known and k != "total"]
+    rows = []
+    for k, what in STAGES + [(k, "") for k in dict.fromkeys(extra)]:
+        if not any(k in r["stages"] for r in rows_of):
+            continue
+        cells = []
+        for r in rows_of:
+            v, total = r["stages"].get(k, 0.0), r["stages"]["total"]
+            cells.append(f"{v * 1000:.1f} ms ({100 * v / total:.0f}%)")
+        rows.append([("&nbsp;&nbsp;" + k.split("/", 1)[1]) if "/" in k else k, *cells, what])
+    rows.append(["**total** (`build_seconds`)", *[f"**{_fmt_s(r['stages']['total'])}**" for r in rows_of], ""])
+    out += _table(["stage", *[r["name"] for r in rows_of], "what it covers"], rows)
+    out += [
+        "",
+        "Medians over the \"carry\" builds of the build-time table (each stage's median on its own, so the column "
+        "need not sum exactly to the median total), seconds and share of the build. The builder times its stages itself "
+        "(`build_info[\"stage_seconds\"]`, wall clock, one timer per stage and level); the simplify parts are summed over "
+        "the groups in the process that simplified them. One 50% decimation of the whole mesh takes about as long as "
+        "\"decimate\" summed over all levels' groups (half the triangles at level 0, a quarter at level 1, ...).",
+        "",
+    ]
+    return out
+
+
+def before_after_section(data: dict) -> list[str]:
+    """The builder of the baseline commit against this one, interleaved in the same run."""
+    rows_of = [r for r in data["meshes"] if "baseline" in r]
+    out = ["", "## Before and after", ""]
+    if not rows_of:
+        return out + ["Not measured (no `--baseline-ref`, or the meshes of the time target are absent).", ""]
+    ref = rows_of[0]["baseline"]["ref"]
+    rows = []
+    for r in rows_of:
+        b, t = r["baseline"], r["timing"]
+        rows.append([
+            r["name"], r["file_triangles"],
+            f"{_fmt_s(b['timing']['median'])} ({_fmt_s(b['timing']['min'])}-{_fmt_s(b['timing']['max'])})",
+            f"{_fmt_s(t['carry']['median'])} ({_fmt_s(t['carry']['min'])}-{_fmt_s(t['carry']['max'])})",
+            f"{b['speedup']:.2f}x", f"{b['speedup_cpu']:.2f}x", f"{b['ratio']:.1f}x", f"{r['ratio']:.1f}x",
+            "yes" if b["identical_assets"] else "**no**",
+        ])  # fmt: skip
+    out += _table(["mesh", "triangles", f"build at {ref}", "build now", "speed-up", "CPU speed-up",
+                   f"ratio to one decimation at {ref}", "ratio now", "assets identical"], rows)  # fmt: skip
+    out += [
+        "",
+        f"\"build at {ref}\" is the builder of commit {ref} (before this work), run from a git worktree of that commit in a "
+        "child process that builds on request, so its builds interleave with this code's builds and the decimations "
+        "in the same run (same machine load); its times are taken inside the child, loading not timed. \"assets "
+        "identical\" compares a sha256 of every array of the two builds' assets (default `LodConfig`).",
+        "",
+    ]
+    return out
+
+
 def _rng(r) -> str:
     if r is None:
         return "terminal"
@@ -593,7 +775,7 @@ def summary(data: dict) -> list[str]:
     all_ratios = [r["ratio"] for r in results if "ratio" in r and r["file_triangles"] >= 10_000]
     parts = []
     if ratios:
-        parts.append(f"Build time against one whole-mesh 50% decimation: {', '.join(ratios)} (target 12x)")
+        parts.append(f"Build time against one whole-mesh 50% decimation: {', '.join(ratios)} (target {RATIO_LIMIT:g}x)")
     if len(all_ratios) > 1:
         parts.append(f"over the meshes of 10k triangles or more the ratio ranges {min(all_ratios):.1f}x to {max(all_ratios):.1f}x")
     elif all_ratios:
@@ -707,6 +889,14 @@ def summary(data: dict) -> list[str]:
     else:
         s += "; no group got stuck in a way that tells them apart"
     lines.append(s + ".")
+    for r in results:
+        if "baseline" in r:
+            b = r["baseline"]
+            lines.append(
+                f"Against the builder of {b['ref']} in the same run, {r['name']} builds {b['speedup']:.2f}x faster "
+                f"({_fmt_s(b['timing']['median'])} -> {_fmt_s(r['timing']['carry']['median'])}; ratio to one decimation "
+                f"{b['ratio']:.1f}x -> {r['ratio']:.1f}x; assets {'bit-identical' if b['identical_assets'] else 'DIFFERENT'})."
+            )
     for p in data["processes"]:
         lines.append(
             f"processes=2 on {p['name']}: {p['speedup']:.2f}x the speed of processes=1 "
@@ -819,6 +1009,8 @@ def page(data: dict) -> str:
         ["mesh", "triangles", "build median (min-max)", "decimation median (min-max)", "cold decimation", "ratio",
          "ratio range", "ratio to cold", "CPU ratio",
          "input tri/s", "decimated to", "load"], rows)  # fmt: skip
+    out += before_after_section(data)
+    out += stages_section(results)
     out += ["", "## Peak memory of one build", ""]
     rows = []
     for r in results:
@@ -922,8 +1114,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs per measurement (the median is reported)")
     parser.add_argument("--only", nargs="*", help="only these mesh file names (and 'demo' for the procedural mesh)")
     parser.add_argument("--render", metavar="JSON", help="only rewrite the page from a JSON file this script wrote")
+    parser.add_argument("--baseline-ref", default=BASELINE_REF,
+                        help=f"git ref of the builder to time against, interleaved (default {BASELINE_REF}, '' to skip)")  # fmt: skip
     parser.add_argument("--memory-child", help=argparse.SUPPRESS)
+    parser.add_argument("--baseline-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.baseline_child:
+        _baseline_child()
+        return 0
     if args.memory_child:
         _memory_child(args.memory_child)
         return 0
@@ -952,14 +1150,30 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench_build: {data['machine']['cpu']}, {len(meshes)} meshes, {args.repeat} runs each")
     build_lod(*demo_mesh(3000))  # warm-up: imports and first calls out of the medians
 
+    baseline = None
+    if args.baseline_ref and any(n in RATIO_MESHES for n, _ in meshes):
+        try:
+            baseline = Baseline(args.baseline_ref)
+            print(f"  baseline: the builder of {baseline.ref} in a child process ({baseline.package})")
+        except (RuntimeError, OSError) as error:
+            print(f"  baseline skipped: {error}")
+    data["baseline_ref"] = baseline.ref if baseline else None
     results = []
     for name, path in meshes:
         t0 = time.perf_counter()
-        r = bench_mesh(name, path, args.repeat)
+        try:
+            r = bench_mesh(name, path, args.repeat, baseline if name in RATIO_MESHES else None)
+        except RuntimeError as error:  # the baseline child died: measure without it
+            print(f"  baseline failed on {name}: {error}")
+            baseline = None
+            r = bench_mesh(name, path, args.repeat)
         if "error" not in r:
             r["memory"] = bench_memory(name, path)
         results.append(r)
         msg = r.get("error") or (f"ratio {r['ratio']:.1f}x" if "ratio" in r else f"errors {r.get('errors')}")
+        if "baseline" in r:
+            b = r["baseline"]
+            msg += f", baseline {b['ratio']:.1f}x, {b['speedup']:.2f}x faster, assets {'identical' if b['identical_assets'] else 'DIFFERENT'}"
         print(f"  {name}: {msg} ({time.perf_counter() - t0:.1f} s)")
     data["meshes"] = results
 
@@ -977,6 +1191,8 @@ def main(argv: list[str] | None = None) -> int:
         a = data["anchor"]
         print(f"  against the sample's build: {a['sample']['levels_within']}/{len(a['sample']['levels'])} levels and "
               f"{a['sample']['cuts_within']} cuts within range, time {a['time_ratio']:.2f}x the previous default")  # fmt: skip
+    if baseline is not None:
+        baseline.close()
     data["machine"]["load_average_end"] = list(os.getloadavg())
     data["targets"] = targets(results)
 
