@@ -14,10 +14,13 @@ def unique_ints(x: np.ndarray) -> np.ndarray:
 
     NOTE: plain `np.unique` of integers takes a hash-based path in NumPy 2.3+ that measured
     about 60x slower than sorting here (0.38 s vs 6 ms for 600k int64)."""
-    s = np.sort(np.asarray(x).reshape(-1))
-    if s.size < 2:
-        return s
-    return s[np.concatenate([[True], s[1:] != s[:-1]])]
+    x = np.asarray(x).reshape(-1)
+    small = x.dtype == np.int64 and x.size > 64 and int(x.min()) >= 0 and int(x.max()) < 1 << 31
+    # NOTE: int64 keys that fit in int32 sort about 1.7x faster as int32 (same values).
+    s = np.sort(x.astype(np.int32) if small else x)
+    if s.size >= 2:
+        s = s[np.concatenate([[True], s[1:] != s[:-1]])]
+    return s.astype(np.int64) if small else s
 
 
 def stable_argsort(keys: np.ndarray) -> np.ndarray:
@@ -120,11 +123,13 @@ def edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.nd
     f = np.asarray(faces, dtype=np.int64)
     a = f[:, [0, 1, 2]].reshape(-1)
     b = f[:, [1, 2, 0]].reshape(-1)
-    keys = np.sort(np.minimum(a, b) * num_vertices + np.maximum(a, b))
+    keys = np.minimum(a, b) * num_vertices + np.maximum(a, b)
     if keys.size == 0:
         return keys, keys
+    # NOTE: keys below 2**31 sort about 1.7x faster as int32 (same order, same values).
+    keys = np.sort(keys.astype(np.int32)) if num_vertices < 46340 else np.sort(keys)
     start = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
-    return keys[start], np.diff(np.concatenate([start, [keys.size]]))
+    return keys[start].astype(np.int64), np.diff(np.concatenate([start, [keys.size]]))
 
 
 def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:

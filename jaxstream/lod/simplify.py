@@ -237,20 +237,28 @@ def quadric_error(points: np.ndarray, faces: np.ndarray, final_points: np.ndarra
     if faces.shape[0] == 0:
         return 0.0
     m = final_points.shape[0]
-    p0, p1, p2 = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
-    normal = np.cross(p1 - p0, p2 - p0)
+    c = points[faces]
+    p0 = c[:, 0]
+    normal = np.cross(c[:, 1] - p0, c[:, 2] - p0)
     length = np.linalg.norm(normal, axis=1)
     good = length > 0.0
-    unit = np.zeros_like(normal)
-    unit[good] = normal[good] / length[good, None]
+    # NOTE: a zero normal stays zero (0 / 1); the same values as dividing only the good rows.
+    unit = normal / np.where(good, length, 1.0)[:, None]
     dist = -np.einsum("ij,ij->i", unit, p0)
     # The coefficients of w (n.p + d)^2: six of n n^T, three of n d (doubled when evaluated),
-    # d^2, and the weight w itself.
+    # d^2, and the weight w itself; one row per coefficient, each corner's copy side by side.
     nx, ny, nz = unit[:, 0], unit[:, 1], unit[:, 2]
-    coeff = np.stack([nx * nx, ny * ny, nz * nz, nx * ny, nx * nz, ny * nz, nx * dist, ny * dist, nz * dist, dist * dist, np.ones_like(nx)], axis=1)
-    coeff *= np.sqrt(length)[:, None]
+    weight = np.sqrt(length)
+    coeff = np.empty((11, faces.shape[0]))
+    for k, (u, v) in enumerate(((nx, nx), (ny, ny), (nz, nz), (nx, ny), (nx, nz), (ny, nz), (nx, dist), (ny, dist), (nz, dist), (dist, dist))):
+        np.multiply(u, v, out=coeff[k])
+    coeff[:10] *= weight
+    coeff[10] = weight  # 1 * w
+    coeff = np.repeat(coeff, 3, axis=1)
     corner = faces.reshape(-1)
-    quadric = np.stack([np.bincount(corner, weights=np.repeat(coeff[:, k], 3), minlength=m) for k in range(coeff.shape[1])], axis=1)
+    quadric = np.empty((m, 11))
+    for k in range(11):
+        quadric[:, k] = np.bincount(corner, weights=coeff[k], minlength=m)
     # Subtree sums of the collapse forest, deepest vertices first; and each vertex's survivor.
     parent = np.asarray(collapse_parent, dtype=np.int64)
     depth = np.zeros(m, dtype=np.int64)
@@ -289,7 +297,8 @@ def edge_length_limit(points: np.ndarray, faces: np.ndarray) -> float:
     if faces.shape[0] == 0:
         return 0.0
     c = points[faces]
-    e = np.stack([((c[:, i] - c[:, (i + 1) % 3]) ** 2).sum(axis=1) for i in range(3)], axis=1)
+    d = c - c[:, [1, 2, 0]]  # d[:, i] = corner i - corner i + 1
+    e = (d**2).sum(axis=2)
     return float(np.sqrt(np.max(np.maximum(e.min(axis=1), e.max(axis=1) / 4.0))))
 
 
