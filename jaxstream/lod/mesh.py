@@ -15,6 +15,14 @@ def unique_ints(x: np.ndarray) -> np.ndarray:
     NOTE: plain `np.unique` of integers takes a hash-based path in NumPy 2.3+ that measured
     about 60x slower than sorting here (0.38 s vs 6 ms for 600k int64)."""
     x = np.asarray(x).reshape(-1)
+    if x.size > 64 and x.dtype.kind in "iu":
+        lo, hi = int(x.min()), int(x.max())
+        if hi - lo < 8 * x.size + 4096:
+            # NOTE: values in a narrow range (vertex ids of a group): a mask over the range is
+            # an O(n) unique, far faster than sorting (the same sorted values).
+            seen = np.zeros(hi - lo + 1, dtype=bool)
+            seen[x - lo] = True
+            return (np.flatnonzero(seen) + lo).astype(x.dtype, copy=False)
     small = x.dtype == np.int64 and x.size > 64 and int(x.min()) >= 0 and int(x.max()) < 1 << 31
     # NOTE: int64 keys that fit in int32 sort about 1.7x faster as int32 (same values).
     s = np.sort(x.astype(np.int32) if small else x)

@@ -165,6 +165,9 @@ def simplify_group(
     mapped = parent[sim_faces]
     alive = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 2] != mapped[:, 0])
     survivors = unique_ints(mapped[alive])
+    # The rank of each survivor among the survivors (searchsorted for members, by lookup).
+    rank = np.zeros(n_sim, dtype=np.int64)
+    rank[survivors] = np.arange(survivors.size)
     empty = np.zeros((0, 3), dtype=np.int64)
 
     def fail(reason: str) -> GroupResult:
@@ -172,7 +175,7 @@ def simplify_group(
         return GroupResult(False, reason, empty, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), parent[:n], need.size)
 
     if survivors.size != out_pts.shape[0] or not np.array_equal(
-        np.searchsorted(survivors, mapped[alive]), np.asarray(out_faces, dtype=np.int64)
+        rank[mapped[alive]], np.asarray(out_faces, dtype=np.int64)
     ):
         return fail("collapse replay does not match the simplifier's output")
     res_faces = mapped[alive]
@@ -202,7 +205,7 @@ def simplify_group(
         return fail("did not reduce")
     # Vertices whose position changed become new vertices; unmoved survivors keep their ids.
     used = unique_ints(res_faces)
-    pos_used = np.asarray(out_pts)[np.searchsorted(survivors, used)]
+    pos_used = np.asarray(out_pts)[rank[used]]  # used vertices are survivors
     moved = ~np.all(pos_used == local[used], axis=1)
     new_src = used[moved]
     new_id = np.arange(n_sim)
