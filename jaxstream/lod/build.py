@@ -19,7 +19,7 @@ from .group import group_clusters
 from .hierarchy import build_hierarchy
 from .mesh import edge_counts, mesh_digest, prepare_mesh, stable_argsort, unique_ints
 from .select import FLT_MAX
-from .simplify import GroupResult, deviation_bound, edge_length_limit, simplify_group, sloppy_group
+from .simplify import GroupResult, deviation_bound, edge_length_terms, simplify_group, sloppy_group
 
 __all__ = ["build_lod"]
 
@@ -367,7 +367,7 @@ def _simplify_one(task) -> tuple[GroupResult, float, dict]:
     bound, measured with the new vertices rounded to float32, as the asset stores them; the
     caller re-measures the rare group whose vertices had to be nudged. The third item: seconds
     of its parts ("decimate", "replay", "sloppy", "error")."""
-    p, local, locked, shared, target, centre, scale, agg, stuck_ratio, metric, edge_limit, fallback, factor = task
+    p, local, locked, shared, target, centre, scale, agg, stuck_ratio, metric, edge_limit, edge_cap, fallback, factor = task
     timings: dict[str, float] = {}
     r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio, timings=timings)
     t0 = time.perf_counter()
@@ -387,8 +387,8 @@ def _simplify_one(task) -> tuple[GroupResult, float, dict]:
     if metric == "sample":
         error = r.quadric_error
         if edge_limit > 0.0:
-            # p holds float32 values already (the vertex store rounds every position).
-            error = min(error, edge_limit * edge_length_limit(p, local))
+            # edge_cap: `edge_length_limit` of the group's triangles, measured for the whole level.
+            error = min(error, edge_limit * edge_cap)
     else:
         out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
         bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
@@ -445,6 +445,11 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     locked[odd % nv] = True
     g_tri = np.bincount(grp_of_tri, minlength=n_gr)
     tri_start = np.concatenate([[0], np.cumsum(g_tri)])
+    edge_cap = np.zeros(n_gr)
+    if config.error_metric == "sample" and config.error_edge_limit > 0.0:
+        # `edge_length_limit` of every group at once (triangles are sorted by group): the same
+        # per-triangle values from the same float32-valued positions, the group's largest.
+        edge_cap = np.sqrt(np.maximum.reduceat(edge_length_terms(pts, level_tris), tri_start[:-1]))
     subs, tasks = [], []
     for g in range(n_gr):
         ftri = level_tris[tri_start[g] : tri_start[g + 1]]
@@ -467,6 +472,7 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
                 config.stuck_ratio,
                 config.error_metric,
                 config.error_edge_limit,
+                float(edge_cap[g]),
                 config.simplify_fallback,
                 config.sloppy_error_factor,
             )

@@ -24,8 +24,14 @@ def cluster_adjacency(
     e1 = f[:, [1, 2, 0]].reshape(-1)
     key = np.minimum(e0, e1) * num_vertices + np.maximum(e0, e1)
     cl = np.repeat(np.asarray(cluster_of_triangle, dtype=np.int64), 3)
-    order = np.lexsort((cl, key))
-    key, cl = key[order], cl[order]
+    span = int(cl.max()) + 1 if cl.size else 1
+    if key.size and int(key.max()) < (1 << 62) // span:
+        # NOTE: one sort of packed (edge, cluster) keys: the same sequence as the lexsort, faster.
+        packed = np.sort(key * span + cl)
+        key, cl = packed // span, packed % span
+    else:
+        order = np.lexsort((cl, key))
+        key, cl = key[order], cl[order]
     # Consecutive uses of one edge by different clusters are neighbours (non-manifold edges
     # chain their uses, which is enough to connect them).
     same = (key[1:] == key[:-1]) & (cl[1:] != cl[:-1])

@@ -37,6 +37,7 @@ __all__ = [
     "simplify_group",
     "quadric_error",
     "edge_length_limit",
+    "edge_length_terms",
     "deviation_bound",
     "remove_doubled_triangles",
 ]
@@ -299,10 +300,16 @@ def edge_length_limit(points: np.ndarray, faces: np.ndarray) -> float:
     """
     if faces.shape[0] == 0:
         return 0.0
+    return float(np.sqrt(np.max(edge_length_terms(points, faces))))
+
+
+def edge_length_terms(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per triangle, max(shortest edge^2, longest edge^2 / 4): `edge_length_limit` is the root
+    of the largest."""
     c = points[faces]
     d = c - c[:, [1, 2, 0]]  # d[:, i] = corner i - corner i + 1
     e = (d**2).sum(axis=2)
-    return float(np.sqrt(np.max(np.maximum(e.min(axis=1), e.max(axis=1) / 4.0))))
+    return np.maximum(e.min(axis=1), e.max(axis=1) / 4.0)
 
 
 # Extra triangles tried per point when bounding the deviation (nearest by centroid).
