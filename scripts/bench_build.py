@@ -709,6 +709,28 @@ def stages_section(results: list[dict]) -> list[str]:
     return out
 
 
+def processes_note(data: dict) -> list[str]:
+    """Why processes=2 pays or not, from the measured stage shares (Amdahl's bound)."""
+    by_name = {r["name"]: r for r in data["meshes"]}
+    lines = []
+    for p in data["processes"]:
+        st = by_name.get(p["name"], {}).get("stages")
+        if not st or "simplify" not in st:
+            continue
+        share = st["simplify"] / st["total"]
+        bound = 1.0 / (1.0 - share / 2.0)
+        verdict = "pays" if p["speedup"] > 1.02 else "does not pay"
+        lines.append(
+            f"On {p['name']} processes=2 {verdict} ({p['speedup']:.2f}x). Only the group simplifications run in the "
+            f"workers: the \"simplify\" stage, {100 * share:.0f}% of a one-process build of this mesh here; everything else "
+            f"(clustering, grouping, spheres, sub-mesh setup, packing) stays in the main process, so even with two idle "
+            f"cores the build could be at most {bound:.2f}x faster. Starting the pool, pickling every group's sub-mesh to a "
+            "worker and its result back, and waiting for the last group of each level take part of that, and on this "
+            "shared 2-core machine the second core is often busy with other jobs (see the load average)."
+        )
+    return lines + [""] if lines else []
+
+
 def before_after_section(data: dict) -> list[str]:
     """The builder of the baseline commit against this one, interleaved in the same run."""
     rows_of = [r for r in data["meshes"] if "baseline" in r]
@@ -1086,6 +1108,7 @@ def page(data: dict) -> str:
         "and its start-up is part of the time.",
         "",
     ]
+    out += processes_note(data)
     out += anchor_section(data.get("anchor"))
     out += ["## Per-level reports", ""]
     for r in results:
