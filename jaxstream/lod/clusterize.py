@@ -62,7 +62,10 @@ def clusterize(
     # Keep triangles sorted by segment: every round's permutation keeps that true, so
     # per-segment boxes are reduceat calls and the result maps back through `perm`.
     perm = stable_argsort(seg)
-    seg, cent = seg[perm], cent[perm]
+    seg = seg[perm]
+    # NOTE: the centroid axes as three contiguous arrays, and per-segment values spread with
+    # np.repeat (segments are sorted): fewer and cheaper passes than gathers over (t, 3).
+    axes = [np.ascontiguousarray(cent[perm, i]) for i in range(3)]
     # Plan enough clusters for both limits (a soup of separate triangles is vertex-bound).
     verts = segment_vertex_counts(faces[perm], seg, num, positions.shape[0])
     k = np.maximum(-(-cnt // max_triangles), -(-verts // max_vertices))
@@ -76,24 +79,25 @@ def clusterize(
             k = np.where(bad, 2, k)
             continue
         start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        lo = np.minimum.reduceat(cent, start, axis=0)
-        hi = np.maximum.reduceat(cent, start, axis=0)
+        lo = np.stack([np.minimum.reduceat(c, start) for c in axes], axis=1)
+        hi = np.stack([np.maximum.reduceat(c, start) for c in axes], axis=1)
         axis = np.argmax(hi - lo, axis=1)
         ext = (hi - lo)[np.arange(num), axis]
-        a = axis[seg]
-        key = (cent[np.arange(t), a] - lo[seg, a]) / np.where(ext > 0, ext, 1.0)[seg]
-        # NOTE: one stable radix sort of a packed int64 key (segment, quantised position)
-        # instead of a lexsort or a float argsort: several times faster here.
-        packed = seg * (1 << 31) + np.clip(key * ((1 << 31) - 1), 0, (1 << 31) - 1).astype(np.int64)
+        value = np.choose(np.repeat(axis, cnt), axes)
+        key = (value - np.repeat(lo[np.arange(num), axis], cnt)) / np.repeat(np.where(ext > 0, ext, 1.0), cnt)
+        # NOTE: one stable sort of a packed int64 key (segment, quantised position) instead
+        # of a lexsort or a float argsort: several times faster here.
+        packed = np.repeat(np.arange(num, dtype=np.int64) << 31, cnt) + np.clip(key * ((1 << 31) - 1), 0, (1 << 31) - 1).astype(np.int64)
         order = np.argsort(packed, kind="stable")
         # seg is sorted and the key is segment-major, so seg[order] == seg: only these move.
-        cent, perm = cent[order], perm[order]
-        rank = np.arange(t) - start[seg]
+        axes = [c[order] for c in axes]
+        perm = perm[order]
+        rank = np.arange(t) - np.repeat(start, cnt)
         k_left = k // 2
         n_left = np.where(split, np.clip(np.rint(cnt * k_left / np.maximum(k, 1)), 1, np.maximum(cnt - 1, 1)), cnt)
-        right = split[seg] & (rank >= n_left[seg])
+        right = np.repeat(split, cnt) & (rank >= np.repeat(n_left, cnt))
         base = np.concatenate([[0], np.cumsum(1 + split)[:-1]])
-        seg = base[seg] + right
+        seg = np.repeat(base, cnt) + right
         new_num = int(base[-1] + 1 + split[-1])
         new_k = np.zeros(new_num, dtype=np.int64)
         new_k[base] = np.where(split, k_left, k)
