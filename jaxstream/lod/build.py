@@ -17,7 +17,7 @@ from .clusterize import clusterize
 from .config import LodConfig
 from .group import group_clusters
 from .hierarchy import build_hierarchy
-from .mesh import edge_counts, mesh_digest, prepare_mesh, stable_argsort, unique_ints
+from .mesh import edge_counts, mesh_digest, prepare_mesh_with_edges, runs, stable_argsort, unique_ints
 from .select import FLT_MAX
 from .simplify import GroupResult, deviation_bound, edge_length_terms, simplify_group, sloppy_group
 
@@ -134,7 +134,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     t_start = time.perf_counter()
     stages = _Stages()
     digest = mesh_digest(vertices, faces)
-    positions, tris, repairs = prepare_mesh(vertices, faces)
+    positions, tris, repairs, edges = prepare_mesh_with_edges(vertices, faces)
     store = _Vertices(positions)
     lo, hi = positions.min(axis=0), positions.max(axis=0)
     scale = float(np.linalg.norm(hi - lo)) or 1.0
@@ -145,7 +145,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     stages.lap("workers")
     try:
         return _build_levels(
-            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages
+            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, edges
         )
     finally:
         workers.close()
@@ -153,7 +153,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
             bar.close()
 
 
-def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages) -> LodAsset:
+def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, edges) -> LodAsset:
     """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
     cl_tris, cl_tri_count, cl_vert_count, cl_group, cl_gen = [], [], [], [], []
@@ -162,7 +162,8 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
     level_tris = tris
     # Level 0 has no previous groups; clusters still stay inside connected components (small
     # components share one segment so they can fill clusters together).
-    level_gen = _component_segments(tris, positions.shape[0], config.cluster_triangles)
+    level_gen = _component_segments(tris, config.cluster_triangles, edges)
+    level_edges = runs(edges[1])  # level 0's edges and their uses, for its locks
     stages.lap("components")
     notes: list[str] = []
     stuck_reasons: dict[str, int] = {}
@@ -231,7 +232,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         next_tris, next_gen = [], []
         if not terminal_level:
             results, bounds, subs, new_pts_all = _simplify_level(
-                pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages
+                pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages, level_edges
             )
             ok = np.array([r.ok for r in results])
             for r in results:
@@ -309,6 +310,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
             break
         level_tris = np.concatenate(next_tris).astype(np.int64)
         level_gen = np.concatenate(next_gen).astype(np.int64)
+        level_edges = None
         stages.lap("level output")
     return _assemble(
         store.all(),
@@ -340,18 +342,16 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
     )
 
 
-def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int) -> np.ndarray:
+def _component_segments(tris: np.ndarray, min_triangles: int, edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Per triangle: its edge-connected component, or -1 for components too small to fill a
-    cluster (those share one segment so they can fill clusters together)."""
+    cluster (those share one segment so they can fill clusters together). `edges`: the
+    `mesh.edge_table` of `tris`."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    e0 = tris[:, [0, 1, 2]].reshape(-1)
-    e1 = tris[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(e0, e1) * num_vertices + np.maximum(e0, e1)
-    order = np.argsort(key, kind="stable")
+    order, sorted_keys = edges
     tri = order // 3
-    same = key[order][1:] == key[order][:-1]
+    same = sorted_keys[1:] == sorted_keys[:-1]
     a, b = tri[:-1][same], tri[1:][same]
     n = tris.shape[0]
     graph = coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n))
@@ -424,7 +424,7 @@ class _Workers:
             self.pool.shutdown()
 
 
-def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages):
+def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages, level_edges=None):
     """Simplify every group of a level. Returns (results, deviation bounds, (sub_vertices,
     local_faces) per group, the new points of all groups in group order)."""
     nv = pts.shape[0]
@@ -439,7 +439,8 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     groups_per_vertex = np.bincount(pair_vertex, minlength=nv)
     shared = groups_per_vertex > 1  # the only locks of the sloppy fallback
     locked = shared.copy()
-    keys, counts = edge_counts(level_tris, nv)
+    # Level 0's edges come with the mesh (the same triangles, in another order).
+    keys, counts = edge_counts(level_tris, nv) if level_edges is None else level_edges
     odd = keys[counts != 2]
     locked[odd // nv] = True
     locked[odd % nv] = True

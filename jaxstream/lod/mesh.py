@@ -6,7 +6,19 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["MeshError", "prepare_mesh", "mesh_digest", "weld_positions", "edge_counts", "unique_ints", "stable_argsort"]
+__all__ = [
+    "MeshError",
+    "prepare_mesh",
+    "prepare_mesh_with_edges",
+    "mesh_digest",
+    "weld_positions",
+    "edge_counts",
+    "edge_table",
+    "runs",
+    "unique_ints",
+    "stable_argsort",
+    "first_of_rows",
+]
 
 
 def unique_ints(x: np.ndarray) -> np.ndarray:
@@ -140,12 +152,36 @@ def edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.nd
     return keys[start].astype(np.int64), np.diff(np.concatenate([start, [keys.size]]))
 
 
+def edge_table(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """(order, sorted keys) of the 3F corner edges of `faces` (edge i of face i // 3, key
+    a * V + b with a < b): `order` sorts them (stable), `sorted keys` are the keys in that order."""
+    f = np.asarray(faces, dtype=np.int64)
+    a = f[:, [0, 1, 2]].reshape(-1)
+    b = f[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(a, b) * num_vertices + np.maximum(a, b)
+    order = np.argsort(key.astype(np.int32) if num_vertices < 46340 else key, kind="stable")
+    return order, key[order]
+
+
+def runs(sorted_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct keys, counts) of a sorted key array (what `edge_counts` returns)."""
+    if sorted_keys.size == 0:
+        return sorted_keys, sorted_keys
+    start = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+    return sorted_keys[start], np.diff(np.concatenate([start, [sorted_keys.size]]))
+
+
 def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
     """Validate the input, weld vertices by float32 position, drop degenerate and duplicate faces.
 
     Returns (positions float64 (V, 3) holding float32 values, faces int64 (F, 3), repairs),
     where `repairs` counts what was changed. Raises `MeshError` for input that cannot be built.
     """
+    return prepare_mesh_with_edges(vertices, faces)[:3]
+
+
+def prepare_mesh_with_edges(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict, tuple[np.ndarray, np.ndarray]]:
+    """`prepare_mesh`, and the `edge_table` of its faces (the builder reuses it)."""
     v, f = _check_arrays(vertices, faces)
     repairs: dict[str, int] = {"input_vertices": int(v.shape[0]), "input_triangles": int(f.shape[0])}
     used = np.zeros(v.shape[0], dtype=bool)
@@ -180,9 +216,10 @@ def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
     p = positions[f]
     area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
     repairs["zero_area_triangles_kept"] = int((area2 == 0).sum())
-    _, counts = edge_counts(f, positions.shape[0])
+    table = edge_table(f, positions.shape[0])
+    _, counts = runs(table[1])
     repairs["open_edges"] = int((counts == 1).sum())
     repairs["non_manifold_edges"] = int((counts > 2).sum())
     repairs["vertices"] = int(positions.shape[0])
     repairs["triangles"] = int(f.shape[0])
-    return positions, f, repairs
+    return positions, f, repairs, table
