@@ -434,7 +434,7 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     pair = unique_ints(corner_key)
     pair_group, pair_vertex = pair // nv, pair % nv
     pair_start = np.searchsorted(pair_group, np.arange(n_gr + 1))
-    corner_local = (np.searchsorted(pair, corner_key) - np.repeat(pair_start[grp_of_tri], 3)).reshape(-1, 3)
+    lookup = np.zeros(nv, dtype=np.int64)  # per group: global vertex id -> local id
     # Locked vertices: used by two or more groups, or on an open / non-manifold edge of the level.
     groups_per_vertex = np.bincount(pair_vertex, minlength=nv)
     shared = groups_per_vertex > 1  # the only locks of the sloppy fallback
@@ -455,7 +455,8 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     for g in range(n_gr):
         ftri = level_tris[tri_start[g] : tri_start[g + 1]]
         sub_v = pair_vertex[pair_start[g] : pair_start[g + 1]]
-        local = corner_local[tri_start[g] : tri_start[g + 1]]
+        lookup[sub_v] = np.arange(sub_v.size)
+        local = lookup[ftri]
         subs.append((sub_v, local))
         p = pts[sub_v]
         centre = (p.min(axis=0) + p.max(axis=0)) * 0.5

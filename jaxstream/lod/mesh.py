@@ -29,7 +29,7 @@ def unique_ints(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x).reshape(-1)
     if x.size > 64 and x.dtype.kind in "iu":
         lo, hi = int(x.min()), int(x.max())
-        if hi - lo < 8 * x.size + 4096:
+        if hi - lo < 32 * x.size + 4096:
             # NOTE: values in a narrow range (vertex ids of a group): a mask over the range is
             # an O(n) unique, far faster than sorting (the same sorted values).
             seen = np.zeros(hi - lo + 1, dtype=bool)
