@@ -27,7 +27,8 @@ def segment_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int,
         # NOTE: segments of similar size (clusters): one row per segment, padded with -1 and
         # sorted along the row, is several times faster than sorting all (segment, vertex) keys.
         start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        rows = np.full((num_segments, width, 3), -1, dtype=np.int64)
+        # NOTE: int32 rows (vertex ids fit) sort several times faster than int64 ones.
+        rows = np.full((num_segments, width, 3), -1, dtype=np.int32 if num_vertices < 1 << 31 else np.int64)
         rows[seg, np.arange(seg.size) - start[seg]] = faces
         rows = np.sort(rows.reshape(num_segments, 3 * width), axis=1)
         return (rows[:, 1:] != rows[:, :-1]).sum(axis=1) + (rows[:, 0] >= 0)
@@ -83,7 +84,11 @@ def clusterize(
         hi = np.stack([np.maximum.reduceat(c, start) for c in axes], axis=1)
         axis = np.argmax(hi - lo, axis=1)
         ext = (hi - lo)[np.arange(num), axis]
-        value = np.choose(np.repeat(axis, cnt), axes)
+        # The centroid along each segment's axis (np.choose measured several times slower).
+        axis_of = np.repeat(axis, cnt)
+        value = axes[2].copy()
+        for i in (0, 1):
+            np.copyto(value, axes[i], where=axis_of == i)
         key = (value - np.repeat(lo[np.arange(num), axis], cnt)) / np.repeat(np.where(ext > 0, ext, 1.0), cnt)
         # NOTE: one stable sort of a packed int64 key (segment, quantised position) instead
         # of a lexsort or a float argsort: several times faster here.
