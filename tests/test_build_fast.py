@@ -7,7 +7,7 @@ import pytest
 from jaxstream.lod import LodConfig, build_lod
 from jaxstream.lod.bounds import face_segment_spheres, segment_spheres
 from jaxstream.lod.clusterize import segment_vertex_counts
-from jaxstream.lod.mesh import edge_counts, first_of_rows, stable_argsort, unique_ints
+from jaxstream.lod.mesh import edge_counts, first_of_rows, sort_rows3, stable_argsort, unique_ints
 from jaxstream.lod.procedural import demo_mesh
 from jaxstream.lod.simplify import edge_length_limit, edge_length_terms
 
@@ -92,3 +92,9 @@ def test_build_reports_its_stage_seconds(processes):
     # The main stages partition the build's wall time (rounded to 1e-5 s each).
     assert main <= a.build_info["build_seconds"] + 1e-3
     assert main >= 0.5 * a.build_info["build_seconds"]
+
+
+def test_sort_rows3_is_np_sort_axis1():
+    rng = np.random.default_rng(4)
+    rows = rng.integers(0, 50, (3000, 3))
+    assert np.array_equal(sort_rows3(rows), np.sort(rows, axis=1))

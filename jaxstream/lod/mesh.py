@@ -18,6 +18,7 @@ __all__ = [
     "unique_ints",
     "stable_argsort",
     "first_of_rows",
+    "sort_rows3",
 ]
 
 
@@ -52,6 +53,14 @@ def stable_argsort(keys: np.ndarray) -> np.ndarray:
     if keys.size and keys.dtype.kind in "iu" and int(keys.min()) >= 0 and int(keys.max()) < 1 << 16:
         return np.argsort(keys.astype(np.uint16), kind="stable")
     return np.argsort(keys, kind="stable")
+
+
+def sort_rows3(rows: np.ndarray) -> np.ndarray:
+    """`np.sort(rows, axis=1)` of an (n, 3) int array, by min / max (much faster for 3 columns)."""
+    a, b, c = rows[:, 0], rows[:, 1], rows[:, 2]
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    return np.stack([lo, a + b + c - lo - hi, hi], axis=1)
 
 
 def first_of_rows(rows: np.ndarray) -> np.ndarray:
@@ -199,7 +208,7 @@ def prepare_mesh_with_edges(vertices, faces) -> tuple[np.ndarray, np.ndarray, di
         raise MeshError("every triangle is degenerate after welding vertices by position: nothing to build")
 
     # Duplicate faces (same three vertices, either winding): keep the first.
-    s = np.sort(f, axis=1)
+    s = sort_rows3(f)
     first = first_of_rows(s)
     keep = np.zeros(f.shape[0], dtype=bool)
     keep[first] = True

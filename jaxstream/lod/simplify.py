@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bounds import point_triangle_distance
-from .mesh import unique_ints, edge_counts
+from .mesh import edge_counts, sort_rows3, unique_ints
 
 __all__ = [
     "GroupResult",
@@ -66,7 +66,7 @@ def remove_doubled_triangles(faces: np.ndarray) -> tuple[np.ndarray, int]:
     """
     if faces.shape[0] < 2:
         return faces, 0
-    s = np.sort(faces, axis=1).astype(np.int64)
+    s = sort_rows3(faces.astype(np.int64))
     n = int(s.max()) + 1
     if n < (1 << 21):  # NOTE: a packed int64 key is much faster than np.unique(axis=0)
         key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
