@@ -664,7 +664,7 @@ STAGES = [
     ("components", "connected components of level 0"),
     ("clusterize", "k-d bisection into clusters, per level, and sorting triangles by cluster"),
     ("group", "cluster adjacency and the greedy grouping, per level"),
-    ("spheres", "group spheres and child errors, per level"),
+    ("spheres", "group and cluster spheres (from the clusters' distinct vertices) and child errors, per level"),
     ("split", "locked vertices and the groups' sub-meshes, per level"),
     ("simplify", "simplifying every group (wall time of the calls, or of the pool)"),
     ("simplify/decimate", "of which: fast-simplification's own call"),
@@ -673,7 +673,7 @@ STAGES = [
     ("simplify/error", "of which: the error (quadric estimate, edge-length cap)"),
     ("level output", "new vertices (rounding, nudging), errors, the next level's triangles"),
     ("pack", "concatenating the levels into the asset"),
-    ("cluster spheres", "the clusters' bounding spheres"),
+    ("cluster spheres", "the clusters' bounding spheres, at the end (before they were made per level)"),
     ("hierarchy", "the spatial hierarchy over groups"),
 ]
 STAGE_MESHES = RATIO_MESHES + ("koala.obj", DEMO)

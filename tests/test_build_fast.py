@@ -86,7 +86,7 @@ def test_build_reports_its_stage_seconds(processes):
     a = build_lod(*demo_mesh(3000), LodConfig(cluster_triangles=32, group_clusters=8, processes=processes))
     stages = a.build_info["stage_seconds"]
     for name in ("weld", "components", "clusterize", "group", "spheres", "split", "simplify", "level output",
-                 "pack", "cluster spheres", "hierarchy", "simplify/decimate", "simplify/replay", "simplify/error"):  # fmt: skip
+                 "pack", "hierarchy", "simplify/decimate", "simplify/replay", "simplify/error"):  # fmt: skip
         assert name in stages and stages[name] >= 0.0, name
     main = sum(v for k, v in stages.items() if "/" not in k)
     # The main stages partition the build's wall time (rounded to 1e-5 s each).

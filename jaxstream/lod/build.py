@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from .asset import LodAsset, group_device_bytes
-from .bounds import face_segment_spheres, round_up_f32
+from .bounds import round_up_f32, segment_spheres
 from .clusterize import clusterize
 from .config import LodConfig
 from .group import group_clusters
@@ -156,7 +156,7 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
 def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, edges) -> LodAsset:
     """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
-    cl_tris, cl_tri_count, cl_vert_count, cl_group, cl_gen = [], [], [], [], []
+    cl_tris, cl_tri_count, cl_vert_count, cl_sphere, cl_group, cl_gen = [], [], [], [], [], []
     g_sphere, g_error, g_level, g_terminal, g_stuck, g_tricount = [], [], [], [], [], []
     n_groups = 0
     level_tris = tris
@@ -175,7 +175,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         nv = pts.shape[0]
         # 1. Clusterize inside the previous groups' borders.
         tri_centre = pts[level_tris].mean(axis=1)
-        cl_of_tri, n_cl, vert_count = clusterize(
+        cl_of_tri, n_cl, vert_count, cl_verts = clusterize(
             pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices, tri_centre, True
         )
         order = stable_argsort(cl_of_tri)
@@ -200,7 +200,12 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
         tri_count = tri_count[cl_order]
+        # Each cluster's distinct vertices (from clusterize), moved into the new cluster order.
+        old_start = np.concatenate([[0], np.cumsum(vert_count)[:-1]])
         vert_count = vert_count[cl_order]
+        new_start = np.concatenate([[0], np.cumsum(vert_count)[:-1]])
+        vert_cl = np.repeat(np.arange(n_cl), vert_count)
+        cl_verts = cl_verts[np.arange(vert_cl.size) + np.repeat(old_start[cl_order] - new_start, vert_count)]
         gen_of_cl = gen_of_cl[cl_order]
         grp_of_cl = grp_of_cl[cl_order]
         grp_of_tri = grp_of_cl[cl_of_tri]
@@ -211,14 +216,11 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         gen_has = gen_of_cl >= 0
         prev_sphere = np.concatenate(g_sphere) if g_sphere else np.zeros((0, 4), np.float32)
         prev_error = np.concatenate(g_error) if g_error else np.zeros(0, np.float32)
-        sphere = face_segment_spheres(
-            pts,
-            level_tris,
-            grp_of_tri,
-            n_gr,
-            prev_sphere[gen_of_cl[gen_has]],
-            grp_of_cl[gen_has],
-        )
+        # NOTE: from the clusters' distinct vertices rather than every triangle corner: the
+        # same points (a vertex held twice changes no box or radius), a quarter of the work.
+        vert_pts = pts[cl_verts]
+        sphere = segment_spheres(vert_pts, grp_of_cl[vert_cl], n_gr, prev_sphere[gen_of_cl[gen_has]], grp_of_cl[gen_has])
+        cl_sphere.append(segment_spheres(vert_pts, vert_cl, n_cl))
         child_err = np.zeros(n_gr, dtype=np.float64)
         if gen_has.any():
             np.maximum.at(child_err, grp_of_cl[gen_has], prev_error[gen_of_cl[gen_has]].astype(np.float64))
@@ -317,6 +319,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         cl_tris,
         cl_tri_count,
         cl_vert_count,
+        cl_sphere,
         cl_group,
         cl_gen,
         g_sphere,
@@ -496,6 +499,7 @@ def _assemble(
     cl_tris,
     cl_tri_count,
     cl_vert_count,
+    cl_sphere,
     cl_group,
     cl_gen,
     g_sphere,
@@ -519,11 +523,9 @@ def _assemble(
     cluster_gen = np.concatenate(cl_gen).astype(np.int32)
     n_cl = tri_count.size
     tri_off = np.concatenate([[0], np.cumsum(tri_count)[:-1]]).astype(np.int32)
-    cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
     vert_count = np.concatenate(cl_vert_count).astype(np.int32)  # distinct vertices, counted by clusterize
     stages.lap("pack")
-    cluster_sphere = face_segment_spheres(vertices, triangles, cl_of_tri, n_cl)
-    stages.lap("cluster spheres")
+    cluster_sphere = np.concatenate(cl_sphere)  # made per level, with the group spheres
     group_sphere = np.concatenate(g_sphere)
     group_error = np.concatenate(g_error)
     group_level = np.concatenate(g_level).astype(np.int32)

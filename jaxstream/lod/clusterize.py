@@ -13,14 +13,22 @@ import numpy as np
 
 from .mesh import stable_argsort, unique_ints
 
-__all__ = ["clusterize", "segment_vertex_counts"]
+__all__ = ["clusterize", "segment_vertex_counts", "segment_vertices"]
 
 
 def segment_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int, num_vertices: int) -> np.ndarray:
     """Distinct vertices of each segment's faces; `seg` (per face) must be sorted."""
+    return segment_vertices(faces, seg, num_segments, num_vertices)[0]
+
+
+def segment_vertices(
+    faces: np.ndarray, seg: np.ndarray, num_segments: int, num_vertices: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct vertex count of each segment, those vertices: ascending per segment, segment
+    after segment); `seg` (per face) must be sorted."""
     seg = np.asarray(seg, dtype=np.int64)
     if faces.shape[0] == 0:
-        return np.zeros(num_segments, dtype=np.int64)
+        return np.zeros(num_segments, dtype=np.int64), np.zeros(0, dtype=np.int64)
     cnt = np.bincount(seg, minlength=num_segments)
     width = int(cnt.max())
     if width * num_segments <= 2 * faces.shape[0] + 64:
@@ -31,9 +39,12 @@ def segment_vertex_counts(faces: np.ndarray, seg: np.ndarray, num_segments: int,
         rows = np.full((num_segments, width, 3), -1, dtype=np.int32 if num_vertices < 1 << 31 else np.int64)
         rows[seg, np.arange(seg.size) - start[seg]] = faces
         rows = np.sort(rows.reshape(num_segments, 3 * width), axis=1)
-        return (rows[:, 1:] != rows[:, :-1]).sum(axis=1) + (rows[:, 0] >= 0)
+        first = np.empty(rows.shape, dtype=bool)  # the first copy of each value; pads (-1) never
+        first[:, 0] = rows[:, 0] >= 0
+        np.not_equal(rows[:, 1:], rows[:, :-1], out=first[:, 1:])
+        return first.sum(axis=1), rows[first].astype(np.int64)
     keys = unique_ints(np.repeat(seg, 3) * num_vertices + faces.reshape(-1))
-    return np.bincount(keys // num_vertices, minlength=num_segments)
+    return np.bincount(keys // num_vertices, minlength=num_segments), keys % num_vertices
 
 
 def clusterize(
@@ -48,7 +59,8 @@ def clusterize(
     """Assign every triangle to a cluster.
 
     Returns (cluster_of_triangle (T,) int64, num_clusters), and with `return_vertex_counts`
-    also the distinct vertices of each cluster. Cluster ids follow the segments' order
+    also the distinct vertex count of each cluster and those vertices (ascending per cluster,
+    cluster after cluster). Cluster ids follow the segments' order
     (segments sorted by id) and, inside a segment, the bisection's left-to-right order, so
     nearby clusters get nearby ids. `centroids`: the triangles' vertex means, where the caller
     has them already.
@@ -73,7 +85,7 @@ def clusterize(
     while True:
         split = k > 1
         if not split.any():
-            vc = segment_vertex_counts(faces[perm], seg, num, positions.shape[0])
+            vc, cluster_verts = segment_vertices(faces[perm], seg, num, positions.shape[0])
             bad = vc > max_vertices
             if not bad.any():
                 break
@@ -112,4 +124,4 @@ def clusterize(
         cnt = np.bincount(seg, minlength=num)
     out = np.empty(t, dtype=np.int64)
     out[perm] = seg
-    return (out, num, vc) if return_vertex_counts else (out, num)
+    return (out, num, vc, cluster_verts) if return_vertex_counts else (out, num)
