@@ -89,18 +89,18 @@ def group_clusters(
             break
         score = pw / (size[pa] + size[pb])
         order = np.lexsort((pb, pa, -score))
-        matched = np.zeros(n, dtype=bool)
-        partner = np.arange(n)
-        for i in order.tolist():
-            x, y = int(pa[i]), int(pb[i])
+        # NOTE: the greedy pass over plain Python lists (no NumPy scalar per step), same order.
+        matched = bytearray(n)
+        partner = list(range(n))
+        for x, y in zip(pa[order].tolist(), pb[order].tolist()):
             if matched[x] or matched[y]:
                 continue
-            matched[x] = matched[y] = True
+            matched[x] = matched[y] = 1
             partner[y] = x
-        if not matched.any():
+        if not any(matched):
             break
         # Relabel: y joins x.
-        rep = partner
+        rep = np.asarray(partner, dtype=np.int64)
         _, new = np.unique(rep, return_inverse=True)
         new = new.reshape(-1)
         size = np.bincount(new, weights=size).astype(np.int64)

@@ -163,12 +163,13 @@ def edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.nd
 
 def edge_table(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """(order, sorted keys) of the 3F corner edges of `faces` (edge i of face i // 3, key
-    a * V + b with a < b): `order` sorts them (stable), `sorted keys` are the keys in that order."""
+    a * V + b with a < b): `order` sorts them, `sorted keys` are the keys in that order. The
+    order among uses of one edge is unspecified (what uses it is the same whatever it is)."""
     f = np.asarray(faces, dtype=np.int64)
     a = f[:, [0, 1, 2]].reshape(-1)
     b = f[:, [1, 2, 0]].reshape(-1)
     key = np.minimum(a, b) * num_vertices + np.maximum(a, b)
-    order = np.argsort(key.astype(np.int32) if num_vertices < 46340 else key, kind="stable")
+    order = np.argsort(key.astype(np.int32) if num_vertices < 46340 else key)
     return order, key[order]
 
 
@@ -223,8 +224,10 @@ def prepare_mesh_with_edges(vertices, faces) -> tuple[np.ndarray, np.ndarray, di
     f = new_index[f]
 
     p = positions[f]
-    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    repairs["zero_area_triangles_kept"] = int((area2 == 0).sum())
+    # Zero area: the cross product is exactly zero. (Its norm cannot underflow to zero here:
+    # coordinates are float32 values, so nonzero components are far above 1e-154.)
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    repairs["zero_area_triangles_kept"] = int((cross == 0).all(axis=1).sum())
     table = edge_table(f, positions.shape[0])
     _, counts = runs(table[1])
     repairs["open_edges"] = int((counts == 1).sum())
