@@ -189,9 +189,12 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         # NOTE: one bincount per axis sums in the same order as np.add.at from zero (same result), faster.
         centre = np.stack([np.bincount(cl_of_tri, weights=tri_centre[:, i], minlength=n_cl) for i in range(3)], axis=1)
         centre /= tri_count[:, None]
+        edge_use: dict = {}
         grp_of_cl, n_gr = group_clusters(
-            level_tris, cl_of_tri, n_cl, gen_of_cl, centre, nv, config.group_clusters
+            level_tris, cl_of_tri, n_cl, gen_of_cl, centre, nv, config.group_clusters, edge_use
         )
+        if level_edges is None:  # the level's edge uses, sorted by the grouping already
+            level_edges = edge_use.get("counts")
         # Reorder clusters by group (stable: clusters of a group keep their spatial order).
         cl_order = np.argsort(grp_of_cl, kind="stable")
         cl_rank = np.empty(n_cl, dtype=np.int64)
@@ -442,7 +445,8 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     groups_per_vertex = np.bincount(pair_vertex, minlength=nv)
     shared = groups_per_vertex > 1  # the only locks of the sloppy fallback
     locked = shared.copy()
-    # Level 0's edges come with the mesh (the same triangles, in another order).
+    # Edge uses of the level, where the mesh (level 0) or the grouping sorted them already:
+    # the same triangles, in another order.
     keys, counts = edge_counts(level_tris, nv) if level_edges is None else level_edges
     odd = keys[counts != 2]
     locked[odd // nv] = True

@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from .mesh import runs
+
 __all__ = ["group_clusters", "cluster_adjacency"]
 
 
 def cluster_adjacency(
-    faces: np.ndarray, cluster_of_triangle: np.ndarray, cluster_gen: np.ndarray, num_vertices: int
+    faces: np.ndarray, cluster_of_triangle: np.ndarray, cluster_gen: np.ndarray, num_vertices: int, edges: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(a, b, weight) for every pair of clusters a < b that share edges."""
+    """(a, b, weight) for every pair of clusters a < b that share edges. Where `edges` is a
+    dict, `edges["counts"]` gets `mesh.edge_counts(faces, num_vertices)`, a by-product."""
     f = np.asarray(faces, dtype=np.int64)
     e0 = f[:, [0, 1, 2]].reshape(-1)
     e1 = f[:, [1, 2, 0]].reshape(-1)
@@ -32,6 +35,8 @@ def cluster_adjacency(
     else:
         order = np.lexsort((cl, key))
         key, cl = key[order], cl[order]
+    if edges is not None:
+        edges["counts"] = runs(key)
     # Consecutive uses of one edge by different clusters are neighbours (non-manifold edges
     # chain their uses, which is enough to connect them).
     same = (key[1:] == key[:-1]) & (cl[1:] != cl[:-1])
@@ -65,12 +70,14 @@ def group_clusters(
     cluster_centre: np.ndarray,
     num_vertices: int,
     max_clusters: int,
+    edges: dict | None = None,
 ) -> tuple[np.ndarray, int]:
-    """Returns (group_of_cluster (C,) int64, num_groups); group ids in spatial order."""
+    """Returns (group_of_cluster (C,) int64, num_groups); group ids in spatial order. `edges`:
+    see `cluster_adjacency` (left empty when there is a single group)."""
     node = np.arange(num_clusters)
     if num_clusters <= max_clusters:
         return np.zeros(num_clusters, dtype=np.int64), 1
-    a, b, w = cluster_adjacency(faces, cluster_of_triangle, cluster_gen, num_vertices)
+    a, b, w = cluster_adjacency(faces, cluster_of_triangle, cluster_gen, num_vertices, edges)
     size = np.ones(num_clusters, dtype=np.int64)
     while True:
         na, nb = node[a], node[b]
