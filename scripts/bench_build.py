@@ -729,7 +729,8 @@ def processes_note(data: dict) -> list[str]:
             "worker and its result back, and waiting for the last group of each level take part of that, and on this "
             "shared 2-core machine the second core is often busy with other jobs (see the load average)."
         )
-    return lines + [""] if lines else []
+        lines.append("")
+    return lines
 
 
 def before_after_section(data: dict) -> list[str]:
