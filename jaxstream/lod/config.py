@@ -17,7 +17,17 @@ def _finite(value) -> bool:
 
 @dataclass(frozen=True)
 class LodConfig:
-    """How a mesh becomes a cluster LoD asset. Frozen and hashable: it keys the cache."""
+    """How a mesh becomes a cluster LoD asset. Frozen and hashable: it keys the cache.
+
+    `processes` defaults to 1 because 2 did not pay on the 2-core shared machine of
+    docs/build.md: turbineblade.ply (199k triangles) built at 0.86x the speed of one process
+    and koala.obj (100k) at 0.66x. Only the group simplifications run in the workers, about
+    37% of a one-process build (the clustering, grouping, spheres and sub-mesh setup of every
+    level stay in the main process), so two idle cores could give at most about 1.2x; starting
+    the pool, pickling each group's sub-mesh to a worker and its result back, and waiting for
+    the last group of a level cost part of that, and a shared machine's second core is often
+    busy. The asset is the same either way.
+    """
 
     cluster_triangles: int = 128  # most triangles in one cluster (the unit that is rendered)
     cluster_vertices: int = 128  # most unique vertices in one cluster
@@ -45,7 +55,7 @@ class LodConfig:
     # fast-simplification's `agg`: how fast its collapse threshold grows per pass. Lower collapses
     # closer to error order, as meshoptimizer does; 4.1 matched the sample's errors (docs/build.md).
     simplify_aggressiveness: float = 4.1
-    processes: int = 1  # worker processes for simplification (fast-simplification is not thread-safe)
+    processes: int = 1  # worker processes for simplification (fast-simplification is not thread-safe); see above
 
     def __post_init__(self) -> None:
         def need(ok: bool, message: str) -> None:
