@@ -139,13 +139,19 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     lo, hi = positions.min(axis=0), positions.max(axis=0)
     scale = float(np.linalg.norm(hi - lo)) or 1.0
 
-    bar = _progress(progress, tris.shape[0])
     stages.lap("weld")
+    # Level 0 has no previous groups; clusters still stay inside connected components (small
+    # components share one segment so they can fill clusters together).
+    level_gen = _component_segments(tris, config.cluster_triangles, edges)
+    level_edges = runs(edges[1])  # level 0's edges and their uses, for its locks
+    del edges  # the sorted corner edges are not needed any more: free them for the build
+    stages.lap("components")
+    bar = _progress(progress, tris.shape[0])
     workers = _Workers(config.processes)
     stages.lap("workers")
     try:
         return _build_levels(
-            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, edges
+            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, level_gen, level_edges
         )
     finally:
         workers.close()
@@ -153,18 +159,15 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
             bar.close()
 
 
-def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, edges) -> LodAsset:
+def _build_levels(
+    store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, level_gen, level_edges
+) -> LodAsset:
     """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
     cl_tris, cl_tri_count, cl_vert_count, cl_sphere, cl_group, cl_gen = [], [], [], [], [], []
     g_sphere, g_error, g_level, g_terminal, g_stuck, g_tricount = [], [], [], [], [], []
     n_groups = 0
     level_tris = tris
-    # Level 0 has no previous groups; clusters still stay inside connected components (small
-    # components share one segment so they can fill clusters together).
-    level_gen = _component_segments(tris, config.cluster_triangles, edges)
-    level_edges = runs(edges[1])  # level 0's edges and their uses, for its locks
-    stages.lap("components")
     notes: list[str] = []
     stuck_reasons: dict[str, int] = {}
     throwaway = 0
@@ -457,7 +460,9 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, s
     if config.error_metric == "sample" and config.error_edge_limit > 0.0:
         # `edge_length_limit` of every group at once (triangles are sorted by group): the same
         # per-triangle values from the same float32-valued positions, the group's largest.
-        edge_cap = np.sqrt(np.maximum.reduceat(edge_length_terms(pts, level_tris), tri_start[:-1]))
+        # In blocks of triangles, so that the (t, 3, 3) temporaries stay small.
+        terms = np.concatenate([edge_length_terms(pts, level_tris[i : i + 16384]) for i in range(0, level_tris.shape[0], 16384)])
+        edge_cap = np.sqrt(np.maximum.reduceat(terms, tri_start[:-1]))
     subs, tasks = [], []
     for g in range(n_gr):
         ftri = level_tris[tri_start[g] : tri_start[g + 1]]
