@@ -20,9 +20,9 @@ class LodConfig:
     """How a mesh becomes a cluster LoD asset. Frozen and hashable: it keys the cache.
 
     `processes` defaults to 1 because 2 did not pay on the 2-core shared machine of
-    docs/build.md: turbineblade.ply (199k triangles) built at 0.86x the speed of one process
-    and koala.obj (100k) at 0.66x. Only the group simplifications run in the workers, about
-    37% of a one-process build (the clustering, grouping, spheres and sub-mesh setup of every
+    docs/build.md: turbineblade.ply (199k triangles) built at 0.69x-0.86x the speed of one
+    process and koala.obj (100k) at 0.66x-0.86x (two runs). Only the group simplifications run
+    in the workers, about 37-44% of a one-process build (the clustering, grouping, spheres and sub-mesh setup of every
     level stay in the main process), so two idle cores could give at most about 1.2x; starting
     the pool, pickling each group's sub-mesh to a worker and its result back, and waiting for
     the last group of a level cost part of that, and a shared machine's second core is often
