@@ -80,8 +80,11 @@ def segment_spheres(
     centre = centre32.astype(np.float64)
     dist = np.zeros(num_segments)
     if points.shape[0]:
-        d = np.sqrt(np.einsum("ij,ij->i", points - centre[segment], points - centre[segment]))
-        dist = np.maximum(dist, _segment_reduce(np.maximum, d, segment, num_segments, 0.0))
+        # NOTE: the largest squared distance, then its root: sqrt is monotonic and correctly
+        # rounded, so this equals the largest root, with one root per segment, not per point.
+        diff = points - centre[segment]
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        dist = np.maximum(dist, np.sqrt(_segment_reduce(np.maximum, d2, segment, num_segments, 0.0)))
     if has_extra:
         diff = extra_spheres[:, :3].astype(np.float64) - centre[extra_segment]
         d = np.sqrt(np.einsum("ij,ij->i", diff, diff)) + extra_spheres[:, 3].astype(np.float64)
@@ -100,9 +103,14 @@ def face_segment_spheres(
     extra_spheres: np.ndarray | None = None,
     extra_segment: np.ndarray | None = None,
 ) -> np.ndarray:
-    """`segment_spheres` of the vertices of each segment's faces (each vertex once)."""
+    """`segment_spheres` of the vertices of each segment's faces."""
+    seg = np.asarray(face_segment, dtype=np.int64)
+    if seg.size < 2 or np.all(seg[1:] >= seg[:-1]):
+        # NOTE: a vertex counted once per face changes no box and no largest distance, so
+        # sorted segments need no unique pass over their corners (the result is the same).
+        return segment_spheres(positions[np.asarray(faces).reshape(-1)], np.repeat(seg, 3), num_segments, extra_spheres, extra_segment)
     nv = positions.shape[0]
-    keys = unique_ints(np.repeat(np.asarray(face_segment, dtype=np.int64), 3) * nv + np.asarray(faces).reshape(-1))
+    keys = unique_ints(np.repeat(seg, 3) * nv + np.asarray(faces).reshape(-1))
     return segment_spheres(positions[keys % nv], keys // nv, num_segments, extra_spheres, extra_segment)
 
 

@@ -12,14 +12,14 @@ import time
 import numpy as np
 
 from .asset import LodAsset, group_device_bytes
-from .bounds import face_segment_spheres, round_up_f32
+from .bounds import round_up_f32, segment_spheres
 from .clusterize import clusterize
 from .config import LodConfig
 from .group import group_clusters
 from .hierarchy import build_hierarchy
-from .mesh import unique_ints, edge_counts, mesh_digest, prepare_mesh
+from .mesh import edge_counts, mesh_digest, prepare_mesh_with_edges, runs, stable_argsort, unique_ints
 from .select import FLT_MAX
-from .simplify import GroupResult, deviation_bound, edge_length_limit, simplify_group, sloppy_group
+from .simplify import GroupResult, deviation_bound, edge_length_terms, simplify_group, sloppy_group
 
 __all__ = ["build_lod"]
 
@@ -73,8 +73,27 @@ class _Vertices:
         ids = self.count + np.arange(p.shape[0])
         self.chunks.append(p.astype(np.float64))
         self.count += p.shape[0]
-        self.hashes = np.sort(np.concatenate([self.hashes, h]))
+        # NOTE: two sorted runs: the stable sort (timsort) merges them in linear time.
+        self.hashes = np.sort(np.concatenate([self.hashes, np.sort(h)]), kind="stable")
         return ids, moved
+
+
+class _Stages:
+    """Wall seconds per build stage, for `build_info["stage_seconds"]`: `lap(name)` charges
+    the time since the previous lap to `name`; `add` charges seconds measured elsewhere (the
+    parts of group simplification, timed where they run, in a worker process or not)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.add(name, now - self._last)
+        self._last = now
+
+    def add(self, name: str, seconds: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
 
 
 def _progress(enabled: bool, total_triangles: int):
@@ -105,21 +124,34 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
     Either way E(X) is then multiplied by (1 + error_margin) and rounded up to float32, so
     errors strictly grow up the DAG where they are non-zero; terminal groups get the largest
     float32.
+
+    `build_info["stage_seconds"]` says where the time went: wall seconds of each stage of the
+    main process (they sum to about `build_seconds`), and, under "simplify/...", the parts of
+    the group simplifications (summed over groups, in whichever process ran them).
     """
     if not isinstance(config, LodConfig):
         raise TypeError(f"config must be a LodConfig, got {type(config).__name__}")
     t_start = time.perf_counter()
+    stages = _Stages()
     digest = mesh_digest(vertices, faces)
-    positions, tris, repairs = prepare_mesh(vertices, faces)
+    positions, tris, repairs, edges = prepare_mesh_with_edges(vertices, faces)
     store = _Vertices(positions)
     lo, hi = positions.min(axis=0), positions.max(axis=0)
     scale = float(np.linalg.norm(hi - lo)) or 1.0
 
+    stages.lap("weld")
+    # Level 0 has no previous groups; clusters still stay inside connected components (small
+    # components share one segment so they can fill clusters together).
+    level_gen = _component_segments(tris, config.cluster_triangles, edges)
+    level_edges = runs(edges[1])  # level 0's edges and their uses, for its locks
+    del edges  # the sorted corner edges are not needed any more: free them for the build
+    stages.lap("components")
     bar = _progress(progress, tris.shape[0])
     workers = _Workers(config.processes)
+    stages.lap("workers")
     try:
         return _build_levels(
-            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start
+            store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, level_gen, level_edges
         )
     finally:
         workers.close()
@@ -127,16 +159,15 @@ def build_lod(vertices, faces, config: LodConfig = LodConfig(), progress: bool =
             bar.close()
 
 
-def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, workers, t_start) -> LodAsset:
+def _build_levels(
+    store, tris, positions, scale, config, digest, repairs, bar, workers, t_start, stages, level_gen, level_edges
+) -> LodAsset:
     """The level loop of `build_lod`."""
     # Per-level outputs, concatenated at the end.
-    cl_tris, cl_tri_count, cl_group, cl_gen = [], [], [], []
+    cl_tris, cl_tri_count, cl_vert_count, cl_sphere, cl_group, cl_gen = [], [], [], [], [], []
     g_sphere, g_error, g_level, g_terminal, g_stuck, g_tricount = [], [], [], [], [], []
     n_groups = 0
     level_tris = tris
-    # Level 0 has no previous groups; clusters still stay inside connected components (small
-    # components share one segment so they can fill clusters together).
-    level_gen = _component_segments(tris, positions.shape[0], config.cluster_triangles)
     notes: list[str] = []
     stuck_reasons: dict[str, int] = {}
     throwaway = 0
@@ -146,48 +177,61 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         pts = store.all()
         nv = pts.shape[0]
         # 1. Clusterize inside the previous groups' borders.
-        cl_of_tri, n_cl = clusterize(pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices)
-        order = np.argsort(cl_of_tri, kind="stable")
+        tri_centre = pts[level_tris].mean(axis=1)
+        cl_of_tri, n_cl, vert_count, cl_verts = clusterize(
+            pts, level_tris, level_gen, config.cluster_triangles, config.cluster_vertices, tri_centre, True
+        )
+        order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
+        tri_centre = tri_centre[order]
         tri_count = np.bincount(cl_of_tri, minlength=n_cl)
         first_tri = np.concatenate([[0], np.cumsum(tri_count)[:-1]])
         gen_of_cl = level_gen[first_tri] if level else np.full(n_cl, -1, dtype=np.int64)
+        stages.lap("clusterize")
         # 2. Group clusters that share many edges.
-        centre = np.zeros((n_cl, 3))
-        np.add.at(centre, cl_of_tri, pts[level_tris].mean(axis=1))
+        # NOTE: one bincount per axis sums in the same order as np.add.at from zero (same result), faster.
+        centre = np.stack([np.bincount(cl_of_tri, weights=tri_centre[:, i], minlength=n_cl) for i in range(3)], axis=1)
         centre /= tri_count[:, None]
+        edge_use: dict = {}
         grp_of_cl, n_gr = group_clusters(
-            level_tris, cl_of_tri, n_cl, gen_of_cl, centre, nv, config.group_clusters
+            level_tris, cl_of_tri, n_cl, gen_of_cl, centre, nv, config.group_clusters, edge_use
         )
+        if level_edges is None:  # the level's edge uses, sorted by the grouping already
+            level_edges = edge_use.get("counts")
         # Reorder clusters by group (stable: clusters of a group keep their spatial order).
         cl_order = np.argsort(grp_of_cl, kind="stable")
         cl_rank = np.empty(n_cl, dtype=np.int64)
         cl_rank[cl_order] = np.arange(n_cl)
         cl_of_tri = cl_rank[cl_of_tri]
-        order = np.argsort(cl_of_tri, kind="stable")
+        order = stable_argsort(cl_of_tri)
         level_tris, level_gen, cl_of_tri = level_tris[order], level_gen[order], cl_of_tri[order]
         tri_count = tri_count[cl_order]
+        # Each cluster's distinct vertices (from clusterize), moved into the new cluster order.
+        old_start = np.concatenate([[0], np.cumsum(vert_count)[:-1]])
+        vert_count = vert_count[cl_order]
+        new_start = np.concatenate([[0], np.cumsum(vert_count)[:-1]])
+        vert_cl = np.repeat(np.arange(n_cl), vert_count)
+        cl_verts = cl_verts[np.arange(vert_cl.size) + np.repeat(old_start[cl_order] - new_start, vert_count)]
         gen_of_cl = gen_of_cl[cl_order]
         grp_of_cl = grp_of_cl[cl_order]
         grp_of_tri = grp_of_cl[cl_of_tri]
         group_ids = n_groups + np.arange(n_gr)
+        stages.lap("group")
 
         # Group spheres hold the group's vertices and the spheres of the groups that made them.
         gen_has = gen_of_cl >= 0
         prev_sphere = np.concatenate(g_sphere) if g_sphere else np.zeros((0, 4), np.float32)
         prev_error = np.concatenate(g_error) if g_error else np.zeros(0, np.float32)
-        sphere = face_segment_spheres(
-            pts,
-            level_tris,
-            grp_of_tri,
-            n_gr,
-            prev_sphere[gen_of_cl[gen_has]],
-            grp_of_cl[gen_has],
-        )
+        # NOTE: from the clusters' distinct vertices rather than every triangle corner: the
+        # same points (a vertex held twice changes no box or radius), a quarter of the work.
+        vert_pts = pts[cl_verts]
+        sphere = segment_spheres(vert_pts, grp_of_cl[vert_cl], n_gr, prev_sphere[gen_of_cl[gen_has]], grp_of_cl[gen_has])
+        cl_sphere.append(segment_spheres(vert_pts, vert_cl, n_cl))
         child_err = np.zeros(n_gr, dtype=np.float64)
         if gen_has.any():
             np.maximum.at(child_err, grp_of_cl[gen_has], prev_error[gen_of_cl[gen_has]].astype(np.float64))
         g_tri = np.bincount(grp_of_tri, minlength=n_gr)
+        stages.lap("spheres")
 
         terminal_level = n_cl == 1 or level == config.max_levels - 1
         error = np.full(n_gr, FLT_MAX, dtype=np.float32)
@@ -196,7 +240,7 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
         next_tris, next_gen = [], []
         if not terminal_level:
             results, bounds, subs, new_pts_all = _simplify_level(
-                pts, level_tris, grp_of_tri, n_gr, scale, config, workers
+                pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages, level_edges
             )
             ok = np.array([r.ok for r in results])
             for r in results:
@@ -252,10 +296,12 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
                 error[fin] = round_up_f32(err64[fin] * (1.0 + config.error_margin))
         if terminal.any():
             error[terminal] = FLT_MAX
+        stages.lap("level output")
 
         # Record the level.
         cl_tris.append(level_tris.astype(np.int32))
         cl_tri_count.append(tri_count)
+        cl_vert_count.append(vert_count)
         cl_group.append(group_ids[grp_of_cl])
         cl_gen.append(gen_of_cl)
         g_sphere.append(sphere)
@@ -272,10 +318,14 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
             break
         level_tris = np.concatenate(next_tris).astype(np.int64)
         level_gen = np.concatenate(next_gen).astype(np.int64)
+        level_edges = None
+        stages.lap("level output")
     return _assemble(
         store.all(),
         cl_tris,
         cl_tri_count,
+        cl_vert_count,
+        cl_sphere,
         cl_group,
         cl_gen,
         g_sphere,
@@ -296,22 +346,21 @@ def _build_levels(store, tris, positions, scale, config, digest, repairs, bar, w
             "triangles_by_sloppy_fallback": sloppy_triangles,
             "edges_overused_by_sloppy_fallback": sloppy_overused,
         },
-        time.perf_counter() - t_start,
+        t_start,
+        stages,
     )
 
 
-def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int) -> np.ndarray:
+def _component_segments(tris: np.ndarray, min_triangles: int, edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Per triangle: its edge-connected component, or -1 for components too small to fill a
-    cluster (those share one segment so they can fill clusters together)."""
+    cluster (those share one segment so they can fill clusters together). `edges`: the
+    `mesh.edge_table` of `tris`."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    e0 = tris[:, [0, 1, 2]].reshape(-1)
-    e1 = tris[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(e0, e1) * num_vertices + np.maximum(e0, e1)
-    order = np.argsort(key, kind="stable")
+    order, sorted_keys = edges
     tri = order // 3
-    same = key[order][1:] == key[order][:-1]
+    same = sorted_keys[1:] == sorted_keys[:-1]
     a, b = tri[:-1][same], tri[1:][same]
     n = tris.shape[0]
     graph = coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n, n))
@@ -320,14 +369,17 @@ def _component_segments(tris: np.ndarray, num_vertices: int, min_triangles: int)
     return np.where(size[comp] >= min_triangles, comp, -1).astype(np.int64)
 
 
-def _simplify_one(task) -> tuple[GroupResult, float]:
+def _simplify_one(task) -> tuple[GroupResult, float, dict]:
     """Simplify one group and measure its error (run in a worker process when asked).
 
     "sample": the quadric estimate, capped by the edge-length limit. "bound": the deviation
     bound, measured with the new vertices rounded to float32, as the asset stores them; the
-    caller re-measures the rare group whose vertices had to be nudged."""
-    p, local, locked, shared, target, centre, scale, agg, stuck_ratio, metric, edge_limit, fallback, factor = task
-    r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio)
+    caller re-measures the rare group whose vertices had to be nudged. The third item: seconds
+    of its parts ("decimate", "replay", "sloppy", "error")."""
+    p, local, locked, shared, target, centre, scale, agg, stuck_ratio, metric, edge_limit, edge_cap, fallback, factor = task
+    timings: dict[str, float] = {}
+    r = simplify_group(p, local, locked, target, centre, scale, agg, stuck_ratio, timings=timings)
+    t0 = time.perf_counter()
     if fallback == "sloppy" and (not r.ok or r.faces.shape[0] > target):
         # As the sample's builder: a group above its target is simplified again from its input,
         # by vertex clustering with only the vertices shared with other groups locked.
@@ -336,16 +388,22 @@ def _simplify_one(task) -> tuple[GroupResult, float]:
             r = GroupResult(True, "", s.faces, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), s.root, 0, factor * s.error, s)
         elif not r.ok:
             r.reason = f"{r.reason}, then {s.reason}"
+        t1 = time.perf_counter()
+        timings["sloppy"] = t1 - t0
+        t0 = t1
     if not r.ok:
-        return r, 0.0
+        return r, 0.0, timings
     if metric == "sample":
         error = r.quadric_error
         if edge_limit > 0.0:
-            error = min(error, edge_limit * edge_length_limit(p.astype(np.float32).astype(np.float64), local))
-        return r, error
-    out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
-    bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
-    return r, bound * (factor if r.sloppy is not None else 1.0)
+            # edge_cap: `edge_length_limit` of the group's triangles, measured for the whole level.
+            error = min(error, edge_limit * edge_cap)
+    else:
+        out = np.concatenate([p, r.new_points.astype(np.float32).astype(np.float64)])
+        bound = deviation_bound(p, local, out, r.faces, r.root, r.new_source)
+        error = bound * (factor if r.sloppy is not None else 1.0)
+    timings["error"] = timings.get("error", 0.0) + time.perf_counter() - t0
+    return r, error, timings
 
 
 class _Workers:
@@ -375,26 +433,42 @@ class _Workers:
             self.pool.shutdown()
 
 
-def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
+def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers, stages, level_edges=None):
     """Simplify every group of a level. Returns (results, deviation bounds, (sub_vertices,
     local_faces) per group, the new points of all groups in group order)."""
     nv = pts.shape[0]
+    # Every (group, vertex) pair once, sorted: each group's sorted vertex list, as np.unique of
+    # its triangles would give it, and its local numbering (the position in that list).
+    corner_key = np.repeat(grp_of_tri.astype(np.int64), 3) * nv + level_tris.reshape(-1)
+    pair = unique_ints(corner_key)
+    pair_group, pair_vertex = pair // nv, pair % nv
+    pair_start = np.searchsorted(pair_group, np.arange(n_gr + 1))
+    lookup = np.zeros(nv, dtype=np.int64)  # per group: global vertex id -> local id
     # Locked vertices: used by two or more groups, or on an open / non-manifold edge of the level.
-    pair = unique_ints(level_tris.reshape(-1).astype(np.int64) * n_gr + np.repeat(grp_of_tri, 3))
-    groups_per_vertex = np.bincount(pair // n_gr, minlength=nv)
+    groups_per_vertex = np.bincount(pair_vertex, minlength=nv)
     shared = groups_per_vertex > 1  # the only locks of the sloppy fallback
     locked = shared.copy()
-    keys, counts = edge_counts(level_tris, nv)
+    # Edge uses of the level, where the mesh (level 0) or the grouping sorted them already:
+    # the same triangles, in another order.
+    keys, counts = edge_counts(level_tris, nv) if level_edges is None else level_edges
     odd = keys[counts != 2]
     locked[odd // nv] = True
     locked[odd % nv] = True
     g_tri = np.bincount(grp_of_tri, minlength=n_gr)
     tri_start = np.concatenate([[0], np.cumsum(g_tri)])
+    edge_cap = np.zeros(n_gr)
+    if config.error_metric == "sample" and config.error_edge_limit > 0.0:
+        # `edge_length_limit` of every group at once (triangles are sorted by group): the same
+        # per-triangle values from the same float32-valued positions, the group's largest.
+        # In blocks of triangles, so that the (t, 3, 3) temporaries stay small.
+        terms = np.concatenate([edge_length_terms(pts, level_tris[i : i + 16384]) for i in range(0, level_tris.shape[0], 16384)])
+        edge_cap = np.sqrt(np.maximum.reduceat(terms, tri_start[:-1]))
     subs, tasks = [], []
     for g in range(n_gr):
         ftri = level_tris[tri_start[g] : tri_start[g + 1]]
-        sub_v, local = np.unique(ftri, return_inverse=True)
-        local = local.reshape(-1, 3)
+        sub_v = pair_vertex[pair_start[g] : pair_start[g + 1]]
+        lookup[sub_v] = np.arange(sub_v.size)
+        local = lookup[ftri]
         subs.append((sub_v, local))
         p = pts[sub_v]
         centre = (p.min(axis=0) + p.max(axis=0)) * 0.5
@@ -412,13 +486,19 @@ def _simplify_level(pts, level_tris, grp_of_tri, n_gr, scale, config, workers):
                 config.stuck_ratio,
                 config.error_metric,
                 config.error_edge_limit,
+                float(edge_cap[g]),
                 config.simplify_fallback,
                 config.sloppy_error_factor,
             )
         )
+    stages.lap("split")
     done = workers.map(_simplify_one, tasks)
-    results = [r for r, _ in done]
-    bounds = np.array([b for _, b in done], dtype=np.float64)
+    stages.lap("simplify")
+    for _, _, timings in done:
+        for name, seconds in timings.items():
+            stages.add("simplify/" + name, seconds)
+    results = [r for r, _, _ in done]
+    bounds = np.array([b for _, b, _ in done], dtype=np.float64)
     new_pts = np.concatenate([r.new_points for r in results]) if results else np.zeros((0, 3))
     return results, bounds, subs, new_pts
 
@@ -427,6 +507,8 @@ def _assemble(
     vertices,
     cl_tris,
     cl_tri_count,
+    cl_vert_count,
+    cl_sphere,
     cl_group,
     cl_gen,
     g_sphere,
@@ -441,7 +523,8 @@ def _assemble(
     notes,
     stuck_reasons,
     counters,
-    seconds,
+    t_start,
+    stages,
 ) -> LodAsset:
     triangles = np.concatenate(cl_tris)
     tri_count = np.concatenate(cl_tri_count).astype(np.int32)
@@ -449,10 +532,9 @@ def _assemble(
     cluster_gen = np.concatenate(cl_gen).astype(np.int32)
     n_cl = tri_count.size
     tri_off = np.concatenate([[0], np.cumsum(tri_count)[:-1]]).astype(np.int32)
-    cl_of_tri = np.repeat(np.arange(n_cl), tri_count)
-    vkeys = unique_ints(cl_of_tri.repeat(3).astype(np.int64) * vertices.shape[0] + triangles.reshape(-1))
-    vert_count = np.bincount(vkeys // vertices.shape[0], minlength=n_cl).astype(np.int32)
-    cluster_sphere = face_segment_spheres(vertices, triangles, cl_of_tri, n_cl)
+    vert_count = np.concatenate(cl_vert_count).astype(np.int32)  # distinct vertices, counted by clusterize
+    stages.lap("pack")
+    cluster_sphere = np.concatenate(cl_sphere)  # made per level, with the group spheres
     group_sphere = np.concatenate(g_sphere)
     group_error = np.concatenate(g_error)
     group_level = np.concatenate(g_level).astype(np.int32)
@@ -461,18 +543,14 @@ def _assemble(
     g_cl_off = np.concatenate([[0], np.cumsum(g_cl_count)[:-1]]).astype(np.int32)
     group_bytes = group_device_bytes(vert_count, tri_count, cluster_group, n_gr)
     nodes = build_hierarchy(group_sphere, group_error, group_level, config.node_width)
+    stages.lap("hierarchy")
     group_terminal = np.concatenate(g_terminal)
     group_stuck = np.concatenate(g_stuck)
     group_tri = np.concatenate(g_tricount).astype(np.int32)
     repairs = dict(repairs)
     repairs.update({k: int(v) for k, v in counters.items()})
-    info = {
-        "repairs": repairs,
-        "notes": notes,
-        "stuck_reasons": stuck_reasons,
-        "build_seconds": round(float(seconds), 4),
-    }
-    return LodAsset(
+    info = {"repairs": repairs, "notes": notes, "stuck_reasons": stuck_reasons}
+    asset = LodAsset(
         vertices=vertices.astype(np.float32),
         triangles=triangles,
         cluster_triangle_offset=tri_off,
@@ -495,3 +573,8 @@ def _assemble(
         build_info=info,
         **nodes,
     )
+    stages.lap("pack")
+    # Filled in last, so that they cover the whole build (the asset holds this dict).
+    info["build_seconds"] = round(time.perf_counter() - t_start, 4)
+    info["stage_seconds"] = {k: round(v, 5) for k, v in stages.seconds.items()}
+    return asset

@@ -6,7 +6,20 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["MeshError", "prepare_mesh", "mesh_digest", "weld_positions", "edge_counts", "unique_ints"]
+__all__ = [
+    "MeshError",
+    "prepare_mesh",
+    "prepare_mesh_with_edges",
+    "mesh_digest",
+    "weld_positions",
+    "edge_counts",
+    "edge_table",
+    "runs",
+    "unique_ints",
+    "stable_argsort",
+    "first_of_rows",
+    "sort_rows3",
+]
 
 
 def unique_ints(x: np.ndarray) -> np.ndarray:
@@ -14,10 +27,56 @@ def unique_ints(x: np.ndarray) -> np.ndarray:
 
     NOTE: plain `np.unique` of integers takes a hash-based path in NumPy 2.3+ that measured
     about 60x slower than sorting here (0.38 s vs 6 ms for 600k int64)."""
-    s = np.sort(np.asarray(x).reshape(-1))
-    if s.size < 2:
-        return s
-    return s[np.concatenate([[True], s[1:] != s[:-1]])]
+    x = np.asarray(x).reshape(-1)
+    if x.size > 64 and x.dtype.kind in "iu":
+        lo, hi = int(x.min()), int(x.max())
+        if hi - lo < 32 * x.size + 4096:
+            # NOTE: values in a narrow range (vertex ids of a group): a mask over the range is
+            # an O(n) unique, far faster than sorting (the same sorted values).
+            seen = np.zeros(hi - lo + 1, dtype=bool)
+            seen[x - lo] = True
+            return (np.flatnonzero(seen) + lo).astype(x.dtype, copy=False)
+    small = x.dtype == np.int64 and x.size > 64 and int(x.min()) >= 0 and int(x.max()) < 1 << 31
+    # NOTE: int64 keys that fit in int32 sort about 1.7x faster as int32 (same values).
+    s = np.sort(x.astype(np.int32) if small else x)
+    if s.size >= 2:
+        s = s[np.concatenate([[True], s[1:] != s[:-1]])]
+    return s.astype(np.int64) if small else s
+
+
+def stable_argsort(keys: np.ndarray) -> np.ndarray:
+    """`np.argsort(keys, kind="stable")` of a 1-D integer array, the same permutation.
+
+    NOTE: NumPy's stable sort is a radix sort only for 16-bit types; keys that fit in
+    [0, 65536) (cluster or group ids) are sorted as uint16, several times faster than int64."""
+    keys = np.asarray(keys)
+    if keys.size and keys.dtype.kind in "iu" and int(keys.min()) >= 0 and int(keys.max()) < 1 << 16:
+        return np.argsort(keys.astype(np.uint16), kind="stable")
+    return np.argsort(keys, kind="stable")
+
+
+def sort_rows3(rows: np.ndarray) -> np.ndarray:
+    """`np.sort(rows, axis=1)` of an (n, 3) int array, by min / max (much faster for 3 columns)."""
+    a, b, c = rows[:, 0], rows[:, 1], rows[:, 2]
+    lo = np.minimum(np.minimum(a, b), c)
+    hi = np.maximum(np.maximum(a, b), c)
+    return np.stack([lo, a + b + c - lo - hi, hi], axis=1)
+
+
+def first_of_rows(rows: np.ndarray) -> np.ndarray:
+    """Indices of the first occurrence of every distinct row of a non-negative (n, k) int array,
+    in the order `np.unique(rows, axis=0, return_index=True)` gives them (rows sorted)."""
+    n = int(rows.max()) + 1 if rows.size else 1
+    k = rows.shape[1]
+    if n ** k >= 1 << 62:  # the packed key would overflow
+        return np.unique(rows, axis=0, return_index=True)[1]
+    key = np.zeros(rows.shape[0], dtype=np.int64)
+    for j in range(k):
+        key = key * n + rows[:, j]
+    # NOTE: packed int64 keys sort far faster than np.unique(axis=0)'s row views.
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    return order[np.concatenate([[True], ks[1:] != ks[:-1]])] if ks.size else order
 
 
 class MeshError(ValueError):
@@ -93,11 +152,33 @@ def edge_counts(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.nd
     f = np.asarray(faces, dtype=np.int64)
     a = f[:, [0, 1, 2]].reshape(-1)
     b = f[:, [1, 2, 0]].reshape(-1)
-    keys = np.sort(np.minimum(a, b) * num_vertices + np.maximum(a, b))
+    keys = np.minimum(a, b) * num_vertices + np.maximum(a, b)
     if keys.size == 0:
         return keys, keys
+    # NOTE: keys below 2**31 sort about 1.7x faster as int32 (same order, same values).
+    keys = np.sort(keys.astype(np.int32)) if num_vertices < 46340 else np.sort(keys)
     start = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
-    return keys[start], np.diff(np.concatenate([start, [keys.size]]))
+    return keys[start].astype(np.int64), np.diff(np.concatenate([start, [keys.size]]))
+
+
+def edge_table(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """(order, sorted keys) of the 3F corner edges of `faces` (edge i of face i // 3, key
+    a * V + b with a < b): `order` sorts them, `sorted keys` are the keys in that order. The
+    order among uses of one edge is unspecified (what uses it is the same whatever it is)."""
+    f = np.asarray(faces, dtype=np.int64)
+    a = f[:, [0, 1, 2]].reshape(-1)
+    b = f[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(a, b) * num_vertices + np.maximum(a, b)
+    order = np.argsort(key.astype(np.int32) if num_vertices < 46340 else key)
+    return order, key[order]
+
+
+def runs(sorted_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct keys, counts) of a sorted key array (what `edge_counts` returns)."""
+    if sorted_keys.size == 0:
+        return sorted_keys, sorted_keys
+    start = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+    return sorted_keys[start], np.diff(np.concatenate([start, [sorted_keys.size]]))
 
 
 def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -106,6 +187,11 @@ def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
     Returns (positions float64 (V, 3) holding float32 values, faces int64 (F, 3), repairs),
     where `repairs` counts what was changed. Raises `MeshError` for input that cannot be built.
     """
+    return prepare_mesh_with_edges(vertices, faces)[:3]
+
+
+def prepare_mesh_with_edges(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict, tuple[np.ndarray, np.ndarray]]:
+    """`prepare_mesh`, and the `edge_table` of its faces (the builder reuses it)."""
     v, f = _check_arrays(vertices, faces)
     repairs: dict[str, int] = {"input_vertices": int(v.shape[0]), "input_triangles": int(f.shape[0])}
     used = np.zeros(v.shape[0], dtype=bool)
@@ -123,8 +209,8 @@ def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
         raise MeshError("every triangle is degenerate after welding vertices by position: nothing to build")
 
     # Duplicate faces (same three vertices, either winding): keep the first.
-    s = np.sort(f, axis=1)
-    _, first = np.unique(s, axis=0, return_index=True)
+    s = sort_rows3(f)
+    first = first_of_rows(s)
     keep = np.zeros(f.shape[0], dtype=bool)
     keep[first] = True
     repairs["duplicate_triangles_removed"] = int((~keep).sum())
@@ -138,11 +224,14 @@ def prepare_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray, dict]:
     f = new_index[f]
 
     p = positions[f]
-    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    repairs["zero_area_triangles_kept"] = int((area2 == 0).sum())
-    _, counts = edge_counts(f, positions.shape[0])
+    # Zero area: the cross product is exactly zero. (Its norm cannot underflow to zero here:
+    # coordinates are float32 values, so nonzero components are far above 1e-154.)
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    repairs["zero_area_triangles_kept"] = int((cross == 0).all(axis=1).sum())
+    table = edge_table(f, positions.shape[0])
+    _, counts = runs(table[1])
     repairs["open_edges"] = int((counts == 1).sum())
     repairs["non_manifold_edges"] = int((counts > 2).sum())
     repairs["vertices"] = int(positions.shape[0])
     repairs["triangles"] = int(f.shape[0])
-    return positions, f, repairs
+    return positions, f, repairs, table

@@ -24,18 +24,20 @@ done here:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from .bounds import point_triangle_distance
-from .mesh import unique_ints, edge_counts
+from .mesh import edge_counts, sort_rows3, unique_ints
 
 __all__ = [
     "GroupResult",
     "simplify_group",
     "quadric_error",
     "edge_length_limit",
+    "edge_length_terms",
     "deviation_bound",
     "remove_doubled_triangles",
 ]
@@ -64,7 +66,7 @@ def remove_doubled_triangles(faces: np.ndarray) -> tuple[np.ndarray, int]:
     """
     if faces.shape[0] < 2:
         return faces, 0
-    s = np.sort(faces, axis=1).astype(np.int64)
+    s = sort_rows3(faces.astype(np.int64))
     n = int(s.max()) + 1
     if n < (1 << 21):  # NOTE: a packed int64 key is much faster than np.unique(axis=0)
         key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
@@ -100,11 +102,15 @@ def simplify_group(
     scale: float,
     aggressiveness: float,
     stuck_ratio: float,
+    timings: dict | None = None,
 ) -> GroupResult:
     """Simplify a group's welded sub-mesh with its locked vertices kept.
 
-    points (n, 3) float64 object space; faces (f, 3) local ids; locked (n,) bool.
+    points (n, 3) float64 object space; faces (f, 3) local ids; locked (n,) bool. Where
+    `timings` is a dict, the seconds of the library call ("decimate"), of the quadric estimate
+    ("error") and of everything else ("replay": setup, replay and checks) are added to it.
     """
+    t_begin = time.perf_counter()
     n = points.shape[0]
     f_in = faces.shape[0]
     keys, counts = edge_counts(faces, n)
@@ -129,6 +135,7 @@ def simplify_group(
 
     import fast_simplification  # here, not at the top: the runtime imports this package without it
 
+    t_call = time.perf_counter()
     out_pts, out_faces, collapses = fast_simplification.simplify(
         sim_pts,
         sim_faces.astype(np.int32),
@@ -137,6 +144,14 @@ def simplify_group(
         return_collapses=True,
         preserve_border=True,
     )
+    t_done = time.perf_counter()
+
+    def charge(t_err: float = 0.0) -> None:
+        if timings is not None:
+            for name, seconds in (("decimate", t_done - t_call), ("error", t_err),
+                                  ("replay", time.perf_counter() - t_begin - (t_done - t_call) - t_err)):  # fmt: skip
+                timings[name] = timings.get(name, 0.0) + seconds
+
     # Replay the collapses: parent[i1] = i0, then follow chains to the survivor.
     parent = np.arange(n_sim)
     if collapses.size:
@@ -151,13 +166,17 @@ def simplify_group(
     mapped = parent[sim_faces]
     alive = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 2] != mapped[:, 0])
     survivors = unique_ints(mapped[alive])
+    # The rank of each survivor among the survivors (searchsorted for members, by lookup).
+    rank = np.zeros(n_sim, dtype=np.int64)
+    rank[survivors] = np.arange(survivors.size)
     empty = np.zeros((0, 3), dtype=np.int64)
 
     def fail(reason: str) -> GroupResult:
+        charge()
         return GroupResult(False, reason, empty, np.zeros((0, 3)), np.zeros(0, dtype=np.int64), parent[:n], need.size)
 
     if survivors.size != out_pts.shape[0] or not np.array_equal(
-        np.searchsorted(survivors, mapped[alive]), np.asarray(out_faces, dtype=np.int64)
+        rank[mapped[alive]], np.asarray(out_faces, dtype=np.int64)
     ):
         return fail("collapse replay does not match the simplifier's output")
     res_faces = mapped[alive]
@@ -187,7 +206,7 @@ def simplify_group(
         return fail("did not reduce")
     # Vertices whose position changed become new vertices; unmoved survivors keep their ids.
     used = unique_ints(res_faces)
-    pos_used = np.asarray(out_pts)[np.searchsorted(survivors, used)]
+    pos_used = np.asarray(out_pts)[rank[used]]  # used vertices are survivors
     moved = ~np.all(pos_used == local[used], axis=1)
     new_src = used[moved]
     new_id = np.arange(n_sim)
@@ -196,7 +215,9 @@ def simplify_group(
     # The quadric estimate, with every surviving vertex at the position the library gave it.
     final = sim_pts.copy()
     final[survivors] = np.asarray(out_pts, dtype=np.float64)
+    t_err = time.perf_counter()
     q_err = quadric_error(local, faces, final, collapse_parent) * scale
+    charge(time.perf_counter() - t_err)
     return GroupResult(True, "", new_id[res_faces], new_points, new_src, new_id[parent[:n]], need.size, q_err)
 
 
@@ -220,20 +241,28 @@ def quadric_error(points: np.ndarray, faces: np.ndarray, final_points: np.ndarra
     if faces.shape[0] == 0:
         return 0.0
     m = final_points.shape[0]
-    p0, p1, p2 = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
-    normal = np.cross(p1 - p0, p2 - p0)
+    c = points[faces]
+    p0 = c[:, 0]
+    normal = np.cross(c[:, 1] - p0, c[:, 2] - p0)
     length = np.linalg.norm(normal, axis=1)
     good = length > 0.0
-    unit = np.zeros_like(normal)
-    unit[good] = normal[good] / length[good, None]
+    # NOTE: a zero normal stays zero (0 / 1); the same values as dividing only the good rows.
+    unit = normal / np.where(good, length, 1.0)[:, None]
     dist = -np.einsum("ij,ij->i", unit, p0)
     # The coefficients of w (n.p + d)^2: six of n n^T, three of n d (doubled when evaluated),
-    # d^2, and the weight w itself.
+    # d^2, and the weight w itself; one row per coefficient, each corner's copy side by side.
     nx, ny, nz = unit[:, 0], unit[:, 1], unit[:, 2]
-    coeff = np.stack([nx * nx, ny * ny, nz * nz, nx * ny, nx * nz, ny * nz, nx * dist, ny * dist, nz * dist, dist * dist, np.ones_like(nx)], axis=1)
-    coeff *= np.sqrt(length)[:, None]
+    weight = np.sqrt(length)
+    coeff = np.empty((11, faces.shape[0]))
+    for k, (u, v) in enumerate(((nx, nx), (ny, ny), (nz, nz), (nx, ny), (nx, nz), (ny, nz), (nx, dist), (ny, dist), (nz, dist), (dist, dist))):
+        np.multiply(u, v, out=coeff[k])
+    coeff[:10] *= weight
+    coeff[10] = weight  # 1 * w
+    coeff = np.repeat(coeff, 3, axis=1)
     corner = faces.reshape(-1)
-    quadric = np.stack([np.bincount(corner, weights=np.repeat(coeff[:, k], 3), minlength=m) for k in range(coeff.shape[1])], axis=1)
+    quadric = np.empty((m, 11))
+    for k in range(11):
+        quadric[:, k] = np.bincount(corner, weights=coeff[k], minlength=m)
     # Subtree sums of the collapse forest, deepest vertices first; and each vertex's survivor.
     parent = np.asarray(collapse_parent, dtype=np.int64)
     depth = np.zeros(m, dtype=np.int64)
@@ -271,9 +300,16 @@ def edge_length_limit(points: np.ndarray, faces: np.ndarray) -> float:
     """
     if faces.shape[0] == 0:
         return 0.0
+    return float(np.sqrt(np.max(edge_length_terms(points, faces))))
+
+
+def edge_length_terms(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per triangle, max(shortest edge^2, longest edge^2 / 4): `edge_length_limit` is the root
+    of the largest."""
     c = points[faces]
-    e = np.stack([((c[:, i] - c[:, (i + 1) % 3]) ** 2).sum(axis=1) for i in range(3)], axis=1)
-    return float(np.sqrt(np.max(np.maximum(e.min(axis=1), e.max(axis=1) / 4.0))))
+    d = c - c[:, [1, 2, 0]]  # d[:, i] = corner i - corner i + 1
+    e = (d**2).sum(axis=2)
+    return np.maximum(e.min(axis=1), e.max(axis=1) / 4.0)
 
 
 # Extra triangles tried per point when bounding the deviation (nearest by centroid).
