@@ -64,6 +64,7 @@ INVARIANTS = {
     "cluster_ranges": "cluster ids: in-table ranges and free runs tile the id space",
     "clas": "the CLAS buffer's invariants (docs/design.md)",
     "budgets": "the frame served, transferred and stored within its budgets",
+    "coarse_to_fine": "load_order coarse_to_fine: every group an applied task loads has all its DAG parents resident",
 }
 
 # The invariants `invariant_bits` checks on the device, one bit each.
@@ -72,7 +73,7 @@ INVARIANT_BITS = {
     for k, name in enumerate((
         "frame", "address_range", "address_table", "resident_table", "resident_ids_unique", "active_list",
         "persistent_resident", "resident_count", "age_range", "level", "host_ids", "free_list", "groups_used",
-        "clusters_used", "task_queue", "adaptive", "budgets",
+        "clusters_used", "task_queue", "adaptive", "budgets", "coarse_to_fine",
     ))
 }  # fmt: skip
 
@@ -266,6 +267,9 @@ def check_invariants(scene, carry, tables, static, budgets, last: dict | None) -
         ok = ok and last["transfer_bytes"] <= int(budgets.transfer_units) * UNIT_BYTES
         ok = ok and last["geometry_bytes"] <= int(budgets.geometry_units) * UNIT_BYTES
         need(ok, "budgets", "more loads or unloads served, bytes transferred or stored than the frame's budgets")
+        if "orphan_loads" in last:  # load_order "coarse_to_fine" (runtime.policies.orphan_loads)
+            need(last["orphan_loads"] == 0, "coarse_to_fine",
+                 f"{last['orphan_loads']} groups loaded in the last frame before all their DAG parents were resident")  # fmt: skip
 
     if broken:
         raise StreamingError("invariant broken: " + "; ".join(f"{k}: {m}" for k, m in broken))
@@ -378,4 +382,5 @@ def invariant_bits(carry, tables, static, budgets, stats) -> jax.Array:
     over = (stats["loads_served"] > budgets.loads_per_frame) | (stats["unloads_served"] > budgets.unloads_per_frame)
     over = over | (stats["transfer_units"] > budgets.transfer_units) | (stats["geometry_units"] > budgets.geometry_units)
     bits["budgets"] = over
+    bits["coarse_to_fine"] = stats["orphan_loads"] != 0 if "orphan_loads" in stats else jnp.bool_(False)
     return sum(jnp.where(bits[name], i32(v), i32(0)) for name, v in INVARIANT_BITS.items())

@@ -481,6 +481,7 @@ def host_begin(
     cluster_budget = jnp.where(budgets.resident_clusters < 0, jnp.iinfo(jnp.int32).max, budgets.resident_clusters)
     cluster_budget = jnp.minimum(cluster_budget, static.max_clusters)
 
+    parents = tables.group_parents  # None unless load_order is "coarse_to_fine"
     room0 = _clas_room(host.clas, req, pending_loads, pending_worst, static) if cs is not None else i32(0)
     reserved0 = host.clas.reserved_blocks if cs is not None else i32(0)
 
@@ -510,6 +511,11 @@ def host_begin(
         units = tables.group_units[g]
         ncl = tables.group_clusters[g]
         active = ~stop & (n < budgets.loads_per_frame) & ~in_tab[g]
+        if parents is not None:  # load_order "coarse_to_fine": a load waits for its DAG parents
+            p = parents[g]
+            ready = jnp.all((p < 0) | in_tab[jnp.maximum(p, 0)])
+            fails = fails.at[5].add((active & ~ready).astype(i32))
+            active = active & ready
         ok_t = transfer + units <= budgets.transfer_units
         sum_s = stor + units <= budgets.geometry_units  # the exact sum ("sum"; the ideal of "blocks")
         count_c = clusters + ncl <= cluster_budget  # the cluster count ("count"; the ideal of "ranges")
@@ -575,7 +581,7 @@ def host_begin(
 
     zeros_l = jnp.zeros(static.max_loads, i32)
     c = (in_table, host.host_rid, i32(0), storage, host.groups_used, host.clusters_used, i32(0),
-         budgets.loads_per_frame <= 0, jnp.zeros(5, i32), jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0,
+         budgets.loads_per_frame <= 0, jnp.zeros(6, i32), jnp.zeros(5, i32), zeros_l, zeros_l, i32(0), room0,
          reserved0, i32(0), st, rs, jnp.zeros(3, i32))  # fmt: skip
     (in_table, host_rid, transfer, storage, groups, clusters, n_load, _, fails, sample, l_group, l_rid, l_worst, _,
      reserved, grew, st, rs, ideal) = jax.lax.fori_loop(0, nl, load_one, c)  # fmt: skip
@@ -751,6 +757,8 @@ def host_begin(
         "pending_loads": pending,
         "pixel_error": pixel_error,
     }
+    if parents is not None:
+        stats["loads_waiting_parents"] = fails[5]
     if cs is not None:
         stats["load_fail_clas"] = fails[4]
         stats["could_not_allocate_clas"] = sample[3]

@@ -29,6 +29,7 @@ from ..runtime.streaming import (
     init_state,
     scene_tables,
 )
+from ..runtime.policies import transient_pass
 from ..runtime.traversal import SceneShape, Workspace, make_workspace
 from ..runtime.types import ERROR_BITS, View, pytree_dataclass
 from ..scene.camera import Camera
@@ -71,7 +72,11 @@ class FrameInputs:
     With culling on (else None): `frustum` (6, 4), the planes to cull against, those of the
     previous frame's camera (the first frame: its own), as the sample culls with last frame's
     view-projection; and, when ray tracing, `culled_error_scale` (), the error scale of
-    out-of-view instances."""
+    out-of-view instances.
+
+    With load_order "prefetch" (else None): `ahead_eye`, `ahead_pixel_scale`, `ahead_near` and,
+    with culling, `ahead_frustum`: the camera `prefetch_frames` ahead on the path (the last
+    camera near the path's end), culled against its own frustum."""
 
     eye: jax.Array
     pixel_scale: jax.Array
@@ -80,12 +85,20 @@ class FrameInputs:
     zero: jax.Array
     frustum: "jax.Array | None" = None
     culled_error_scale: "jax.Array | None" = None
+    ahead_eye: "jax.Array | None" = None
+    ahead_pixel_scale: "jax.Array | None" = None
+    ahead_near: "jax.Array | None" = None
+    ahead_frustum: "jax.Array | None" = None
 
 
-def camera_inputs(camera, pixel_error=1.0, config: StreamingConfig | None = None, cull_camera=None) -> FrameInputs:
+def camera_inputs(camera, pixel_error=1.0, config: StreamingConfig | None = None, cull_camera=None,
+                  ahead=None) -> FrameInputs:  # fmt: skip
     """One camera's FrameInputs with NumPy leaves (a jitted call takes them without extra
-    dispatches). With a culling `config`, the frustum of `cull_camera` (default `camera`)."""
+    dispatches). With a culling `config`, the frustum of `cull_camera` (default `camera`).
+    With a prefetching `config`, the view of the camera `ahead` (default `camera`)."""
     mode = "off" if config is None else config.culling_mode
+    prefetch = config is not None and config.load_order == "prefetch"
+    ahead = ahead or camera
     return FrameInputs(
         eye=np.asarray(camera.position, np.float32),
         pixel_scale=np.float32(camera.threshold(1.0)),
@@ -94,6 +107,10 @@ def camera_inputs(camera, pixel_error=1.0, config: StreamingConfig | None = None
         zero=np.int32(0),
         frustum=None if mode == "off" else (cull_camera or camera).frustum_planes().astype(np.float32),
         culled_error_scale=np.float32(config.culled_error_scale) if mode == "error_scale" else None,
+        ahead_eye=np.asarray(ahead.position, np.float32) if prefetch else None,
+        ahead_pixel_scale=np.float32(ahead.threshold(1.0)) if prefetch else None,
+        ahead_near=np.float32(ahead.near) if prefetch else None,
+        ahead_frustum=ahead.frustum_planes().astype(np.float32) if prefetch and mode != "off" else None,
     )
 
 
@@ -121,7 +138,9 @@ def frame_inputs(cameras, pixel_error=1.0, config: StreamingConfig | None = None
     if not cams:  # an empty replay: empty leaves of the right shapes
         probe = camera_inputs(_PROBE_CAMERA, 1.0, config)
         return jax.tree_util.tree_map(lambda x: jnp.zeros((0,) + np.shape(x), np.asarray(x).dtype), probe)
-    rows = [camera_inputs(c, p, config, cams[max(f - 1, 0)]) for f, (c, p) in enumerate(zip(cams, pe))]
+    k = config.prefetch_frames if config is not None and config.load_order == "prefetch" else 0
+    rows = [camera_inputs(c, p, config, cams[max(f - 1, 0)], cams[min(f + k, len(cams) - 1)])
+            for f, (c, p) in enumerate(zip(cams, pe))]  # fmt: skip
     return jax.tree_util.tree_map(lambda *x: jnp.asarray(np.stack(x)), *rows)
 
 
@@ -149,9 +168,24 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         frustum=inp.frustum,
         culled_error_scale=inp.culled_error_scale,
     )
-    state, work, request, result, clas_stats = device_frame(
-        scene, tables, carry.state, carry.work, task, view, budgets, static, shape
+    ahead = None
+    if static.load_order == "prefetch":
+        ahead = dataclasses.replace(
+            view,
+            eye=inp.ahead_eye,
+            threshold=exact_product(inp.ahead_pixel_scale, carry.host.pixel_error, zero),
+            near=inp.ahead_near,
+            pixel_scale=inp.ahead_pixel_scale,
+            frustum=inp.ahead_frustum,
+        )
+    state, work, request, result, clas_stats, policy_stats = device_frame(
+        scene, tables, carry.state, carry.work, task, view, budgets, static, shape, ahead
     )
+    if static.transients:
+        transient, t_stats = transient_pass(scene, view, work, result, state.transient, static.runtime, shape,
+                                            static.culling)  # fmt: skip
+        state = dataclasses.replace(state, transient=transient)
+        policy_stats = dict(policy_stats, **t_stats)
     slot = request.frame % static.request_ring
     requests = jax.tree_util.tree_map(lambda ring, x: ring.at[slot].set(x), carry.host.requests, request)
     host = dataclasses.replace(carry.host, requests=requests)
@@ -167,7 +201,7 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
         error_bits=request.error_bits,
         load_list_overflow=(request.load_count > static.max_loads).astype(jnp.int32),
         request_candidates_overflow=(request.load_count > static.max_request_candidates).astype(jnp.int32)
-        if static.request_order == "chunks"
+        if static.max_request_candidates
         else jnp.int32(0),
         unload_list_overflow=(request.unload_count > static.max_unloads).astype(jnp.int32),
         resident_groups=jnp.sum(rg >= 0, dtype=jnp.int32),
@@ -184,6 +218,7 @@ def device_step(scene, tables, carry: Carry, task, inp: FrameInputs, budgets, hs
     )
     if clas_stats is not None:
         stats.update(_clas_stats(state.clas, clas_stats, static.clas))
+    stats.update(policy_stats)
     return Carry(state=state, work=work, host=host), stats
 
 
@@ -325,10 +360,13 @@ class Streamer:
     def host(self) -> HostState:
         return self.carry.host
 
-    def step(self, camera, pixel_error: float = 1.0) -> dict:
+    def step(self, camera, pixel_error: float = 1.0, ahead=None) -> dict:
+        """One frame. `ahead` (load_order "prefetch"): the camera `prefetch_frames` ahead on
+        the path, whose missing groups are requested after the frame's own (default `camera`
+        itself: without a known path nothing is prefetched beyond the frame's view)."""
         _check_frames(1, self.static, self._frame)
         check_pixel_error(pixel_error)
-        inp = camera_inputs(camera, pixel_error, self.config, self._last_camera or camera)
+        inp = camera_inputs(camera, pixel_error, self.config, self._last_camera or camera, ahead)
         self._last_camera = camera
         carry, task, hstats = self._host(self.carry, self.tables, self.budgets, inp, static=self.static)
         self._last_task = task
@@ -347,8 +385,12 @@ class Streamer:
         return stats
 
     def run(self, cameras, pixel_error: float = 1.0) -> dict:
-        for cam in cameras:
-            self.step(cam, pixel_error)
+        """Step through a camera path (with load_order "prefetch", each frame prefetches the
+        path's camera `prefetch_frames` ahead, as `replay` does)."""
+        cameras = list(cameras)
+        k = self.static.prefetch_frames
+        for f, cam in enumerate(cameras):
+            self.step(cam, pixel_error, cameras[min(f + k, len(cameras) - 1)] if k else None)
         return self.history
 
     @property

@@ -153,6 +153,8 @@ STOP_BELOW_CLUSTERS = 8  # a failing load of a group with fewer clusters stops t
 TASK_SLOTS = 3  # the sample's STREAMING_MAX_ACTIVE_TASKS: slots per task kind (request, storage, update)
 CHUNK_ITEMS = 32  # node items a warp of the sample's persistent traversal takes at once
 M32 = 0xFFFFFFFF
+LOAD_ORDERS = ("traversal", "error", "coarse_to_fine", "prefetch")
+TRANSIENT_STATS_KEYS = ("pops", "ideal_rendered_clusters", "cut_missing_clusters", "cut_extra_clusters")
 
 # The traversal's bits (as jaxstream.runtime.types.ERROR_BITS) and the request lists' overflows.
 STREAMING_ERROR_BITS = {
@@ -402,6 +404,9 @@ class ReferenceStreamer:
         storage_model="blocks",
         cluster_ids="ranges",
         persistent="root",
+        load_order="traversal",
+        prefetch_frames=4,
+        transients=False,
     ):
         from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
 
@@ -422,6 +427,12 @@ class ReferenceStreamer:
         if request_order not in ("chunks", "bfs"):
             raise ValueError(f"ReferenceStreamer: request_order must be 'chunks' or 'bfs', got {request_order!r}")
         self.task_model, self.request_order = task_model, request_order
+        if load_order not in LOAD_ORDERS:
+            raise ValueError(f"ReferenceStreamer: load_order must be one of {LOAD_ORDERS}, got {load_order!r}")
+        self.load_order = load_order
+        self.prefetch_frames = _check_int("prefetch_frames", prefetch_frames, 1)
+        self.transients = bool(transients)
+        self._last_rendered, self._last_changed, self._frames_seen = set(), set(), 0
         self.max_request_candidates = _check_int("max_request_candidates", max_request_candidates, self.max_loads)
         self.max_traversal_items = _check_int("max_traversal_items", max_traversal_items, 1)
         self.max_render_clusters = _check_int("max_render_clusters", max_render_clusters, 1)
@@ -475,6 +486,15 @@ class ReferenceStreamer:
             first, count = int(a.group_link[g, 0]), int(a.group_link[g, 1])
             self.group_triangles[g] = sum(int(t) for t in a.cluster_link[first : first + count, 1])
         assert self.group_units.size == G
+        # DAG parents (load_order "coarse_to_fine"): the groups holding the clusters each
+        # group's simplification produced, found cluster by cluster.
+        self.parents = [set() for _ in range(G)]
+        for g in range(G):
+            first, count = int(a.group_link[g, 0]), int(a.group_link[g, 1])
+            for c in range(first, first + count):
+                k = int(a.cluster_link[c, 0])
+                if k >= 0:
+                    self.parents[k].add(g)
         self.num_persistent = P = int(self.group_persistent.sum())
         self.persistent_clusters = Pc = int(self.group_clusters[self.group_persistent].sum())
         self.R = R = max(self.max_groups, P)
@@ -590,8 +610,10 @@ class ReferenceStreamer:
         return min(self.resident_clusters, self.CS)
 
     # ------------------------------------------------------------------ one frame
-    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01, frustum=None) -> dict:
-        """One frame. `frustum`: this step's camera planes (6, 4), required with culling."""
+    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01, frustum=None, ahead=None) -> dict:
+        """One frame. `frustum`: this step's camera planes (6, 4), required with culling.
+        `ahead` (load_order "prefetch"): (eye, pixel_scale, near, frustum) of the camera
+        `prefetch_frames` ahead on the path; default this step's own."""
         f = self.frame
         planes = None
         if self.culling:
@@ -608,6 +630,9 @@ class ReferenceStreamer:
         # 2. update_scene.
         if self.applied_task is not None:
             self._update_scene(self.applied_task)
+        if self.load_order == "coarse_to_fine":  # loads now resident whose parents are not
+            loads = self.applied_task.loads if self.applied_task is not None else []
+            stats["orphan_loads"] = sum(any(self.address[p] < 0 for p in self.parents[g]) for g, _ in loads)
         stats["resident_groups"] = int(np.count_nonzero(self.resident_group >= 0))
         occupied = self.resident_group[self.resident_group >= 0]
         stats["resident_clusters"] = int(self.group_clusters[occupied].sum())
@@ -623,6 +648,13 @@ class ReferenceStreamer:
         pixel = f32(pixel_scale)
         threshold = f32(pixel * self.pixel_error)
         bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats, planes)
+        if self.load_order == "prefetch":
+            a_eye, a_pixel, a_near, a_planes = ahead if ahead is not None else (eye, pixel_scale, near, frustum)
+            a_planes = np.asarray(a_planes, dtype=f32).reshape(6, 4) if self.culling else None
+            self._prefetch(f, np.asarray(a_eye, dtype=f32).reshape(3), f32(f32(a_pixel) * self.pixel_error),
+                           f32(near if a_near is None else a_near), a_planes)  # fmt: skip
+        if self.transients:
+            self._transients(np.asarray(eye, dtype=f32).reshape(3), threshold, f32(near), planes, stats)
 
         # 4. agefilter_groups.
         unloads, unload_count = [], 0
@@ -646,7 +678,7 @@ class ReferenceStreamer:
 
         # 5. End: the request of frame f.
         stats["load_list_overflow"] = int(self.load_count > self.max_loads)
-        if self.request_order == "chunks":
+        if self.request_order == "chunks" or self.load_order in ("error", "coarse_to_fine"):
             stats["request_candidates_overflow"] = int(self.load_count > self.max_request_candidates)
         stats["unload_list_overflow"] = int(unload_count > self.max_unloads)
         self.unload_list = np.array(unloads, dtype=np.int32)
@@ -663,6 +695,10 @@ class ReferenceStreamer:
 
     def _stats_keys(self) -> tuple:
         keys = STATS_KEYS + (CLAS_STATS_KEYS if self.ray_tracing else ())
+        if self.load_order == "coarse_to_fine":
+            keys = keys + ("orphan_loads", "loads_waiting_parents")
+        if self.transients:
+            keys = keys + TRANSIENT_STATS_KEYS
         return keys + (BLOCK_STATS_KEYS if self.storage is not None else ()) + (
             RANGE_STATS_KEYS if self.cluster_pool else ())
 
@@ -948,10 +984,15 @@ class ReferenceStreamer:
         if pool is not None:
             counts["clusters_refused_ideal_fits"] = counts["refused_ideal_fits"] = 0
         entries = request.loads[: min(request.load_count, self.max_loads)]
+        if self.load_order == "coarse_to_fine":
+            counts["loads_waiting_parents"] = 0
         for k, g in enumerate(entries):
             if len(task.loads) >= self.loads_per_frame:
                 break
             if self.in_table[g]:
+                continue
+            if self.load_order == "coarse_to_fine" and not all(self.in_table[p] for p in self.parents[g]):
+                counts["loads_waiting_parents"] += 1  # waits until its parents are loaded or loading
                 continue
             g = int(g)
             units, n = int(self.group_units[g]), int(self.group_clusters[g])
@@ -1082,9 +1123,10 @@ class ReferenceStreamer:
                 node_items.append((i, int(a.geometry_root[a.instance_geometry[i]]), 0))
             n_write += 1
         group_items, g_count = [], 0
-        chunks = self.request_order == "chunks"
+        sorted_order = self.load_order in ("error", "coarse_to_fine")
+        chunks = self.request_order == "chunks" and not sorted_order
         loads, load_count = [], 0  # "chunks": the candidates (group, item depth, item position)
-        list_cap = self.max_request_candidates if chunks else self.max_loads
+        list_cap = self.max_request_candidates if chunks or sorted_order else self.max_loads
         read = 0
         while read < min(n_write, cap):
             i, n, depth = node_items[read]
@@ -1112,7 +1154,13 @@ class ReferenceStreamer:
                 elif self.address[g] != requested:  # not resident: requested once per frame
                     self.address[g] = requested
                     if load_count < list_cap:
-                        loads.append((g, depth, q) if chunks else g)
+                        if sorted_order:  # the leaf test's projected error, in float32
+                            with np.errstate(over="ignore"):
+                                err = min(f32(m[j, 4] * s), FLT_MAX)
+                            dist = _metric_distance(m[j : j + 1, :4], eye, w, s, near)[0]
+                            loads.append((g, f32(err / dist)))
+                        else:
+                            loads.append((g, depth, q) if chunks else g)
                     load_count += 1
         if chunks:
             # The sample's warps take 32-item chunks of the FIFO in an order of their own: here
@@ -1120,6 +1168,10 @@ class ReferenceStreamer:
             # traversal order (a stable sort).
             loads.sort(key=lambda c: (c[1], _chunk_hash(f, c[2] // CHUNK_ITEMS)))
             loads = [g for g, _, _ in loads[: self.max_loads]]
+        elif self.load_order == "error":  # largest projected error first, ties in traversal order
+            loads = [g for g, _ in sorted(loads, key=lambda c: -c[1])[: self.max_loads]]
+        elif self.load_order == "coarse_to_fine":  # coarsest level first, ties in traversal order
+            loads = [g for g, _ in sorted(loads, key=lambda c: -int(self.group_level[c[0]]))[: self.max_loads]]
 
         # Traversed groups: their clusters, in group-list order then cluster order.
         gm, gl, cl = a.group_metric, a.group_link, a.cluster_link
@@ -1180,6 +1232,87 @@ class ReferenceStreamer:
         if r_count > rcap:
             bits |= STREAMING_ERROR_BITS["render_overflow"]
         return bits
+
+    def _prefetch(self, f, eye, threshold, near, planes) -> None:
+        """load_order "prefetch": the node walk of `_traverse` at the view ahead, for its
+        requests only: passing resident leaves get their age reset, missing ones not yet
+        requested this frame are requested (marked) and appended, in traversal order, after
+        the frame's own list (kept to its first max_loads), up to max_loads; the counter adds
+        them all."""
+        a = self.arrays
+        cap = self.max_traversal_items
+        nm, nl = a.node_metric, a.node_link
+        requested = -(f + 2)
+        drop = planes is not None and not self.ray_tracing
+        inst_es = [f32(1.0)] * self.num_instances
+        inst_out = [False] * self.num_instances
+        if planes is not None:
+            for i in range(self.num_instances):
+                root = int(a.geometry_root[a.instance_geometry[i]])
+                w, s = a.instance_transform[i], a.instance_scale[i]
+                inst_out[i] = not bool(sphere_in_frustum(nm[root : root + 1, :4], w, s, planes)[0])
+                if inst_out[i] and self.ray_tracing:
+                    inst_es[i] = self.culled_error_scale
+        items, n_write = [], 0
+        for i in range(self.num_instances):
+            if drop and inst_out[i]:
+                continue
+            if n_write < cap:
+                items.append((i, int(a.geometry_root[a.instance_geometry[i]])))
+            n_write += 1
+        loads = [int(g) for g in self.load_list[: self.max_loads]]
+        extra, read = 0, 0
+        while read < min(n_write, cap):
+            i, n = items[read]
+            read += 1
+            first, count = int(nl[n, 0]), int(nl[n, 1])
+            w, s = a.instance_transform[i], a.instance_scale[i]
+            m = nm[first : first + count]
+            passes = coarse_enough(m[:, :4], m[:, 4], eye, w, s, threshold, near, inst_es[i])
+            if drop:
+                passes = passes & sphere_in_frustum(m[:, :4], w, s, planes)
+            for j in range(count):
+                if not passes[j]:
+                    continue
+                child = first + j
+                g = int(nl[child, 2])
+                if g < 0:
+                    if n_write < cap:
+                        items.append((i, child))
+                    n_write += 1
+                elif self.address[g] >= 0:
+                    self.resident_age[self.address[g]] = 0
+                elif self.address[g] != requested:
+                    self.address[g] = requested
+                    if len(loads) < self.max_loads:
+                        loads.append(g)
+                    extra += 1
+        self.load_list = np.array(loads, dtype=np.int32)
+        self.load_count += extra
+
+    def _transients(self, eye, threshold, near, planes, stats) -> None:
+        """transients: pops (a cluster whose rendering changed in this frame and the one
+        before, from the third frame on) and the distance to the ideal cut, the all-resident
+        selection at the same view (`reference.traversal.traverse_vectorized`). Clusters are
+        global ids, rendered by any instance."""
+        from .traversal import traverse_vectorized
+
+        shown = {int(c) for c in self.render_cluster}
+        changed = shown ^ self._last_rendered
+        stats["pops"] = len(changed & self._last_changed) if self._frames_seen >= 2 else 0
+        self._last_rendered, self._last_changed = shown, changed
+        self._frames_seen += 1
+        arrays = self.arrays
+        if planes is not None and not self.ray_tracing:
+            from dataclasses import replace
+
+            arrays = replace(arrays, cluster_sphere=self.cluster_sphere)
+        inst, cl = traverse_vectorized(arrays, eye, threshold, near, frustum=planes, ray_tracing=self.ray_tracing,
+                                       culled_error_scale=self.culled_error_scale)  # fmt: skip
+        ideal = {int(c) for c in cl[: self.max_render_clusters]}
+        stats["ideal_rendered_clusters"] = int(cl.size)
+        stats["cut_missing_clusters"] = len(ideal - shown)
+        stats["cut_extra_clusters"] = len(shown - ideal)
 
     # ------------------------------------------------------------------ invariants
     def check(self) -> None:

@@ -33,6 +33,7 @@ from .clas import (
     device_clas_tables,
     init_clas,
 )
+from .policies import LOAD_ORDERS, SORTED_ORDERS, group_parents, init_transients, order_candidates, orphan_loads, prefetch_requests
 from .traversal import RequestOrder, Residency, SceneShape, Workspace, _append, traversal_run
 from .types import (
     ERROR_BITS,
@@ -141,7 +142,13 @@ class StreamingConfig:
     max_tasks: int = 3  # task_model "queue": update tasks in flight (queued, not yet applied); the sample keeps 3
     task_model: str = "slots"  # "slots": the sample's 3 task slots per kind and its clock; "queue": a FIFO
     request_order: str = "chunks"  # load list order: "chunks" (the sample's warp chunks, modelled) or "bfs"
-    max_request_candidates: int = 4096  # "chunks": distinct requests per frame that take part in the order
+    max_request_candidates: int = 4096  # "chunks", "error", "coarse_to_fine": distinct requests per frame that take part in the order
+    # Load policies (docs/streaming_model.md, "Load policies"; runtime.policies): "traversal" (the
+    # request order's list, the sample's), "error", "coarse_to_fine" or "prefetch" (the view
+    # `prefetch_frames` ahead on the camera path requested after the frame's own).
+    load_order: str = "traversal"
+    prefetch_frames: int = 4
+    transients: bool = False  # per-frame pops and distance to the ideal cut (a second traversal)
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
     ray_tracing: bool = False  # simulate CLAS memory (docs/design.md); off: no CLAS state or pass exists
     clas_scheme: str = "allocator"  # "allocator" (persistent bitmap allocator) or "compaction"
@@ -188,6 +195,12 @@ class StreamingConfig:
             )
         if self.request_order not in REQUEST_ORDERS:
             raise ValueError(f"StreamingConfig: request_order must be one of {REQUEST_ORDERS}, got {self.request_order!r}")
+        if self.load_order not in LOAD_ORDERS:
+            raise ValueError(f"StreamingConfig: load_order must be one of {LOAD_ORDERS}, got {self.load_order!r}")
+        if isinstance(self.prefetch_frames, bool) or not isinstance(self.prefetch_frames, int) or self.prefetch_frames < 1:
+            raise ValueError(f"StreamingConfig: prefetch_frames must be an int >= 1, got {self.prefetch_frames!r}")
+        if not isinstance(self.transients, bool):
+            raise ValueError(f"StreamingConfig: transients must be True or False, got {self.transients!r}")
         if self.max_request_candidates < self.max_loads:
             raise ValueError(
                 f"StreamingConfig: max_request_candidates ({self.max_request_candidates}) must be at least "
@@ -271,7 +284,10 @@ class StreamingConfig:
             max_tasks=TASK_SLOTS if self.task_model == "slots" else self.max_tasks,
             task_model=self.task_model,
             request_order=self.request_order,
-            max_request_candidates=self.max_request_candidates if self.request_order == "chunks" else 0,
+            max_request_candidates=self.max_request_candidates if self.uses_candidates else 0,
+            load_order=self.load_order,
+            prefetch_frames=self.prefetch_frames if self.load_order == "prefetch" else 0,
+            transients=self.transients,
             runtime=self.runtime.resolved(),
             clas=clas,
             culling=self.culling_mode,
@@ -281,6 +297,11 @@ class StreamingConfig:
             storage_regions=regions,
             cluster_runs=runs,
         )
+
+    @property
+    def uses_candidates(self) -> bool:
+        """Whether the frame's requests go through the candidate list (a sorted order)."""
+        return self.load_order in SORTED_ORDERS or self.request_order == "chunks"
 
     @property
     def culling_mode(self) -> str:
@@ -324,7 +345,10 @@ class StreamingStatic:
     cluster_runs: int = 0  # "ranges": free-run slots (a bound likewise)
     task_model: str = "queue"  # TASK_MODELS (the defaults here keep the earlier rules; see StreamingConfig)
     request_order: str = "bfs"  # REQUEST_ORDERS
-    max_request_candidates: int = 0  # 0 unless request_order is "chunks"
+    max_request_candidates: int = 0  # 0 unless the requests are ordered through candidates
+    load_order: str = "traversal"  # runtime.policies.LOAD_ORDERS
+    prefetch_frames: int = 0  # 0 unless load_order is "prefetch"
+    transients: bool = False
 
     @property
     def request_ring(self) -> int:
@@ -387,6 +411,8 @@ class SceneTables:
                        may have (see `group_size`); the default cluster-slot capacity is
                        max_groups times this
       node_depth       (N,) int32  depth of each node below its root (request_order "chunks"), or None
+      group_parents    (G, P) int32 each group's DAG parents, -1 padded (load_order
+                       "coarse_to_fine", `policies.group_parents`), or None
     """
 
     group_units: jax.Array
@@ -397,6 +423,7 @@ class SceneTables:
     clas: object = None
     group_size: object = None
     node_depth: object = None
+    group_parents: object = None
 
 
 def group_size(tables: "SceneTables | None") -> int:
@@ -425,8 +452,11 @@ def scene_tables(scene, to_device: bool = True, config: "StreamingConfig | None"
     )
     if config is not None and config.ray_tracing:
         arrays["clas"] = clas_tables(scene, config.clas_model, config.clas_unit_shift)
-    if (config or StreamingConfig()).request_order == "chunks":
+    config_ = config or StreamingConfig()
+    if config_.request_order == "chunks" and config_.load_order not in SORTED_ORDERS:
         arrays["node_depth"] = node_depths(scene)
+    if config_.load_order == "coarse_to_fine":
+        arrays["group_parents"] = group_parents(scene)
     tables = SceneTables(**arrays)
     return device_tables(tables) if to_device else tables
 
@@ -461,6 +491,7 @@ def device_tables(tables: SceneTables) -> SceneTables:
         group_persistent=jnp.asarray(tables.group_persistent),
         clas=None if tables.clas is None else device_clas_tables(tables.clas),
         node_depth=None if tables.node_depth is None else jnp.asarray(tables.node_depth),
+        group_parents=None if tables.group_parents is None else jnp.asarray(tables.group_parents),
     )
 
 
@@ -478,6 +509,7 @@ class StreamingState:
       active_count         ()   int32
       frame                ()   int32
       clas                 ClasState (ray tracing) or None
+      transient            policies.TransientState (transients) or None
     Cluster slots are implicit: resident id r owns [r * S, r * S + clusters) with S the most
     clusters of any group, so each group's slots are contiguous and never move.
     """
@@ -492,6 +524,7 @@ class StreamingState:
     active_count: jax.Array
     frame: jax.Array
     clas: object = None
+    transient: object = None
 
 
 @pytree_dataclass
@@ -547,6 +580,7 @@ def init_state(tables: SceneTables, static: StreamingStatic) -> StreamingState:
         active_count=j(np.int32(0)),
         frame=j(np.int32(0)),
         clas=None if static.clas is None else init_clas(tables, static.clas, R),
+        transient=init_transients(int(np.asarray(tables.group_clusters).sum())) if static.transients else None,
     )
 
 
@@ -619,11 +653,13 @@ def device_frame(
     budgets: StreamingBudgets,
     static: StreamingStatic,
     shape: SceneShape,
+    ahead: View | None = None,
 ):
     """One frame on the device (docs/streaming_model.md steps 2-7): update, CLAS work, traversal, age
-    filter, CLAS work, request.
+    filter, CLAS work, request. `ahead`: load_order "prefetch", the view `prefetch_frames` ahead.
 
-    Returns (state, workspace, request, traversal result, CLAS stats (None without ray tracing))."""
+    Returns (state, workspace, request, traversal result, CLAS stats (None without ray tracing),
+    policy stats (a dict, empty unless a load policy adds one))."""
     resident_group_before = state.resident_group
     state = update_scene(state, task, tables)
     clas_carry = clas_stats = None
@@ -641,14 +677,24 @@ def device_frame(
         load_count=jnp.int32(0),
         frame=state.frame,
         order=None
-        if static.request_order != "chunks"
+        if not static.max_request_candidates
         else RequestOrder(
             node_depth=tables.node_depth,
             group=jnp.zeros(static.max_request_candidates, jnp.int32),
             item=jnp.zeros(static.max_request_candidates, jnp.int32),
+            key=jnp.zeros(static.max_request_candidates, jnp.float32) if static.load_order in SORTED_ORDERS else None,
         ),
     )
     result, work, residency = traversal_run(scene, view, work, static.runtime, shape, residency, static.culling)
+    policy_stats = {}
+    if static.load_order in SORTED_ORDERS:  # runtime.policies: the candidates sorted by the policy's key
+        loads = order_candidates(residency.order, residency.load_count, tables.group_level, static.load_order,
+                                 static.max_loads)  # fmt: skip
+        residency = dataclasses.replace(residency, load_list=loads)
+    if static.load_order == "coarse_to_fine":  # the invariant's count: loads applied without their parents
+        policy_stats["orphan_loads"] = orphan_loads(task.load_group, task.load_count, state.address, tables.group_parents)
+    if static.load_order == "prefetch":
+        residency = prefetch_requests(scene, ahead, work, static.runtime, shape, residency, static.culling)
     state = dataclasses.replace(
         state, address=residency.address, resident_age=residency.age, request_scratch=residency.scratch
     )
@@ -677,4 +723,4 @@ def device_frame(
         clas=clas_request,
     )
     state = dataclasses.replace(state, frame=state.frame + 1)
-    return state, work, request, result, clas_stats
+    return state, work, request, result, clas_stats, policy_stats

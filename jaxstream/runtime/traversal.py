@@ -116,11 +116,15 @@ class RequestOrder:
 
       node_depth  (N,) int32  depth of each node below its root
       group, item (Q,) int32  candidate requests (capacity Q = max_request_candidates)
+      key         (Q,) float32 or None: with a key buffer (the load orders of
+                  `runtime.policies`), each candidate's projected error is kept beside it and
+                  the traversal leaves the candidates unsorted (the caller orders them)
     """
 
     node_depth: jax.Array
     group: jax.Array
     item: jax.Array
+    key: jax.Array | None = None
 
 
 def chunk_hash(frame: jax.Array, chunk: jax.Array) -> jax.Array:
@@ -300,8 +304,15 @@ def traversal_run(
                 else:  # "chunks": every candidate with its item's FIFO position, ordered afterwards
                     item = jnp.broadcast_to((read + jnp.arange(K, dtype=i32))[:, None], (K, W))
                     cand = o.group.shape[0]
-                    (cg, ci), n_loads = _append((o.group, o.item), (group, item), first, res.load_count, cand)
-                    res = dataclasses.replace(res, order=dataclasses.replace(o, group=cg, item=ci))
+                    if o.key is None:
+                        (cg, ci), n_loads = _append((o.group, o.item), (group, item), first, res.load_count, cand)
+                        o = dataclasses.replace(o, group=cg, item=ci)
+                    else:  # the load orders' key: the leaf's projected error (runtime.policies)
+                        key = request_key(metric, eye, transform, scale, near, zero)
+                        (cg, ci, ck), n_loads = _append((o.group, o.item, o.key), (group, item, key), first,
+                                                        res.load_count, cand)  # fmt: skip
+                        o = dataclasses.replace(o, group=cg, item=ci, key=ck)
+                    res = dataclasses.replace(res, order=o)
                 res = dataclasses.replace(res, address=address, age=age, scratch=scratch, load_count=n_loads)
                 hit = hit & present
             (g_inst, g_grp), g_count = _append((g_inst, g_grp), (inst, group), hit, g_count, cap)
@@ -319,7 +330,7 @@ def traversal_run(
     if streaming:
         residency = carry[7]
         resident = residency.address >= 0
-        if residency.order is not None:
+        if residency.order is not None and residency.order.key is None:
             loads = _chunk_order(residency.order, residency.load_count, node_node, residency.frame, load_cap)
             residency = dataclasses.replace(residency, load_list=loads)
 
@@ -400,6 +411,15 @@ def traversal_run(
         ),
         new_work,
     ) + ((residency,) if streaming else ())
+
+
+def request_key(metric, eye, transform, scale, near, zero):
+    """The projected error of group-leaf tests (metric (..., 5): sphere and error), the key of
+    load_order "error": min(e * s, FLT_MAX) / distance in float32, both operands pinned so that
+    the division is the oracle's (docs/streaming_model.md, "Load policies")."""
+    err = jnp.minimum(metric[..., 4] * scale, FLT_MAX)
+    distance = metric_distance(metric[..., :4], eye, transform, scale, near, zero)
+    return _pin(err, zero) / _pin(distance, zero)
 
 
 def _halving_sum(x):
