@@ -5,7 +5,7 @@ only; names that need JAX (the runtime) load lazily on first use, so `import jax
 never imports JAX.
 """
 
-from .analysis import grid, summarize, table
+from .analysis import grid, summarize, table, transient_summary
 from .lod import LodAsset, LodConfig, build_lod, select_clusters
 from .scene import Camera, CameraPath, Scene, demo_path, demo_scene
 
@@ -47,6 +47,7 @@ __all__ = [
     "grid",
     "select_clusters",
     "summarize",
+    "transient_summary",
     "table",
     "__version__",
     *_LAZY,

@@ -39,7 +39,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["grid", "summarize", "settle_frames", "table", "SUMMARY_COLUMNS"]
+__all__ = ["grid", "summarize", "transient_summary", "settle_frames", "table", "SUMMARY_COLUMNS"]
 
 MIB = float(1 << 20)
 
@@ -148,6 +148,38 @@ def summarize(hist: Mapping, cuts: Sequence[int] = (), ms_per_frame: float | Non
         out["clas_mib_peak"] = float(np.max(hist["clas_allocated_bytes"])) / MIB
     if ms_per_frame is not None:
         out["ms_per_frame"] = float(ms_per_frame)
+    return out
+
+
+def transient_summary(hist: Mapping) -> dict:
+    """The transient figures of one replay (docs/streaming_model.md, "Load policies"):
+
+    - `holes`: forced clusters summed over the frames (cluster-frames of a coarser stand-in
+      for detail not resident), `frames_with_holes`;
+    - `error_frames_px`: the delivered error above target summed over the path, sum over
+      frames of max(0, delivered_error_max_px - pixel_error) (pixel-frames);
+    - with `StreamingConfig(transients=True)`: `pops` (clusters whose rendering changed two
+      frames in a row, summed), `regret_missing_mean` / `regret_extra_mean` (per frame, the
+      ideal cut's clusters not rendered / rendered clusters off the ideal cut, the ideal cut
+      being the all-resident selection at the same pixel error), `regret_missing_fraction`
+      (missing over the ideal cut's clusters, over the whole path)."""
+    forced = np.asarray(hist["forced_clusters"], np.int64)
+    excess = np.maximum(0.0, np.asarray(hist["delivered_error_max_px"], np.float64)
+                        - np.asarray(hist["pixel_error"], np.float64))  # fmt: skip
+    out = {
+        "holes": int(forced.sum()),
+        "frames_with_holes": int(np.count_nonzero(forced)),
+        "error_frames_px": float(excess.sum()),
+    }
+    if "pops" in hist:
+        missing = np.asarray(hist["cut_missing_clusters"], np.int64)
+        ideal = np.asarray(hist["ideal_rendered_clusters"], np.int64)
+        out.update(
+            pops=int(np.sum(hist["pops"])),
+            regret_missing_mean=float(missing.mean()),
+            regret_extra_mean=float(np.mean(hist["cut_extra_clusters"])),
+            regret_missing_fraction=float(missing.sum() / max(int(ideal.sum()), 1)),
+        )
     return out
 
 

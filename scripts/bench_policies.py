@@ -1,0 +1,345 @@
+"""Streaming policies against the sample's first-come order: which load order under a tight budget.
+
+    python scripts/bench_policies.py            # measure on the default JAX backend
+    python scripts/bench_policies.py --quick    # a short smoke run (the real mesh and (b), few frames)
+    python scripts/bench_policies.py --report   # only re-render docs/policies.md and its PNG
+
+Each run writes docs/policies_<backend>.json; the page docs/policies.md and
+docs/policies_error_frames.png are rendered from every such file present.
+
+Every policy (`StreamingConfig(load_order=...)`: "traversal", the sample's order and the
+default; "error"; "coarse_to_fine"; "prefetch") runs the same camera path of each scene (the
+flythrough of its bounds, with a camera cut halfway back to the first keyframe, as the
+accuracy benchmark's) under the same budgets: geometry memory at fractions of the scene's
+streamable bytes, and a bandwidth-limited case (ample memory, a transfer budget of a few
+groups a frame). The figures are `js.summarize`'s and `js.transient_summary`'s, with the
+transient accounting on (`transients=True`, which adds a second, all-resident traversal to
+every frame for the ideal cut). Each policy is one compiled replay whose budgets are traced,
+so every budget of a policy shares its compile. The time per frame is measured apart, with
+the accounting off, on one scene: the policies' replays at its tightest budget, timed in
+interleaved rounds in one process (medians).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import benchpage as bp  # noqa: E402
+import bench_accuracy as ba  # noqa: E402  (the scenes, their paths, streamable bytes)
+import jaxstream as js  # noqa: E402
+from jaxstream.host.streamer import _replay, _setup, finish_stats, frame_inputs  # noqa: E402
+from jaxstream.runtime.streaming import scene_tables  # noqa: E402
+
+POLICIES = ("traversal", "error", "coarse_to_fine", "prefetch")
+PREFETCH_FRAMES = 8
+FRACTIONS = (0.03, 0.06, 0.125, 0.25, 1.0)  # geometry budget: fractions of the streamable bytes
+BANDWIDTH_GROUPS = 4  # the bandwidth-limited case: transfer budget = this many median groups a frame
+PIXEL_ERROR = 1.0
+MIB = float(1 << 20)
+FIGURES = ("error_frames_px", "holes", "frames_with_holes", "pops", "regret_missing_mean", "regret_missing_fraction",
+           "settle_cut_frames_max", "loads_per_frame", "transfer_mib_per_frame", "resident_mib_peak")  # fmt: skip
+
+
+def config_of(policy: str, transients: bool = True):
+    return dataclasses.replace(ba.base_config(), load_order=policy, prefetch_frames=PREFETCH_FRAMES, transients=transients)
+
+
+def median_group_bytes(scene, config) -> int:
+    t = scene_tables(scene, to_device=False, config=config)
+    return int(np.median(t.group_units[~t.group_persistent])) * 16
+
+
+def budget_cases(scene) -> list[dict]:
+    cfg = ba.base_config()
+    total = ba.streamable_bytes(scene, cfg)
+    cases = [{"case": f"memory {f:g}", "fraction": f, "geometry_bytes": max(16, int(total * f))} for f in FRACTIONS]
+    cases.append({"case": f"bandwidth {BANDWIDTH_GROUPS} groups", "fraction": 1.0, "geometry_bytes": cfg.geometry_bytes,
+                  "transfer_bytes_per_frame": BANDWIDTH_GROUPS * median_group_bytes(scene, cfg)})  # fmt: skip
+    return cases
+
+
+def compiled_replay(scene, config, cams, budgets):
+    """`replay`'s compiled scan for (scene, config): a function of the budgets."""
+    s = _setup(scene, config, budgets)
+    inputs = frame_inputs(list(cams), PIXEL_ERROR, s.config)
+    call = _replay.lower(s.arrays, s.tables, s.carry, inputs, s.budgets, static=s.static, shape=s.shape).compile()
+
+    def run(b):
+        _, raw = call(s.arrays, s.tables, s.carry, inputs, b)
+        return finish_stats(__import__("jax").device_get(raw))
+
+    return run
+
+
+def measure_scene(key, scene, frames) -> dict:
+    path = ba.path_of(scene)
+    cams = path.cameras(frames)
+    cuts = path.cut_frames(frames)
+    cases = budget_cases(scene)
+    rows = []
+    for policy in POLICIES:
+        t = time.perf_counter()
+        cfg = config_of(policy)
+        run = compiled_replay(scene, cfg, cams, cfg.budgets())
+        compile_s = time.perf_counter() - t
+        for case in cases:
+            b = cfg.budgets(**{k: v for k, v in case.items() if k in ("geometry_bytes", "transfer_bytes_per_frame")})
+            h = run(b)
+            row = {"policy": policy, **case, "compile_s": compile_s}
+            row.update(js.summarize(h, cuts))
+            row.update(js.transient_summary(h))
+            row["load_failures"] = int(np.sum(h["load_failures"]))
+            row["loads_requested_mean"] = float(np.mean(h["loads_requested"]))
+            if "loads_waiting_parents" in h:
+                row["loads_waiting_parents"] = int(np.sum(h["loads_waiting_parents"]))
+            rows.append(row)
+        print(f"  {ba.SCENE_NAMES[key]} {policy}: {time.perf_counter() - t:.1f} s", flush=True)
+    return {"scene": ba.SCENE_NAMES[key], "key": key, "instances": scene.num_instances,
+            "triangles": int(scene.total_triangles), "frames": frames, "cuts": cuts,
+            "streamable_mib": ba.streamable_bytes(scene, ba.base_config()) / MIB,
+            "cases": cases, "rows": rows}  # fmt: skip
+
+
+def measure_times(key, scene, frames, rounds) -> dict:
+    """ms per frame of each policy with the accounting off, at the tightest memory budget:
+    every policy compiled first, then `rounds` interleaved rounds (one replay each), medians."""
+    import jax
+
+    path = ba.path_of(scene)
+    cams = path.cameras(frames)
+    case = budget_cases(scene)[0]
+    runs = {}
+    for policy in POLICIES:
+        cfg = config_of(policy, transients=False)
+        b = cfg.budgets(geometry_bytes=case["geometry_bytes"])
+        s = _setup(scene, cfg, b)
+        inputs = frame_inputs(list(cams), PIXEL_ERROR, s.config)
+        call = _replay.lower(s.arrays, s.tables, s.carry, inputs, s.budgets, static=s.static, shape=s.shape).compile()
+        runs[policy] = (call, (s.arrays, s.tables, s.carry, inputs, s.budgets))
+    times = {p: [] for p in POLICIES}
+    for _ in range(rounds):
+        for p, (call, args) in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(call(*args))
+            times[p].append(1e3 * (time.perf_counter() - t) / frames)
+    med = {p: float(np.median(v)) for p, v in times.items()}
+    return {"scene": ba.SCENE_NAMES[key], "frames": frames, "case": case["case"], "rounds": rounds,
+            "ms_per_frame": med, "ms_all": times,
+            "ratio_to_traversal": {p: med[p] / med["traversal"] for p in POLICIES}}  # fmt: skip
+
+
+def run(args) -> dict:
+    info = bp.machine()
+    keys = args.scenes.split(",") if args.scenes else (["mesh", "b"] if args.quick else ["mesh", "b", "c"])
+    info.update(frames=args.frames, frames_c=args.frames_c, quick=args.quick, pixel_error=PIXEL_ERROR,
+                prefetch_frames=PREFETCH_FRAMES, fractions=list(FRACTIONS), bandwidth_groups=BANDWIDTH_GROUPS)  # fmt: skip
+    print(info, flush=True)
+    t0 = time.perf_counter()
+    scenes = ba.make_scenes(keys, Path(args.meshes))
+    out = {"info": info, "scenes": []}
+    for k, sc in scenes.items():
+        out["scenes"].append(measure_scene(k, sc, args.frames_c if k == "c" else args.frames))
+        info["wall_s"] = time.perf_counter() - t0
+        bp.save_run(Path(args.docs), "policies", out)  # after every scene: a run cut short keeps what it measured
+    tk = "b" if "b" in scenes else next(iter(scenes))
+    out["times"] = measure_times(tk, scenes[tk], args.frames, args.rounds)
+    info["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+# ----------------------------------------------------------------------------- the page
+
+
+def _f(x, fmt="{:.2f}") -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return fmt.format(x)
+
+
+def _rows(scene: dict, case: str) -> dict:
+    return {r["policy"]: r for r in scene["rows"] if r["case"] == case}
+
+
+def scene_table(s: dict) -> list[str]:
+    head = ["budget", "policy", "error-frames (px)", "holes (cluster-frames)", "frames with holes", "pops",
+            "regret (missing clusters/frame)", "missing of ideal", "settle after cut", "loads/frame",
+            "transfer MiB/frame", "peak MiB"]  # fmt: skip
+    rows = []
+    for case in [c["case"] for c in s["cases"]]:
+        for p, r in _rows(s, case).items():
+            budget = (f"{case} ({r['geometry_bytes'] / MIB:.1f} MiB)" if case.startswith("memory")
+                      else f"{case} ({r['transfer_bytes_per_frame'] / 1024:.0f} KiB/frame)")  # fmt: skip
+            rows.append([budget, p, _f(r["error_frames_px"], "{:.0f}"), r["holes"], r["frames_with_holes"], r["pops"],
+                         _f(r["regret_missing_mean"], "{:.1f}"), _f(100 * r["regret_missing_fraction"], "{:.1f}%"),
+                         _f(r["settle_cut_frames_max"], "{:.0f}"), _f(r["loads_per_frame"]),
+                         _f(r["transfer_mib_per_frame"], "{:.3f}"), _f(r["resident_mib_peak"], "{:.1f}")])  # fmt: skip
+    return bp.md_table(head, rows, right=set(range(2, len(head))))
+
+
+def winners(s: dict) -> list[tuple[str, str, float, float]]:
+    """Per budget case: (case, the policy with the fewest error-frames, its error-frames, the
+    first-come order's)."""
+    out = []
+    for c in s["cases"]:
+        rows = _rows(s, c["case"])
+        best = min(rows.values(), key=lambda r: (r["error_frames_px"], r["holes"]))
+        out.append((c["case"], best["policy"], best["error_frames_px"], rows["traversal"]["error_frames_px"]))
+    return out
+
+
+def answer(run_: dict) -> list[str]:
+    lines = []
+    tight_wins = {}
+    for s in run_["scenes"]:
+        parts = []
+        for case, p, e, base in winners(s):
+            gain = "" if p == "traversal" or not base else f", {base / max(e, 1e-9):.1f}x fewer than first-come ({base:.0f})"
+            parts.append(f"{case}: *{p}* ({e:.0f} px-frames{gain})")
+            if case.startswith("memory") or case.startswith("bandwidth"):
+                tight_wins.setdefault(case, []).append(p)
+        lines.append(f"- **{s['scene']}** ({s['frames']} frames): " + "; ".join(parts) + ".")
+    return lines
+
+
+def cost_lines(run_: dict) -> list[str]:
+    t = run_.get("times")
+    if not t:
+        return []
+    r = t["ratio_to_traversal"]
+    ms = t["ms_per_frame"]
+    return [f"- Time per frame ({t['scene']}, {t['frames']} frames, {t['case']}, accounting off, median of "
+            f"{t['rounds']} interleaved rounds): " + ", ".join(f"{p} {ms[p]:.1f} ms ({r[p]:.2f}x)" for p in POLICIES)
+            + ". Prefetch runs a second traversal per frame (the view ahead); error and coarse-to-fine sort "
+            "the request candidates (4,096) once a frame."]  # fmt: skip
+
+
+def plots(runs: list[dict], docs: Path) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return ["(matplotlib is not installed: no plot)", ""]
+    run_ = runs[0]
+    scenes = run_["scenes"]
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4.6 * len(scenes), 4), squeeze=False)
+    for ax, s in zip(axes[0], scenes):
+        for p in POLICIES:
+            rows = [r for r in s["rows"] if r["policy"] == p and r["case"].startswith("memory")]
+            x = [r["geometry_bytes"] / MIB for r in rows]
+            y = [max(r["error_frames_px"], 0.1) for r in rows]
+            ax.plot(x, y, marker="o", label=p)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("geometry budget (MiB)")
+        ax.set_ylabel("error-frames (px above target, summed)")
+        ax.set_title(s["scene"], fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Error above target summed over the path, by load order ({run_['info']['device_kind']})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(docs / "policies_error_frames.png", dpi=110)
+    plt.close(fig)
+    return ["![error-frames against the geometry budget, per load order](policies_error_frames.png)", ""]
+
+
+def render(docs: Path) -> Path:
+    runs = bp.load_runs(docs, "policies")
+    if not runs:
+        raise SystemExit("no docs/policies_*.json: run the benchmark first")
+    lines = ["# Streaming policies: which load order under a tight budget", "",
+             "Written by `scripts/bench_policies.py` (`--report` re-renders it from the `docs/policies_*.json` present). "
+             "The rules of each policy are in [streaming_model.md](streaming_model.md#load-policies); the figures are "
+             "those of [accuracy.md](accuracy.md) (`js.summarize`) and the transient ones of `js.transient_summary`:",
+             "",
+             "- **error-frames**: the delivered error above the target summed over the path, "
+             "sum over frames of max(0, worst delivered error - pixel error), in pixel-frames;",
+             "- **holes**: forced clusters (a coarser stand-in rendered for detail not resident) summed over the frames;",
+             "- **pops**: clusters whose rendering changed in two frames in a row, summed (clusters by global id, any instance);",
+             "- **regret**: per frame, the clusters of the ideal cut (the all-resident selection at the same pixel "
+             "error and view) that the streamed frame did not render, and that over the ideal cut's clusters;",
+             "- the settle frames after the camera cut, loads served and transfer per frame, the peak resident geometry.",
+             "",
+             "Every policy ran the same path under the same budgets: the geometry memory at fractions of the scene's "
+             f"streamable bytes, and a bandwidth-limited case (ample memory, a transfer budget of {BANDWIDTH_GROUPS} "
+             "median groups a frame). The sample's other rules are the defaults (`StreamingConfig()`: request order "
+             "\"chunks\" for the first-come order, task slots, latency 2, 128 loads a frame), pixel error 1.0, "
+             f"prefetch {PREFETCH_FRAMES} frames ahead. This CPU is a shared, noisy 2-core machine: the times are "
+             "medians of interleaved rounds, and the ratios matter more than the milliseconds.", ""]  # fmt: skip
+    lines += bp.mixed_runs_note(runs)
+    for r in runs:
+        lines += [f"## {bp.machine_line(r['info'])}", ""]
+        lines += ["### Which order should a streaming system use under a tight budget", ""]
+        lines += answer(r) + cost_lines(r) + [""]
+        lines += findings(r)
+        lines += plots([r], docs)
+        for s in r["scenes"]:
+            lines += [f"### {s['scene']}: {s['instances']} instances, {s['triangles']:,} triangles, {s['frames']} frames, "
+                      f"{s['streamable_mib']:.1f} MiB streamable", ""]  # fmt: skip
+            lines += scene_table(s)
+        lines += [f"Wall time of the run: {r['info'].get('wall_s', 0):.0f} s.", ""]
+    return bp.write_page(docs, "policies", lines)
+
+
+def findings(run_: dict) -> list[str]:
+    """What the tables show, in words computed from them."""
+    out = []
+    for s in run_["scenes"]:
+        tight = _rows(s, s["cases"][0]["case"])
+        ample = _rows(s, f"memory {FRACTIONS[-1]:g}")
+        base = tight["traversal"]
+        for p in POLICIES[1:]:
+            r = tight[p]
+            out.append(f"- {s['scene']}, tightest memory ({s['cases'][0]['case']}): *{p}* has "
+                       f"{_ratio(r['error_frames_px'], base['error_frames_px'])} the first-come order's error-frames, "
+                       f"{_ratio(r['holes'], base['holes'])} its holes, {_ratio(r['pops'], base['pops'])} its pops, "
+                       f"{_ratio(r['regret_missing_mean'], base['regret_missing_mean'])} its regret, at "
+                       f"{_ratio(r['loads_per_frame'], base['loads_per_frame'])} its loads.")  # fmt: skip
+        a = ample["traversal"]
+        out.append(f"- {s['scene']}, ample memory: error-frames " + ", ".join(
+            f"{p} {ample[p]['error_frames_px']:.0f}" for p in POLICIES) + f" (first-come's holes: {a['holes']}).")  # fmt: skip
+    return out + [""]
+
+
+def _ratio(a, b) -> str:
+    if not b:
+        return "-" if a else "1x"
+    return f"{a / b:.2f}x"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=120, help="frames of each path (scene (c): --frames-c)")
+    ap.add_argument("--frames-c", type=int, default=80)
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
+    ap.add_argument("--scenes", default=None, help="comma-separated of a, b, c, mesh")
+    ap.add_argument("--meshes", default=str(ROOT.parent / "shared" / "meshes"))
+    ap.add_argument("--docs", default=str(ROOT / "docs"))
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--report", action="store_true")
+    args = ap.parse_args()
+    for name in ("frames", "frames_c", "rounds"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be at least 1")
+    if args.quick:
+        args.frames, args.frames_c, args.rounds = min(args.frames, 40), min(args.frames_c, 30), 1
+    if not args.report:
+        out = run(args)
+        print("wrote", bp.save_run(Path(args.docs), "policies", out))
+    print("wrote", render(Path(args.docs)))
+
+
+if __name__ == "__main__":
+    main()
