@@ -29,6 +29,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,7 +78,7 @@ def compiled_replay(scene, config, cams, budgets):
 
     def run(b):
         _, raw = call(s.arrays, s.tables, s.carry, inputs, b)
-        return finish_stats(__import__("jax").device_get(raw))
+        return finish_stats(jax.device_get(raw))
 
     return run
 
@@ -114,8 +115,6 @@ def measure_scene(key, scene, frames) -> dict:
 def measure_times(key, scene, frames, rounds) -> dict:
     """ms per frame of each policy with the accounting off, at the tightest memory budget:
     every policy compiled first, then `rounds` interleaved rounds (one replay each), medians."""
-    import jax
-
     path = ba.path_of(scene)
     cams = path.cameras(frames)
     case = budget_cases(scene)[0]

@@ -92,6 +92,15 @@ Readings of the model where its text leaves a choice (the simplest one was taken
 - `latency_frames` must be at least 1 (a request is made at the end of its frame) and at most
   3 with `"slots"`, `max_tasks` at least 1, and with `async_transfer` the bandwidth at least
   one 16-byte unit per frame.
+- Load policies (`load_order`, docs/streaming_model.md "Load policies"): "error" keeps each
+  candidate's projected error (`min(e * s, FLT_MAX) / distance` of the leaf test, float32,
+  the distance in `coarse_enough`'s order) and sorts the candidates by it, descending, with
+  Python's stable sort; "coarse_to_fine" sorts them by level, descending, and the host skips
+  (`loads_waiting_parents`) a load whose DAG parents (found cluster by cluster from the
+  generating groups) are not all in its table; "prefetch" walks the nodes again at the view
+  ahead after the frame's traversal (`_prefetch`, requests and age resets only).
+  `transients`: pops from the sets of clusters rendered in the last frames, the ideal cut from
+  `reference.traversal.traverse_vectorized`.
 - `request_order="chunks"`: the FIFO's items carry their depth below the root; the first
   `max_request_candidates` requests (in traversal order, each with its item's FIFO position)
   are sorted by (depth, chunk hash) with Python's stable sort, and the first `max_loads` kept.
