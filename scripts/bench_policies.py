@@ -186,27 +186,27 @@ def scene_table(s: dict) -> list[str]:
     return bp.md_table(head, rows, right=set(range(2, len(head))))
 
 
-def winners(s: dict) -> list[tuple[str, str, float, float]]:
-    """Per budget case: (case, the policy with the fewest error-frames, its error-frames, the
-    first-come order's)."""
-    out = []
-    for c in s["cases"]:
-        rows = _rows(s, c["case"])
-        best = min(rows.values(), key=lambda r: (r["error_frames_px"], r["holes"]))
-        out.append((c["case"], best["policy"], best["error_frames_px"], rows["traversal"]["error_frames_px"]))
-    return out
+def best(rows: dict, key: str):
+    """The policy with the smallest `key` (ties: the listed order, first-come first)."""
+    return min(POLICIES, key=lambda p: (rows[p][key], POLICIES.index(p)))
 
 
 def answer(run_: dict) -> list[str]:
+    """Per scene and budget: the policy with the fewest error-frames and the one with the
+    fewest holes, each against the first-come order."""
     lines = []
-    tight_wins = {}
     for s in run_["scenes"]:
         parts = []
-        for case, p, e, base in winners(s):
-            gain = "" if p == "traversal" or not base else f", {base / max(e, 1e-9):.1f}x fewer than first-come ({base:.0f})"
-            parts.append(f"{case}: *{p}* ({e:.0f} px-frames{gain})")
-            if case.startswith("memory") or case.startswith("bandwidth"):
-                tight_wins.setdefault(case, []).append(p)
+        for c in s["cases"]:
+            rows = _rows(s, c["case"])
+            base = rows["traversal"]
+            e, h = best(rows, "error_frames_px"), best(rows, "holes")
+            if rows[e]["error_frames_px"] == base["error_frames_px"] and rows[h]["holes"] == base["holes"]:
+                parts.append(f"{c['case']}: all alike")
+                continue
+            parts.append(f"{c['case']}: error-frames *{e}* ({_ratio(rows[e]['error_frames_px'], base['error_frames_px'])} "
+                         f"first-come's), holes *{h}* ({_ratio(rows[h]['holes'], base['holes'])}, regret "
+                         f"{_ratio(rows[h]['regret_missing_mean'], base['regret_missing_mean'])})")  # fmt: skip
         lines.append(f"- **{s['scene']}** ({s['frames']} frames): " + "; ".join(parts) + ".")
     return lines
 
