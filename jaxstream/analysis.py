@@ -157,7 +157,8 @@ def transient_summary(hist: Mapping) -> dict:
     - `holes`: forced clusters summed over the frames (cluster-frames of a coarser stand-in
       for detail not resident), `frames_with_holes`;
     - `error_frames_px`: the delivered error above target summed over the path, sum over
-      frames of max(0, delivered_error_max_px - pixel_error) (pixel-frames);
+      frames of max(0, delivered_error_max_px - pixel_error) (pixel-frames), and
+      `frames_above_target`, the frames where that excess is positive;
     - with `StreamingConfig(transients=True)`: `pops` (clusters whose rendering changed two
       frames in a row, summed), `regret_missing_mean` / `regret_extra_mean` (per frame, the
       ideal cut's clusters not rendered / rendered clusters off the ideal cut, the ideal cut
@@ -170,6 +171,7 @@ def transient_summary(hist: Mapping) -> dict:
         "holes": int(forced.sum()),
         "frames_with_holes": int(np.count_nonzero(forced)),
         "error_frames_px": float(excess.sum()),
+        "frames_above_target": int(np.count_nonzero(excess > 0)),
     }
     if "pops" in hist:
         missing = np.asarray(hist["cut_missing_clusters"], np.int64)

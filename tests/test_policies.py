@@ -175,3 +175,16 @@ def test_prefetch_within_budgets(scene, cams):
         assert st["loads_served"] <= 6 and st["transfer_bytes"] <= 6 << 10 and st["geometry_bytes"] <= 64 << 10
     h = jx.history
     assert h["load_fail_storage"].sum() + h["load_fail_transfer"].sum() > 0  # the budgets bind
+
+
+def test_transient_summary():
+    """The path's figures from a hand-made history: holes, error above target, pops, regret."""
+    h = dict(forced_clusters=np.array([0, 3, 1, 0]), delivered_error_max_px=np.array([0.5, 3.0, 1.5, 1.0], np.float32),
+             pixel_error=np.ones(4, np.float32), pops=np.array([0, 0, 2, 1]), cut_missing_clusters=np.array([0, 4, 2, 0]),
+             cut_extra_clusters=np.array([0, 1, 1, 0]), ideal_rendered_clusters=np.array([10, 10, 10, 10]))  # fmt: skip
+    s = js.transient_summary(h)
+    assert (s["holes"], s["frames_with_holes"], s["frames_above_target"], s["pops"]) == (4, 2, 2, 3)
+    assert s["error_frames_px"] == pytest.approx(2.5)
+    assert (s["regret_missing_mean"], s["regret_extra_mean"], s["regret_missing_fraction"]) == (1.5, 0.5, 0.15)
+    del h["pops"]
+    assert "pops" not in js.transient_summary(h)  # without the accounting: the always-available figures only
