@@ -44,7 +44,7 @@ from jaxstream.runtime.streaming import scene_tables  # noqa: E402
 
 POLICIES = ("traversal", "error", "coarse_to_fine", "prefetch")
 PREFETCH_FRAMES = 8
-FRACTIONS = (0.03, 0.06, 0.125, 0.25, 1.0)  # geometry budget: fractions of the streamable bytes
+FRACTIONS = (0.125, 0.25, 0.5, 0.75, 1.0)  # geometry budget: fractions of the streamable bytes
 BANDWIDTH_GROUPS = 4  # the bandwidth-limited case: transfer budget = this many median groups a frame
 PIXEL_ERROR = 1.0
 MIB = float(1 << 20)
@@ -233,25 +233,28 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
         return ["(matplotlib is not installed: no plot)", ""]
     run_ = runs[0]
     scenes = run_["scenes"]
-    fig, axes = plt.subplots(1, len(scenes), figsize=(4.6 * len(scenes), 4), squeeze=False)
-    for ax, s in zip(axes[0], scenes):
-        for p in POLICIES:
-            rows = [r for r in s["rows"] if r["policy"] == p and r["case"].startswith("memory")]
-            x = [r["geometry_bytes"] / MIB for r in rows]
-            y = [max(r["error_frames_px"], 0.1) for r in rows]
-            ax.plot(x, y, marker="o", label=p)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("geometry budget (MiB)")
-        ax.set_ylabel("error-frames (px above target, summed)")
-        ax.set_title(s["scene"], fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"Error above target summed over the path, by load order ({run_['info']['device_kind']})", fontsize=10)
+    fig, axes = plt.subplots(2, len(scenes), figsize=(4.6 * len(scenes), 7.6), squeeze=False)
+    for col, s in enumerate(scenes):
+        for row, (key, label) in enumerate((("error_frames_px", "error-frames (px above target, summed)"),
+                                             ("holes", "holes (forced cluster-frames)"))):  # fmt: skip
+            ax = axes[row][col]
+            for p in POLICIES:
+                rows = [r for r in s["rows"] if r["policy"] == p and r["case"].startswith("memory")]
+                x = [r["geometry_bytes"] / MIB for r in rows]
+                y = [max(r[key], 0.1) for r in rows]
+                ax.plot(x, y, marker="o", label=p, alpha=0.8)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("geometry budget (MiB)")
+            ax.set_ylabel(label)
+            ax.set_title(s["scene"], fontsize=9)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.suptitle(f"Error above target and holes over the path, by load order ({run_['info']['device_kind']})", fontsize=10)
     fig.tight_layout()
     fig.savefig(docs / "policies_error_frames.png", dpi=110)
     plt.close(fig)
-    return ["![error-frames against the geometry budget, per load order](policies_error_frames.png)", ""]
+    return ["![error-frames and holes against the geometry budget, per load order](policies_error_frames.png)", ""]
 
 
 def render(docs: Path) -> Path:
@@ -293,22 +296,45 @@ def render(docs: Path) -> Path:
 
 
 def findings(run_: dict) -> list[str]:
-    """What the tables show, in words computed from them."""
+    """What the tables show, in words computed from them: tight memory, ample memory, the
+    bandwidth-limited case, and which policy wins most often."""
     out = []
+    wins = {"error_frames_px": {}, "holes": {}}
     for s in run_["scenes"]:
-        tight = _rows(s, s["cases"][0]["case"])
-        ample = _rows(s, f"memory {FRACTIONS[-1]:g}")
-        base = tight["traversal"]
-        for p in POLICIES[1:]:
-            r = tight[p]
-            out.append(f"- {s['scene']}, tightest memory ({s['cases'][0]['case']}): *{p}* has "
-                       f"{_ratio(r['error_frames_px'], base['error_frames_px'])} the first-come order's error-frames, "
-                       f"{_ratio(r['holes'], base['holes'])} its holes, {_ratio(r['pops'], base['pops'])} its pops, "
-                       f"{_ratio(r['regret_missing_mean'], base['regret_missing_mean'])} its regret, at "
-                       f"{_ratio(r['loads_per_frame'], base['loads_per_frame'])} its loads.")  # fmt: skip
-        a = ample["traversal"]
-        out.append(f"- {s['scene']}, ample memory: error-frames " + ", ".join(
-            f"{p} {ample[p]['error_frames_px']:.0f}" for p in POLICIES) + f" (first-come's holes: {a['holes']}).")  # fmt: skip
+        cases = [c["case"] for c in s["cases"]]
+        tight = [c for c in cases if c.startswith("memory") and not c.endswith(" 1")]
+        spread = []
+        for c in tight:
+            rows = _rows(s, c)
+            h = [rows[p]["holes"] for p in POLICIES]
+            spread.append(max(h) / max(min(h), 1))
+        fails = sum(_rows(s, c)["traversal"]["load_failures"] for c in tight)
+        verdict = ("memory, not order, binds: groups in use are traversed every frame, so they never age out, and "
+                   "once the budget is full loads fail whatever their order" if max(spread) < 1.25 else
+                   "the order changes which groups fill the memory first, and what the frames miss")  # fmt: skip
+        out.append(f"- {s['scene']}, memory at {', '.join(c.split()[1] for c in tight)} of the streamable bytes: "
+                   f"the orders' holes differ by at most {max(spread):.2f}x, and first-come misses "
+                   f"{min(_rows(s, c)['traversal']['regret_missing_fraction'] for c in tight):.0%} or more of the "
+                   f"ideal cut ({fails} failed loads over these budgets): {verdict}.")  # fmt: skip
+        for c in cases:
+            rows = _rows(s, c)
+            for key in wins:
+                wins[key][best(rows, key)] = wins[key].get(best(rows, key), 0) + 1
+        for c in (f"memory {FRACTIONS[-1]:g}", cases[-1]):
+            rows = _rows(s, c)
+            base = rows["traversal"]
+            parts = [f"*{p}* {_ratio(rows[p]['error_frames_px'], base['error_frames_px'])} error-frames, "
+                     f"{_ratio(rows[p]['holes'], base['holes'])} holes, {_ratio(rows[p]['pops'], base['pops'])} pops, "
+                     f"{_ratio(rows[p]['regret_missing_mean'], base['regret_missing_mean'])} regret, "
+                     f"{_ratio(rows[p]['loads_per_frame'], base['loads_per_frame'])} loads"
+                     for p in POLICIES[1:]]  # fmt: skip
+            out.append(f"- {s['scene']}, {c}, against first-come: " + "; ".join(parts) + ".")
+    n = sum(wins["holes"].values())
+    for key, name in (("holes", "fewest holes"), ("error_frames_px", "fewest error-frames")):
+        ranked = sorted(wins[key].items(), key=lambda kv: -kv[1])
+        out.append(f"- {name.capitalize()}, over the {n} scene-budget cases: "
+                   + ", ".join(f"*{p}* {k}" for p, k in ranked) + " (ties go to the first listed of first-come, error, "
+                   "coarse-to-fine, prefetch).")  # fmt: skip
     return out + [""]
 
 
