@@ -211,6 +211,24 @@ def answer(run_: dict) -> list[str]:
     return lines
 
 
+def verdict(run_: dict) -> list[str]:
+    """How often each policy wins, over every scene and budget case."""
+    out = []
+    wins = {"error_frames_px": {}, "holes": {}}
+    for s in run_["scenes"]:
+        for c in s["cases"]:
+            rows = _rows(s, c["case"])
+            for key in wins:
+                wins[key][best(rows, key)] = wins[key].get(best(rows, key), 0) + 1
+    n = sum(wins["holes"].values())
+    for key, name in (("holes", "fewest holes"), ("error_frames_px", "fewest error-frames")):
+        ranked = sorted(wins[key].items(), key=lambda kv: -kv[1])
+        out.append(f"- {name.capitalize()}, over the {n} scene-budget cases: "
+                   + ", ".join(f"*{p}* {k}" for p, k in ranked) + " (ties go to the first listed of first-come, error, "
+                   "coarse-to-fine, prefetch).")  # fmt: skip
+    return out
+
+
 def cost_lines(run_: dict) -> list[str]:
     t = run_.get("times")
     if not t:
@@ -219,8 +237,11 @@ def cost_lines(run_: dict) -> list[str]:
     ms = t["ms_per_frame"]
     return [f"- Time per frame ({t['scene']}, {t['frames']} frames, {t['case']}, accounting off, median of "
             f"{t['rounds']} interleaved rounds): " + ", ".join(f"{p} {ms[p]:.1f} ms ({r[p]:.2f}x)" for p in POLICIES)
-            + ". Prefetch runs a second traversal per frame (the view ahead); error and coarse-to-fine sort "
-            "the request candidates (4,096) once a frame."]  # fmt: skip
+            + "." + (" All within 10% of first-come's, which is within this shared machine's noise: the extra "
+                     "work (prefetch's second traversal, the other orders' sort of the request candidates) is small "
+                     "beside the rest of a frame." if all(abs(v - 1) <= 0.10 for v in r.values()) else
+                     " Prefetch runs a second traversal per frame; error and coarse-to-fine sort the request "
+                     "candidates once a frame.")]  # fmt: skip
 
 
 def plots(runs: list[dict], docs: Path) -> list[str]:
@@ -229,6 +250,7 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         return ["(matplotlib is not installed: no plot)", ""]
     run_ = runs[0]
@@ -245,6 +267,9 @@ def plots(runs: list[dict], docs: Path) -> list[str]:
                 ax.plot(x, y, marker="o", label=p, alpha=0.8)
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%.3g"))
+            ax.set_xticks(x)
             ax.set_xlabel("geometry budget (MiB)")
             ax.set_ylabel(label)
             ax.set_title(s["scene"], fontsize=9)
@@ -284,7 +309,7 @@ def render(docs: Path) -> Path:
     for r in runs:
         lines += [f"## {bp.machine_line(r['info'])}", ""]
         lines += ["### Which order should a streaming system use under a tight budget", ""]
-        lines += answer(r) + cost_lines(r) + [""]
+        lines += verdict(r) + cost_lines(r) + [""] + answer(r) + [""]
         lines += findings(r)
         lines += plots([r], docs)
         for s in r["scenes"]:
@@ -299,7 +324,6 @@ def findings(run_: dict) -> list[str]:
     """What the tables show, in words computed from them: tight memory, ample memory, the
     bandwidth-limited case, and which policy wins most often."""
     out = []
-    wins = {"error_frames_px": {}, "holes": {}}
     for s in run_["scenes"]:
         cases = [c["case"] for c in s["cases"]]
         tight = [c for c in cases if c.startswith("memory") and not c.endswith(" 1")]
@@ -316,10 +340,6 @@ def findings(run_: dict) -> list[str]:
                    f"the orders' holes differ by at most {max(spread):.2f}x, and first-come misses "
                    f"{min(_rows(s, c)['traversal']['regret_missing_fraction'] for c in tight):.0%} or more of the "
                    f"ideal cut ({fails} failed loads over these budgets): {verdict}.")  # fmt: skip
-        for c in cases:
-            rows = _rows(s, c)
-            for key in wins:
-                wins[key][best(rows, key)] = wins[key].get(best(rows, key), 0) + 1
         for c in (f"memory {FRACTIONS[-1]:g}", cases[-1]):
             rows = _rows(s, c)
             base = rows["traversal"]
@@ -329,12 +349,6 @@ def findings(run_: dict) -> list[str]:
                      f"{_ratio(rows[p]['loads_per_frame'], base['loads_per_frame'])} loads"
                      for p in POLICIES[1:]]  # fmt: skip
             out.append(f"- {s['scene']}, {c}, against first-come: " + "; ".join(parts) + ".")
-    n = sum(wins["holes"].values())
-    for key, name in (("holes", "fewest holes"), ("error_frames_px", "fewest error-frames")):
-        ranked = sorted(wins[key].items(), key=lambda kv: -kv[1])
-        out.append(f"- {name.capitalize()}, over the {n} scene-budget cases: "
-                   + ", ".join(f"*{p}* {k}" for p, k in ranked) + " (ties go to the first listed of first-come, error, "
-                   "coarse-to-fine, prefetch).")  # fmt: skip
     return out + [""]
 
 
