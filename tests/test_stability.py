@@ -494,8 +494,9 @@ def test_check_names_each_corrupted_field(run):
     raw = {k: np.int32(0) for k in ("loads_served", "unloads_served", "transfer_units", "geometry_units")}
     assert int(bits_fn(good, raw)) == 0
     bad_carries = corruptions(st, _copy(good), t)
-    # Every invariant has its corruption ("clas": test_clas.py, on a CLAS streamer; "budgets": below).
-    assert set(bad_carries) | {"clas", "budgets"} == set(INVARIANTS)
+    # Every invariant has its corruption ("clas": test_clas.py, on a CLAS streamer; "budgets": below;
+    # "coarse_to_fine": test_policies.py, on a coarse-to-fine streamer's frame).
+    assert set(bad_carries) | {"clas", "budgets", "coarse_to_fine"} == set(INVARIANTS)
     for name, bad in bad_carries.items():
         with pytest.raises(js.StreamingError, match=rf"invariant broken: (.*; )?{name}: ") as e:
             check_invariants(st.scene, bad, st.tables, st.static, st.budgets, last)
