@@ -215,3 +215,44 @@ def test_scene_tables_are_arguments_not_constants(assets):
     big = [line for line in hlo.splitlines() if "dense<" in line and len(line) > 1000]
     assert not big
     assert arrays.num_groups > 300
+
+
+LOOP_VARIANTS = [("phases", "scan"), ("levels", "scan"), ("levels", "cumsum"), ("phases", "cumsum")]
+
+
+def test_loop_schedules_give_the_same_traversal(assets):
+    """Every loop schedule and prefix sum renders the same list in the same order, with the
+    same counters; only the float sum of the errors may differ in its last bits (its chunks
+    follow the schedule). Small chunks, so the lists take many iterations."""
+    rng = np.random.default_rng(11)
+    scene = random_scene(assets, rng, n_instances=20)
+    arrays, shape = scene_arrays(scene), scene_shape(scene)
+    lo, hi = scene.bounds()
+    eyes = [(lo + hi) / 2, (lo + hi) / 2 + rng.normal(size=3) * 8]
+    for eye in eyes:
+        view = View.make(eye, 2e-3, 0.01, 2e-3)
+        out = []
+        for sch, ps in LOOP_VARIANTS:
+            cfg = RuntimeConfig(max_traversal_items=1 << 12, max_render_clusters=1 << 14, node_chunk=16,
+                                node_chunk_small=4, group_chunk=8, group_chunk_small=2, schedule=sch, prefix_sum=ps)  # fmt: skip
+            result, work = traversal_run(arrays, view, make_workspace(arrays, cfg), cfg, shape)
+            n = int(result.render_count)
+            out.append((readback(result), np.asarray(work.render_instance)[:n], np.asarray(work.render_cluster)[:n]))
+        s0, i0, c0 = out[0]
+        assert s0["rendered_clusters"] > 100
+        for (sch, ps), (s, i, c) in zip(LOOP_VARIANTS[1:], out[1:]):
+            for k in s0:
+                if k == "delivered_error_mean_px":
+                    np.testing.assert_allclose(s[k], s0[k], rtol=1e-5, err_msg=f"{sch}/{ps}")
+                else:
+                    assert s[k] == s0[k], (sch, ps, k)
+            assert np.array_equal(i, i0) and np.array_equal(c, c0), (sch, ps)
+
+
+def test_loop_schedule_and_prefix_sum_are_checked():
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        RuntimeConfig(schedule="depth")
+    with pytest.raises(ValueError, match="prefix_sum must be one of"):
+        RuntimeConfig(prefix_sum="fast")
+    r = RuntimeConfig().resolved("gpu")
+    assert r.schedule in ("levels", "phases") and r.prefix_sum in ("scan", "cumsum")

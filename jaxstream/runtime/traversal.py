@@ -28,6 +28,7 @@ instance uses `View.culled_error_scale` in place of `View.error_scale`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -54,18 +55,19 @@ def _pin(x: jax.Array, zero: jax.Array) -> jax.Array:
     return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, jnp.int32) ^ zero, jnp.float32)
 
 
-def exclusive_cumsum(x: jax.Array) -> jax.Array:
-    # NOTE: on XLA:CPU `lax.associative_scan` measured 4-6x faster than `jnp.cumsum` (STYLE.md).
-    inc = jax.lax.associative_scan(jnp.add, x)
+def exclusive_cumsum(x: jax.Array, how: str = "scan") -> jax.Array:
+    # NOTE: which is faster depends on the backend and the JAX version (docs/schedule.md):
+    # `RuntimeConfig.prefix_sum` picks, with a default per backend.
+    inc = jax.lax.associative_scan(jnp.add, x) if how == "scan" else jnp.cumsum(x)
     return inc - x
 
 
-def _append(buffers, values, mask, count, capacity):
+def _append(buffers, values, mask, count, capacity, how: str = "scan"):
     """Append values[mask] (in order) at position `count` of each buffer; drop past capacity.
 
     Returns (buffers, new unclamped count)."""
     flat = mask.reshape(-1)
-    pos = count + exclusive_cumsum(flat.astype(jnp.int32))
+    pos = count + exclusive_cumsum(flat.astype(jnp.int32), how)
     size = buffers[0].shape[0]
     # NOTE: a negative index would wrap before mode="drop" applies; rejected writes go to `size`.
     dst = jnp.where(flat & (pos < capacity), pos, size)
@@ -73,21 +75,23 @@ def _append(buffers, values, mask, count, capacity):
     return out, count + jnp.sum(flat, dtype=jnp.int32)
 
 
-def _chunked_loop(make_body, carry, left, big: int, small: int):
+def _chunked_loop(make_body, carry, left, big, small, wide=None):
     """Run `make_body(k)` until `left(carry)` is 0, taking `big` items per iteration while at
-    least that many are waiting and `small` ones otherwise, so a short queue does not pay
-    for a wide chunk.
+    least that many are waiting (`wide(carry)`, by default `left(carry) >= big`) and `small`
+    ones otherwise, so a short queue does not pay for a wide chunk. `big` and `small` are
+    whatever `make_body` takes (a width, or a pair of widths).
 
     NOTE: choosing the chunk with `lax.cond`/`lax.switch` made XLA copy the big buffers on
     every iteration (STYLE.md); nested while loops over the same carry keep them in place.
     """
-    if small >= big:
+    if small == big or (isinstance(small, int) and small >= big):
         return jax.lax.while_loop(lambda c: left(c) > 0, make_body(big), carry)
+    wide = wide or (lambda c: left(c) >= big)
     big_body, small_body = make_body(big), make_body(small)
 
     def outer(c):
-        c = jax.lax.while_loop(lambda c: left(c) >= big, big_body, c)
-        return jax.lax.while_loop(lambda c: (left(c) > 0) & (left(c) < big), small_body, c)
+        c = jax.lax.while_loop(wide, big_body, c)
+        return jax.lax.while_loop(lambda c: (left(c) > 0) & ~wide(c), small_body, c)
 
     return jax.lax.while_loop(lambda c: left(c) > 0, outer, carry)
 
@@ -202,6 +206,7 @@ def traversal_run(
 
     Returns (result, workspace), or (result, workspace, residency) when streaming."""
     config = config.resolved()
+    append = functools.partial(_append, how=config.prefix_sum)
     cap, rcap = config.max_traversal_items, config.max_render_clusters
     W, C = shape.max_children, shape.max_group_clusters
     i32 = jnp.int32
@@ -233,7 +238,7 @@ def traversal_run(
             seed = in_view
         else:
             inst_es = jnp.where(in_view, es, view.culled_error_scale)
-    (node_inst, node_node), n_write = _append(
+    (node_inst, node_node), n_write = append(
         (work.node_instance, work.node_node), (inst0, root0), seed, i32(0), cap
     )
 
@@ -251,135 +256,156 @@ def traversal_run(
         marker = -(residency.frame + 2)  # "last requested in this frame"
         load_cap = residency.load_list.shape[0]
 
-    # 1. Node items.
-    def node_body(K):
-        def body(c):
-            if streaming:
-                read, write, q_inst, q_node, g_count, g_inst, g_grp, res = c
-            else:
-                read, write, q_inst, q_node, g_count, g_inst, g_grp = c
-            it_inst = jax.lax.dynamic_slice(q_inst, (read,), (K,))
-            it_node = jax.lax.dynamic_slice(q_node, (read,), (K,))
-            end = jnp.minimum(write, cap)  # items appended now are taken by later iterations
-            valid = read + jnp.arange(K, dtype=i32) < end
-            link = scene.node_link[it_node]
-            j = jnp.arange(W, dtype=i32)
-            live = valid[:, None] & (j[None, :] < link[:, 1:2])
-            child = jnp.where(live, link[:, 0:1] + j[None, :], 0)
-            metric = scene.node_metric[child]
-            transform = scene.instance_transform[it_inst][:, None]
-            scale = scene.instance_scale[it_inst][:, None]
-            es_item = error_scale(it_inst)
-            ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, es_item, zero)
-            passes = live & ok
-            if cull:
-                passes = passes & visible(metric[..., :4], transform, scale)
-            group = scene.node_link[child, 2]
-            leaf = group >= 0
-            inst = jnp.broadcast_to(it_inst[:, None], (K, W))
-            (q_inst, q_node), write = _append((q_inst, q_node), (inst, child), passes & ~leaf, write, cap)
-            hit = passes & leaf
-            if streaming:
-                gsafe = jnp.where(hit, group, 0)
-                addr = res.address[gsafe]
-                present = addr >= 0
-                # Age reset of traversed resident groups.
-                age = res.age.at[jnp.where(hit & present, addr, R)].set(0, mode="drop")
-                # Requests: not resident, not yet requested this frame; of several requests of
-                # one group in this iteration only the first (in item, child order) counts.
-                want = hit & ~present & (addr != marker)
-                flat = jnp.arange(K * W, dtype=i32).reshape(K, W)
-                tgt = jnp.where(want, group, G)
-                scratch = res.scratch.at[tgt].set(K * W, mode="drop").at[tgt].min(flat, mode="drop")
-                first = want & (scratch[gsafe] == flat)
-                address = res.address.at[jnp.where(first, group, G)].set(marker, mode="drop")
-                o = res.order
-                if o is None:  # traversal order: the list fills as requests are met
-                    (loads,), n_loads = _append((res.load_list,), (group,), first, res.load_count, load_cap)
-                    res = dataclasses.replace(res, load_list=loads)
-                else:  # "chunks": every candidate with its item's FIFO position, ordered afterwards
-                    item = jnp.broadcast_to((read + jnp.arange(K, dtype=i32))[:, None], (K, W))
-                    cand = o.group.shape[0]
-                    (cg, ci), n_loads = _append((o.group, o.item), (group, item), first, res.load_count, cand)
-                    res = dataclasses.replace(res, order=dataclasses.replace(o, group=cg, item=ci))
-                res = dataclasses.replace(res, address=address, age=age, scratch=scratch, load_count=n_loads)
-                hit = hit & present
-            (g_inst, g_grp), g_count = _append((g_inst, g_grp), (inst, group), hit, g_count, cap)
-            out = (jnp.minimum(read + K, end), write, q_inst, q_node, g_count, g_inst, g_grp)
-            return out + (res,) if streaming else out
+    # 1. Node items: test a chunk of K items' children; passing inner nodes join the node
+    # list, passing group leaves the group list (when streaming: resident ones; the others
+    # are requested).
+    def node_step(K, c):
+        read, write, q_inst, q_node, g_count, g_inst, g_grp, res = c
+        it_inst = jax.lax.dynamic_slice(q_inst, (read,), (K,))
+        it_node = jax.lax.dynamic_slice(q_node, (read,), (K,))
+        end = jnp.minimum(write, cap)  # items appended now are taken by later iterations
+        valid = read + jnp.arange(K, dtype=i32) < end
+        link = scene.node_link[it_node]
+        j = jnp.arange(W, dtype=i32)
+        live = valid[:, None] & (j[None, :] < link[:, 1:2])
+        child = jnp.where(live, link[:, 0:1] + j[None, :], 0)
+        metric = scene.node_metric[child]
+        transform = scene.instance_transform[it_inst][:, None]
+        scale = scene.instance_scale[it_inst][:, None]
+        es_item = error_scale(it_inst)
+        ok = coarse_enough(metric[..., :4], metric[..., 4], eye, transform, scale, thr, near, es_item, zero)
+        passes = live & ok
+        if cull:
+            passes = passes & visible(metric[..., :4], transform, scale)
+        group = scene.node_link[child, 2]
+        leaf = group >= 0
+        inst = jnp.broadcast_to(it_inst[:, None], (K, W))
+        (q_inst, q_node), write = append((q_inst, q_node), (inst, child), passes & ~leaf, write, cap)
+        hit = passes & leaf
+        if streaming:
+            gsafe = jnp.where(hit, group, 0)
+            addr = res.address[gsafe]
+            present = addr >= 0
+            # Age reset of traversed resident groups.
+            age = res.age.at[jnp.where(hit & present, addr, R)].set(0, mode="drop")
+            # Requests: not resident, not yet requested this frame; of several requests of
+            # one group in this iteration only the first (in item, child order) counts.
+            want = hit & ~present & (addr != marker)
+            flat = jnp.arange(K * W, dtype=i32).reshape(K, W)
+            tgt = jnp.where(want, group, G)
+            scratch = res.scratch.at[tgt].set(K * W, mode="drop").at[tgt].min(flat, mode="drop")
+            first = want & (scratch[gsafe] == flat)
+            address = res.address.at[jnp.where(first, group, G)].set(marker, mode="drop")
+            o = res.order
+            if o is None:  # traversal order: the list fills as requests are met
+                (loads,), n_loads = append((res.load_list,), (group,), first, res.load_count, load_cap)
+                res = dataclasses.replace(res, load_list=loads)
+            else:  # "chunks": every candidate with its item's FIFO position, ordered afterwards
+                item = jnp.broadcast_to((read + jnp.arange(K, dtype=i32))[:, None], (K, W))
+                cand = o.group.shape[0]
+                (cg, ci), n_loads = append((o.group, o.item), (group, item), first, res.load_count, cand)
+                res = dataclasses.replace(res, order=dataclasses.replace(o, group=cg, item=ci))
+            res = dataclasses.replace(res, address=address, age=age, scratch=scratch, load_count=n_loads)
+            hit = hit & present
+        (g_inst, g_grp), g_count = append((g_inst, g_grp), (inst, group), hit, g_count, cap)
+        return (jnp.minimum(read + K, end), write, q_inst, q_node, g_count, g_inst, g_grp, res)
 
-        return body
-
-    carry = (i32(0), n_write, node_inst, node_node, i32(0), work.group_instance, work.group_group)
-    if streaming:
-        carry = carry + (residency,)
-    node_left = lambda c: jnp.minimum(c[1], cap) - c[0]  # noqa: E731
-    carry = _chunked_loop(node_body, carry, node_left, config.node_chunk, config.node_chunk_small)
-    _, n_write, node_inst, node_node, g_count, g_inst, g_grp = carry[:7]
-    if streaming:
-        residency = carry[7]
-        resident = residency.address >= 0
-        if residency.order is not None:
-            loads = _chunk_order(residency.order, residency.load_count, node_node, residency.frame, load_cap)
-            residency = dataclasses.replace(residency, load_list=loads)
-
-    # 2. Traversed groups: their clusters.
+    # 2. Traversed groups: test a chunk of Kg groups' clusters. A resident group's address
+    # never changes during the traversal (requests mark only missing groups), so "missing"
+    # reads the same whenever the chunk runs.
     inv_pixel = jnp.float32(1.0) / view.pixel_scale
 
-    def group_body(Kg):
-        def body(c):
-            read, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = c
-            gi = jax.lax.dynamic_slice(g_inst, (read,), (Kg,))
-            gg = jax.lax.dynamic_slice(g_grp, (read,), (Kg,))
-            valid = read + jnp.arange(Kg, dtype=i32) < jnp.minimum(g_count, cap)
-            glink = scene.group_link[gg]
-            j = jnp.arange(C, dtype=i32)
-            live = valid[:, None] & (j[None, :] < glink[:, 1:2])
-            cluster = jnp.where(live, glink[:, 0:1] + j[None, :], 0)
-            clink = scene.cluster_link[cluster]
-            gen = clink[..., 0]
-            has_gen = gen >= 0
-            gen_safe = jnp.maximum(gen, 0)
-            gm = scene.group_metric[gen_safe]
-            transform = scene.instance_transform[gi][:, None]
-            scale = scene.instance_scale[gi][:, None]
-            distance = metric_distance(gm[..., :4], eye, transform, scale, near, zero)
-            err_world = jnp.minimum(gm[..., 4] * scale, FLT_MAX)
-            gen_pass = err_world >= (thr * error_scale(gi)) * distance  # coarse_enough, sharing `distance`
-            fine = ~has_gen | ~gen_pass
-            shown = live
-            if cull:
-                shown = live & visible(scene.cluster_sphere[cluster], transform, scale)
-            if streaming:
-                missing = ~resident[gen_safe]
-                forced = forced + jnp.sum(shown & has_gen & gen_pass & missing, dtype=i32)
-                fine = fine | missing
-            render = shown & fine
-            inst = jnp.broadcast_to(gi[:, None], (Kg, C))
-            (r_inst, r_cl), r_count = _append((r_inst, r_cl), (inst, cluster), render, r_count, rcap)
-            tris = tris + jnp.sum(jnp.where(render, clink[..., 1], 0), dtype=i32)
-            # NOTE: a product with the reciprocal of the pixel scale, as the oracle computes it.
-            # (Both factors are pinned to float32, or XLA turns the product back into a division.)
-            ratio = jnp.where(render & has_gen, _pin(err_world, zero) / _pin(distance, zero), 0.0)
-            px = _pin(ratio, zero) * _pin(inv_pixel, zero)
-            return (
-                jnp.minimum(read + Kg, jnp.minimum(g_count, cap)),
-                r_count,
-                r_inst,
-                r_cl,
-                tris,
-                jnp.maximum(err_max, px.max()),
-                err_sum + _halving_sum(px.reshape(-1)),
-                forced,
-            )
+    def group_step(Kg, c, g_inst, g_grp, g_count, address):
+        read, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = c
+        g_end = jnp.minimum(g_count, cap)
+        gi = jax.lax.dynamic_slice(g_inst, (read,), (Kg,))
+        gg = jax.lax.dynamic_slice(g_grp, (read,), (Kg,))
+        valid = read + jnp.arange(Kg, dtype=i32) < g_end
+        glink = scene.group_link[gg]
+        j = jnp.arange(C, dtype=i32)
+        live = valid[:, None] & (j[None, :] < glink[:, 1:2])
+        cluster = jnp.where(live, glink[:, 0:1] + j[None, :], 0)
+        clink = scene.cluster_link[cluster]
+        gen = clink[..., 0]
+        has_gen = gen >= 0
+        gen_safe = jnp.maximum(gen, 0)
+        gm = scene.group_metric[gen_safe]
+        transform = scene.instance_transform[gi][:, None]
+        scale = scene.instance_scale[gi][:, None]
+        distance = metric_distance(gm[..., :4], eye, transform, scale, near, zero)
+        err_world = jnp.minimum(gm[..., 4] * scale, FLT_MAX)
+        gen_pass = err_world >= (thr * error_scale(gi)) * distance  # coarse_enough, sharing `distance`
+        fine = ~has_gen | ~gen_pass
+        shown = live
+        if cull:
+            shown = live & visible(scene.cluster_sphere[cluster], transform, scale)
+        if streaming:
+            missing = address[gen_safe] < 0
+            forced = forced + jnp.sum(shown & has_gen & gen_pass & missing, dtype=i32)
+            fine = fine | missing
+        render = shown & fine
+        inst = jnp.broadcast_to(gi[:, None], (Kg, C))
+        (r_inst, r_cl), r_count = append((r_inst, r_cl), (inst, cluster), render, r_count, rcap)
+        tris = tris + jnp.sum(jnp.where(render, clink[..., 1], 0), dtype=i32)
+        # NOTE: a product with the reciprocal of the pixel scale, as the oracle computes it.
+        # (Both factors are pinned to float32, or XLA turns the product back into a division.)
+        ratio = jnp.where(render & has_gen, _pin(err_world, zero) / _pin(distance, zero), 0.0)
+        px = _pin(ratio, zero) * _pin(inv_pixel, zero)
+        return (
+            jnp.minimum(read + Kg, g_end),
+            r_count,
+            r_inst,
+            r_cl,
+            tris,
+            jnp.maximum(err_max, px.max()),
+            err_sum + _halving_sum(px.reshape(-1)),
+            forced,
+        )
 
-        return body
-
+    res0 = residency if streaming else jnp.int32(0)  # a placeholder leaf when preloaded
+    nc = (i32(0), n_write, node_inst, node_node, i32(0), work.group_instance, work.group_group, res0)
     f0 = jnp.float32(0.0)
-    carry = (i32(0), i32(0), work.render_instance, work.render_cluster, i32(0), f0, f0, i32(0))
-    group_left = lambda c: jnp.minimum(g_count, cap) - c[0]  # noqa: E731
-    carry = _chunked_loop(group_body, carry, group_left, config.group_chunk, config.group_chunk_small)
-    _, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = carry
+    gc = (i32(0), i32(0), work.render_instance, work.render_cluster, i32(0), f0, f0, i32(0))
+    node_left = lambda c: jnp.minimum(c[1], cap) - c[0]  # noqa: E731
+    group_left = lambda g, n: jnp.minimum(n[4], cap) - g[0]  # noqa: E731
+
+    def address_of(n):
+        return n[7].address if streaming else None
+
+    if config.schedule == "phases":
+        nc = _chunked_loop(lambda K: lambda c: node_step(K, c), nc, node_left, config.node_chunk,
+                           config.node_chunk_small)  # fmt: skip
+        gc = _chunked_loop(
+            lambda Kg: lambda c: group_step(Kg, c, nc[5], nc[6], nc[4], address_of(nc)),
+            gc, lambda c: group_left(c, nc), config.group_chunk, config.group_chunk_small,
+        )  # fmt: skip
+    else:
+        # One loop: each iteration a chunk of node items, then a chunk of the traversed groups
+        # (those found so far, this iteration's included), until both lists are done.
+        big = (config.node_chunk, config.group_chunk)
+        small = (config.node_chunk_small, config.group_chunk_small)
+        if small[0] >= big[0] and small[1] >= big[1]:
+            small = big
+
+        def level_body(widths):
+            K, Kg = widths
+
+            def body(c):
+                n, g = c
+                n = node_step(K, n)
+                return n, group_step(Kg, g, n[5], n[6], n[4], address_of(n))
+
+            return body
+
+        nc, gc = _chunked_loop(
+            level_body, (nc, gc), lambda c: node_left(c[0]) + group_left(c[1], c[0]), big, small,
+            wide=lambda c: (node_left(c[0]) >= big[0]) | (group_left(c[1], c[0]) >= big[1]),
+        )  # fmt: skip
+    _, n_write, node_inst, node_node, g_count, g_inst, g_grp, residency = nc
+    if streaming and residency.order is not None:
+        loads = _chunk_order(residency.order, residency.load_count, node_node, residency.frame, load_cap)
+        residency = dataclasses.replace(residency, load_list=loads)
+    _, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = gc
 
     bits = (
         jnp.where(n_write > cap, ERROR_BITS["traversal_overflow"], 0)

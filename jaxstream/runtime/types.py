@@ -69,6 +69,10 @@ def check_culled_error_scale(owner: str, value) -> float:
     return v
 
 
+SCHEDULES = ("levels", "phases")  # RuntimeConfig.schedule
+PREFIX_SUMS = ("scan", "cumsum")  # RuntimeConfig.prefix_sum
+
+
 @dataclass(frozen=True)
 class RuntimeConfig:
     """Static capacities of the device passes. Changing any field recompiles.
@@ -84,8 +88,20 @@ class RuntimeConfig:
     node_chunk_small: int | None = None  # ... and while it is short (the cost follows the work)
     group_chunk: int | None = None  # traversed groups whose clusters are tested per iteration
     group_chunk_small: int | None = None  # ... for the last groups
+    # How the loop is scheduled (the same results either way, docs/design.md): "levels", one
+    # loop whose iteration takes a chunk of node items and a chunk of traversed groups, so a
+    # breadth-first level of the hierarchy and the groups it found cost one iteration; or
+    # "phases", the node items to the end first, then the groups. None: the backend's default.
+    schedule: str | None = None
+    # How the lists' prefix sums run: "scan" (`lax.associative_scan`) or "cumsum"
+    # (`jnp.cumsum`); the same integers either way. None: the backend's default.
+    prefix_sum: str | None = None
 
     def __post_init__(self) -> None:
+        if self.schedule is not None and self.schedule not in SCHEDULES:
+            raise ValueError(f"RuntimeConfig: schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if self.prefix_sum is not None and self.prefix_sum not in PREFIX_SUMS:
+            raise ValueError(f"RuntimeConfig: prefix_sum must be one of {PREFIX_SUMS}, got {self.prefix_sum!r}")
         for name in (
             "max_traversal_items",
             "max_render_clusters",
@@ -106,7 +122,8 @@ class RuntimeConfig:
     def resolved(self, backend: str | None = None) -> "RuntimeConfig":
         """The config with every chunk size filled in for `backend` (default: JAX's)."""
         backend = backend or jax.default_backend()
-        defaults = CHUNK_DEFAULTS.get(backend, CHUNK_DEFAULTS["cpu"])
+        defaults = dict(CHUNK_DEFAULTS.get(backend, CHUNK_DEFAULTS["cpu"]))
+        defaults.update(LOOP_DEFAULTS.get(backend, LOOP_DEFAULTS["cpu"]))
         fill = {k: v for k, v in defaults.items() if getattr(self, k) is None}
         return dataclasses.replace(self, **fill) if fill else self
 
@@ -116,6 +133,12 @@ class RuntimeConfig:
 CHUNK_DEFAULTS = {
     "cpu": dict(node_chunk=1024, node_chunk_small=64, group_chunk=256, group_chunk_small=16),
     "gpu": dict(node_chunk=65536, node_chunk_small=4096, group_chunk=16384, group_chunk_small=1024),
+}
+# Measured (docs/schedule.md): on XLA:CPU (jax 0.10) the "phases" schedule with `jnp.cumsum`
+# is the fastest of the four; on a GPU, see that page.
+LOOP_DEFAULTS = {
+    "cpu": dict(schedule="phases", prefix_sum="cumsum"),
+    "gpu": dict(schedule="levels", prefix_sum="scan"),
 }
 
 
