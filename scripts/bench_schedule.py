@@ -74,11 +74,11 @@ def scenes() -> list[tuple[str, js.Scene, js.Camera]]:
     ]
 
 
-def traversal(scene, cam, repeat: int, numpy: bool) -> dict:
-    """Both schedules compiled, then timed call by call alternately; NumPy beside them."""
+def traversal(scene, cam, repeat: int, numpy: bool, names: tuple[str, ...]) -> dict:
+    """The variants compiled, then timed call by call alternately; NumPy beside them."""
     arrays, shape, view = scene_arrays(scene), scene_shape(scene), view_of(cam)
     runs, out = {}, {}
-    for sch in SCHEDULES:
+    for sch in names:
         cfg = RuntimeConfig(**VARIANTS[sch])
         work = make_workspace(arrays, cfg)
         t = time.perf_counter()
@@ -98,7 +98,7 @@ def traversal(scene, cam, repeat: int, numpy: bool) -> dict:
     np_ms = []
     arrays_np = scene_arrays(scene, to_device=False) if numpy else None
     for _ in range(repeat):
-        for sch in SCHEDULES:
+        for sch in names:
             t = time.perf_counter()
             runs[sch][0]()
             out[sch]["ms"].append((time.perf_counter() - t) * 1e3)
@@ -107,13 +107,13 @@ def traversal(scene, cam, repeat: int, numpy: bool) -> dict:
             traverse_vectorized(arrays_np, cam.position, cam.threshold(1.0), cam.near)
             np_ms.append((time.perf_counter() - t) * 1e3)
     keys = ("rendered_clusters", "rendered_triangles", "traversal_items", "traversed_groups", "error_bits")
-    _, s0, l0 = runs[SCHEDULES[0]]
+    _, s0, l0 = runs[names[0]]
     same = True
-    for sch in SCHEDULES[1:]:
+    for sch in names[1:]:
         _, s1, l1 = runs[sch]
         same = same and all(s0[k] == s1[k] for k in keys) and all(np.array_equal(x, y) for x, y in zip(l0, l1))
     s_l = s0
-    row = {s: {"compile_s": out[s]["compile_s"], "ms": float(np.median(out[s]["ms"])), "ms_all": out[s]["ms"]} for s in SCHEDULES}
+    row = {s: {"compile_s": out[s]["compile_s"], "ms": float(np.median(out[s]["ms"])), "ms_all": out[s]["ms"]} for s in names}
     row.update(same=bool(same), rendered_clusters=s_l["rendered_clusters"], node_items=s_l["traversal_items"],
                groups=s_l["traversed_groups"], overflow=s_l["error_bits"] != 0)  # fmt: skip
     if numpy:
@@ -121,13 +121,13 @@ def traversal(scene, cam, repeat: int, numpy: bool) -> dict:
     return row
 
 
-def replay_and_stepping(scene, frames: int, step_frames: int, rounds: int) -> dict:
+def replay_and_stepping(scene, frames: int, step_frames: int, rounds: int, names: tuple[str, ...]) -> dict:
     """(c)'s compiled replay along its flythrough, and a stepped run with the jitted halves
     timed (the host share), per schedule, alternated round by round."""
     cams = js.CameraPath.flythrough(*scene.bounds()).cameras(frames)
     res = {}
     runs = {}
-    for sch in SCHEDULES:
+    for sch in names:
         cfg = StreamingConfig(runtime=RuntimeConfig(**VARIANTS[sch]))
         run, compile_s = bs.compile_replay(scene, cams, cfg)
         bs.step_all(js.Streamer(scene, cfg), cams[:1])  # compile the stepping halves
@@ -135,7 +135,7 @@ def replay_and_stepping(scene, frames: int, step_frames: int, rounds: int) -> di
         res[sch] = {"compile_s": compile_s, "fps": [], "host_share": [], "step_ms": []}
     stats = {}
     for k in range(rounds):
-        for sch in (SCHEDULES if k % 2 == 0 else SCHEDULES[::-1]):
+        for sch in (names if k % 2 == 0 else names[::-1]):
             run, cfg = runs[sch]
             s, st = run()
             stats[sch] = st
@@ -144,10 +144,10 @@ def replay_and_stepping(scene, frames: int, step_frames: int, rounds: int) -> di
             total = float(np.sum(bs.step_all(timed, cams[:step_frames])[0]))
             res[sch]["host_share"].append((total - timed.jit_s) / total)
             res[sch]["step_ms"].append(total / step_frames * 1e3)
-    differ = sorted({d for sch in SCHEDULES[1:] for d in bs.same_stats(stats[SCHEDULES[0]], stats[sch])})
+    differ = sorted({d for sch in names[1:] for d in bs.same_stats(stats[names[0]], stats[sch])})
     out = {s: {"compile_s": res[s]["compile_s"], "fps": float(np.median(res[s]["fps"])),
                "host_share": float(np.median(res[s]["host_share"])), "step_ms": float(np.median(res[s]["step_ms"])),
-               "rounds": res[s]} for s in SCHEDULES}  # fmt: skip
+               "rounds": res[s]} for s in names}  # fmt: skip
     out.update(frames=frames, step_frames=step_frames, same_stats=True if not differ else differ)
     return out
 
@@ -157,20 +157,27 @@ def measure(args) -> dict:
     info["chunks"] = list(_chunks(RuntimeConfig().resolved()))
     d = RuntimeConfig().resolved()
     info["defaults"] = {"schedule": d.schedule, "prefix_sum": d.prefix_sum}
+    names = tuple(args.variants)
+    info["variants"] = list(names)
     rows = []
     numpy = jax.default_backend() == "cpu"
     for name, scene, cam in scenes():
         if args.quick and "far" in name:
             continue
-        r = traversal(scene, cam, args.repeat, numpy)
+        r = traversal(scene, cam, args.repeat, numpy, names)
         r["scene"] = name
         rows.append(r)
-        print(name, {s: round(r[s]["ms"], 3) for s in SCHEDULES}, "numpy", r.get("numpy_ms"), "same", r["same"], flush=True)
+        print(name, {s: round(r[s]["ms"], 3) for s in names}, "numpy", r.get("numpy_ms"), "same", r["same"], flush=True)
     c = [s for n, s, _ in scenes() if n.startswith("(c) 4096")][0]
     frames = args.frames or (120 if numpy else 1000)
-    rs = replay_and_stepping(c, frames, min(frames, args.step_frames), args.rounds)
-    print("replay", {s: (round(rs[s]["fps"], 1), round(rs[s]["host_share"], 3)) for s in SCHEDULES}, flush=True)
+    rs = replay_and_stepping(c, frames, min(frames, args.step_frames), args.rounds, names)
+    print("replay", {s: (round(rs[s]["fps"], 1), round(rs[s]["host_share"], 3)) for s in names}, flush=True)
     return {"info": info, "traversal": rows, "replay": rs}
+
+
+def _names(run: dict) -> tuple[str, ...]:
+    """The variants a run measured (runs before the option measured all four)."""
+    return tuple(run["info"].get("variants", VARIANTS))
 
 
 def _chunks(c):
@@ -185,12 +192,12 @@ def _targets(run: dict) -> list[list]:
     def verdict(ok):
         return "pass" if ok else "**missed**"
 
-    for sch in SCHEDULES:
+    for sch in _names(run):
         c = by.get("(c) 4096 instances of 16")
         far = by.get(f"(c) + {FAR} far")
         if gpu and c:
             rows.append([f"traversal of (c), {sch}", f"{c[sch]['ms']:.3f} ms", "<= 0.5 ms", verdict(c[sch]["ms"] <= 0.5)])
-        if c and far:
+        if gpu and c and far:  # a GPU target: on a CPU the time follows the work
             q = far[sch]["ms"] / c[sch]["ms"]
             rows.append([f"(c) + {FAR} far over (c), {sch}", f"{q:.2f}x", "<= 1.3x", verdict(q <= 1.3)])
         rp = run["replay"][sch]
@@ -236,12 +243,13 @@ def render(docs: Path) -> None:
                   f"schedule {info['defaults']['schedule']!r}, prefix sums {info['defaults']['prefix_sum']!r}.", ""]  # fmt: skip
         lines += ["### Targets", ""]
         lines += benchpage.md_table(["target", "measured", "limit", "verdict"], _targets(run))
-        base = SCHEDULES[0]
-        head = ["scene", "rendered clusters", "node items", "groups"] + [f"{v} ms" for v in SCHEDULES]
-        head += [f"{v} / {base}" for v in SCHEDULES[1:]] + ["NumPy ms", "NumPy / best", "same result"]
+        names = _names(run)
+        base = names[0]
+        head = ["scene", "rendered clusters", "node items", "groups"] + [f"{v} ms" for v in names]
+        head += [f"{v} / {base}" for v in names[1:]] + ["NumPy ms", "NumPy / best", "same result"]
         rows = []
         for r in run["traversal"]:
-            ms = [r[v]["ms"] for v in SCHEDULES]
+            ms = [r[v]["ms"] for v in names]
             np_ms = r.get("numpy_ms")
             rows.append([r["scene"], r["rendered_clusters"], r["node_items"], r["groups"]] + [f"{m:.3f}" for m in ms]
                         + [f"{m / ms[0]:.2f}x" for m in ms[1:]]
@@ -250,13 +258,21 @@ def render(docs: Path) -> None:
         lines += ["### Traversal", ""] + benchpage.md_table(head, rows)
         rp = run["replay"]
         rows = [[s, rp["frames"], f"{rp[s]['fps']:.1f}", f"{rp[s]['step_ms']:.2f}", f"{100 * rp[s]['host_share']:.0f}%",
-                 f"{rp[s]['compile_s']:.1f}"] for s in SCHEDULES]  # fmt: skip
+                 f"{rp[s]['compile_s']:.1f}"] for s in names]  # fmt: skip
         same = "yes" if rp["same_stats"] is True else f"no: {rp['same_stats']}"
         lines += ["### Replay and stepping of (c)", ""]
         lines += benchpage.md_table(["schedule", "frames", "replay fps", "stepped ms/frame", "host share", "compile s"], rows)
-        lines += [f"Per-frame statistics of the variants' replays identical to {SCHEDULES[0]!r}'s: {same} (the "
+        lines += [f"Per-frame statistics of the variants' replays identical to {names[0]!r}'s: {same} (the "
                   "mean error is a float sum taken in chunks, so its last bits follow the chunking).", ""]  # fmt: skip
     benchpage.write_page(docs, "schedule", lines)
+
+
+def _variants(text: str) -> tuple[str, ...]:
+    names = tuple(v.strip() for v in text.split(",") if v.strip())
+    bad = [v for v in names if v not in VARIANTS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown variant(s) {bad}; choose from {', '.join(SCHEDULES)}")
+    return names
 
 
 def main() -> None:
@@ -266,6 +282,8 @@ def main() -> None:
     p.add_argument("--step-frames", type=int, default=60, help="stepped frames per round (default 60)")
     p.add_argument("--rounds", type=int, default=3, help="alternated replay/stepping rounds (default 3)")
     p.add_argument("--quick", action="store_true", help="skip the far-instance scene")
+    p.add_argument("--variants", type=_variants, default=SCHEDULES,
+                   help=f"comma-separated variants to compare, the first the yardstick (default all: {','.join(SCHEDULES)})")
     p.add_argument("--docs", default=str(ROOT / "docs"))
     p.add_argument("--report", action="store_true", help="only render docs/schedule.md from the JSON files")
     args = p.parse_args()

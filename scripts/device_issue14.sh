@@ -17,7 +17,7 @@ step() {  # step NAME LIMIT COMMAND...: run COMMAND under LIMIT seconds, its log
     timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
     echo "$name: exit $?"; grep -v "^|" "$OUT/$name.log" | tail -12
 }
-step schedule "${SCHEDULE_S:-250}" python scripts/bench_schedule.py --frames 1000 --docs "$OUT"
+step schedule "${SCHEDULE_S:-250}" python scripts/bench_schedule.py --frames 1000 --repeat 9 --variants "${SCHEDULE_VARIANTS:-phases,levels}" --docs "$OUT"
 step clas "${CLAS_S:-200}" python scripts/bench_clas.py --frames 1000 --repeat 2 --baseline-ref '' --docs "$OUT"
 step passes "${PASSES_S:-0}" python scripts/bench_passes.py --frames 1000 --rounds 2 --repeat 2 --child-timeout 120 --docs "$OUT"
 rm -f "$OUT"/*.md
