@@ -101,6 +101,10 @@ Readings of the model where its text leaves a choice (the simplest one was taken
   ahead after the frame's traversal (`_prefetch`, requests and age resets only).
   `transients`: pops from the sets of clusters rendered in the last frames, the ideal cut from
   `reference.traversal.traverse_vectorized`.
+- Unload orders (`unload_order`, docs/streaming_model.md "Unload orders"): "age" keeps the
+  old-enough groups in active-list order; "oldest" and "finest" collect every old-enough
+  entry as (place, age, group), sort the whole list with Python's `sorted` on the key
+  (-age, place) or (level, -age, place), and keep the first `max_unloads`.
 - `request_order="chunks"`: the FIFO's items carry their depth below the root; the first
   `max_request_candidates` requests (in traversal order, each with its item's FIFO position)
   are sorted by (depth, chunk hash) with Python's stable sort, and the first `max_loads` kept.
@@ -163,6 +167,7 @@ TASK_SLOTS = 3  # the sample's STREAMING_MAX_ACTIVE_TASKS: slots per task kind (
 CHUNK_ITEMS = 32  # node items a warp of the sample's persistent traversal takes at once
 M32 = 0xFFFFFFFF
 LOAD_ORDERS = ("traversal", "error", "coarse_to_fine", "prefetch")
+UNLOAD_ORDERS = ("age", "oldest", "finest")
 TRANSIENT_STATS_KEYS = ("pops", "ideal_rendered_clusters", "cut_missing_clusters", "cut_extra_clusters")
 
 # The traversal's bits (as jaxstream.runtime.types.ERROR_BITS) and the request lists' overflows.
@@ -415,6 +420,7 @@ class ReferenceStreamer:
         persistent="root",
         load_order="traversal",
         prefetch_frames=4,
+        unload_order="age",
         transients=False,
     ):
         from ..runtime.scene_arrays import scene_arrays  # imports JAX; only the tables are used
@@ -439,6 +445,9 @@ class ReferenceStreamer:
         if load_order not in LOAD_ORDERS:
             raise ValueError(f"ReferenceStreamer: load_order must be one of {LOAD_ORDERS}, got {load_order!r}")
         self.load_order = load_order
+        if unload_order not in UNLOAD_ORDERS:
+            raise ValueError(f"ReferenceStreamer: unload_order must be one of {UNLOAD_ORDERS}, got {unload_order!r}")
+        self.unload_order = unload_order
         self.prefetch_frames = _check_int("prefetch_frames", prefetch_frames, 1)
         self.transients = bool(transients)
         self._last_rendered, self._last_changed, self._frames_seen = set(), set(), 0
@@ -667,14 +676,22 @@ class ReferenceStreamer:
 
         # 4. agefilter_groups.
         unloads, unload_count = [], 0
+        old = []  # (active-list place, age, group) of each group old enough
         for k in range(self.active_count):
             r = int(self._active[k])
             age = min(int(self.resident_age[r]) + 1, AGE_MAX)
             self.resident_age[r] = age
             if age > self.age_threshold:
+                old.append((k, age, int(self.resident_group[r])))
                 if unload_count < self.max_unloads:
                     unloads.append(int(self.resident_group[r]))
                 unload_count += 1
+        if self.unload_order != "age":  # the whole old-enough list ordered, then clamped
+            if self.unload_order == "oldest":
+                ranked = sorted(old, key=lambda e: (-e[1], e[0]))
+            else:  # "finest": finest level first, then the oldest, then list order
+                ranked = sorted(old, key=lambda e: (int(self.group_level[e[2]]), -e[1], e[0]))
+            unloads = [g for _, _, g in ranked[: self.max_unloads]]
 
         # CLAS work after the traversal (the new groups' CLAS placed; the status).
         clas_status = None

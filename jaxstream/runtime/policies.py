@@ -1,7 +1,8 @@
 """Streaming policies beyond the sample's first-come order (docs/streaming_model.md, "Load
 policies"), and the transient accounting that measures them.
 
-Each policy is a static effect of `StreamingConfig` (`load_order`, `transients`): off, none
+Each policy is a static effect of `StreamingConfig` (`load_order`, `unload_order`,
+`transients`): off, none
 of this module is traced.
 
 - `load_order="error"`: the frame's first `max_request_candidates` requests (in traversal
@@ -13,6 +14,10 @@ of this module is traced.
 - `load_order="prefetch"`: the frame's own list (the request order's), then the requests of
   a second traversal at the view `prefetch_frames` ahead on the camera path
   (`prefetch_requests`), up to the list's capacity.
+- `unload_order="oldest"` / `"finest"`: the active groups older than the age threshold
+  sorted (stably, from active-list order) by descending age, or by ascending LoD level then
+  descending age, the first `max_unloads` the unload list (`order_unloads`); "age" (the
+  sample's, the default) keeps active-list order and traces none of this.
 - `transients=True`: per frame, pops and the distance to the ideal (all-resident) cut
   (`transient_pass`).
 """
@@ -33,6 +38,8 @@ __all__ = [
     "TransientState",
     "group_parents",
     "order_candidates",
+    "UNLOAD_ORDERS",
+    "order_unloads",
     "prefetch_requests",
     "orphan_loads",
     "init_transients",
@@ -42,6 +49,9 @@ __all__ = [
 LOAD_ORDERS = ("traversal", "error", "coarse_to_fine", "prefetch")
 # The orders that sort the frame's request candidates themselves (a key buffer beside them).
 SORTED_ORDERS = ("error", "coarse_to_fine")
+# Which groups old enough go on the unload list first: "age" (active-list order, the sample's),
+# "oldest" (largest age first) or "finest" (finest LoD level first, then largest age).
+UNLOAD_ORDERS = ("age", "oldest", "finest")
 
 
 def group_parents(scene) -> np.ndarray:
@@ -83,6 +93,28 @@ def order_candidates(order, count, level, load_order: str, load_cap: int) -> jax
         key = -level[order.group]
     _, _, group = jax.lax.sort((dead, key, order.group), num_keys=2, is_stable=True)
     return group[:load_cap]
+
+
+def order_unloads(group, age, level, old, unload_order: str, capacity: int) -> tuple[jax.Array, jax.Array]:
+    """The unload list of a sorted unload order: the entries of the active list (`group`,
+    `age` and `level` per place, (R,) each) where `old`, sorted by descending age ("oldest")
+    or by ascending level then descending age ("finest"), ties in active-list order (a
+    stable sort), the first `capacity` kept; places past the old-enough count hold 0, as the
+    first-come list's do. Returns (list (capacity,), unclamped count)."""
+    R = group.shape[0]
+    i32 = jnp.int32
+    dead = (~old).astype(i32)
+    if unload_order == "oldest":
+        keys = (dead, -age)
+    else:
+        keys = (dead, level, -age)
+    out = jax.lax.sort(keys + (group,), num_keys=len(keys), is_stable=True)[-1]
+    n = jnp.sum(old, dtype=i32)
+    keep = min(R, capacity)
+    out = jnp.where(jnp.arange(keep, dtype=i32) < n, out[:keep], 0)
+    if keep < capacity:
+        out = jnp.concatenate([out, jnp.zeros(capacity - keep, i32)])
+    return out, n
 
 
 def prefetch_requests(scene, ahead, work, runtime, shape, residency: Residency, culling: str) -> Residency:

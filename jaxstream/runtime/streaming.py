@@ -34,7 +34,17 @@ from .clas import (
     device_clas_tables,
     init_clas,
 )
-from .policies import LOAD_ORDERS, SORTED_ORDERS, group_parents, init_transients, order_candidates, orphan_loads, prefetch_requests
+from .policies import (
+    LOAD_ORDERS,
+    SORTED_ORDERS,
+    UNLOAD_ORDERS,
+    group_parents,
+    init_transients,
+    order_candidates,
+    order_unloads,
+    orphan_loads,
+    prefetch_requests,
+)
 from .traversal import RequestOrder, Residency, SceneShape, Workspace, _append, traversal_run
 from .types import (
     ERROR_BITS,
@@ -149,6 +159,10 @@ class StreamingConfig:
     # `prefetch_frames` ahead on the camera path requested after the frame's own).
     load_order: str = "traversal"
     prefetch_frames: int = 4
+    # Which groups older than the age threshold go on the unload list first (runtime.policies,
+    # docs/streaming_model.md "Unload orders"): "age" (active-list order, the sample's), "oldest"
+    # (largest age first) or "finest" (finest LoD level first, then largest age).
+    unload_order: str = "age"
     transients: bool = False  # per-frame pops and distance to the ideal cut (a second traversal)
     runtime: RuntimeConfig = RuntimeConfig()  # traversal capacities
     ray_tracing: bool = False  # simulate CLAS memory (docs/design.md); off: no CLAS state or pass exists
@@ -199,6 +213,8 @@ class StreamingConfig:
             raise ValueError(f"StreamingConfig: request_order must be one of {REQUEST_ORDERS}, got {self.request_order!r}")
         if self.load_order not in LOAD_ORDERS:
             raise ValueError(f"StreamingConfig: load_order must be one of {LOAD_ORDERS}, got {self.load_order!r}")
+        if self.unload_order not in UNLOAD_ORDERS:
+            raise ValueError(f"StreamingConfig: unload_order must be one of {UNLOAD_ORDERS}, got {self.unload_order!r}")
         if isinstance(self.prefetch_frames, bool) or not isinstance(self.prefetch_frames, int) or self.prefetch_frames < 1:
             raise ValueError(f"StreamingConfig: prefetch_frames must be an int >= 1, got {self.prefetch_frames!r}")
         if not isinstance(self.transients, bool):
@@ -289,6 +305,7 @@ class StreamingConfig:
             max_request_candidates=self.max_request_candidates if self.uses_candidates else 0,
             load_order=self.load_order,
             prefetch_frames=self.prefetch_frames if self.load_order == "prefetch" else 0,
+            unload_order=self.unload_order,
             transients=self.transients,
             runtime=self.runtime.resolved(),
             clas=clas,
@@ -350,6 +367,7 @@ class StreamingStatic:
     max_request_candidates: int = 0  # 0 unless the requests are ordered through candidates
     load_order: str = "traversal"  # runtime.policies.LOAD_ORDERS
     prefetch_frames: int = 0  # 0 unless load_order is "prefetch"
+    unload_order: str = "age"  # runtime.policies.UNLOAD_ORDERS
     transients: bool = False
 
     @property
@@ -636,10 +654,11 @@ def update_scene(state: StreamingState, task: UpdateTask, tables: SceneTables) -
 
 
 def agefilter_groups(
-    state: StreamingState, budgets: StreamingBudgets, max_unloads: int
+    state: StreamingState, budgets: StreamingBudgets, max_unloads: int, unload_order: str = "age"
 ) -> tuple[StreamingState, jax.Array, jax.Array]:
     """`stream_agefilter_groups`: every active group ages by one (saturating at 65535); one
-    older than the threshold goes on the unload list, in active-list order.
+    older than the threshold goes on the unload list, in active-list order ("age", the
+    sample's) or in the order of `unload_order` (`policies.order_unloads`).
 
     Returns (state, unload list (max_unloads,), unclamped unload count)."""
     R = state.active.shape[0]
@@ -649,6 +668,10 @@ def agefilter_groups(
     age = jnp.minimum(state.resident_age[rid] + 1, AGE_MAX)
     new_age = state.resident_age.at[jnp.where(live, rid, R)].set(age, mode="drop")
     old = live & (age > budgets.age_threshold)
+    if unload_order != "age":
+        unloads, n = order_unloads(state.resident_group[rid], age, state.resident_level[rid], old, unload_order,
+                                   max_unloads)  # fmt: skip
+        return dataclasses.replace(state, resident_age=new_age), unloads, n
     (unloads,), n = _append(
         (jnp.zeros(max_unloads, jnp.int32),), (state.resident_group[rid],), old, jnp.int32(0), max_unloads
     )
@@ -710,7 +733,7 @@ def device_frame(
     state = dataclasses.replace(
         state, address=residency.address, resident_age=residency.age, request_scratch=residency.scratch
     )
-    state, unloads, n_unloads = agefilter_groups(state, budgets, static.max_unloads)
+    state, unloads, n_unloads = agefilter_groups(state, budgets, static.max_unloads, static.unload_order)
     clas_request = None
     error_bits = result.error_bits
     if static.clas is not None:

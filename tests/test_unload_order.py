@@ -1,0 +1,138 @@
+"""Unload orders (docs/streaming_model.md, "Unload orders"): each order against the NumPy
+oracle frame for frame under an unload budget that truncates the list, "age" the default's
+own code and history, a bad value refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jaxstream as js
+from jaxstream.lod import LodConfig, build_lod
+from jaxstream.lod import procedural as P
+from jaxstream.reference.streaming import ReferenceStreamer
+from jaxstream.runtime import RuntimeConfig
+from jaxstream.runtime.policies import UNLOAD_ORDERS
+from jaxstream.runtime.streaming import StreamingConfig
+from streaming_paths import moving_cameras
+
+CAPS = dict(max_groups=512, max_clusters=1 << 13, max_loads=16, max_unloads=8, max_request_candidates=64)
+RT = dict(max_traversal_items=1 << 11, max_render_clusters=1 << 11)
+# Few unloads a frame and a short age threshold: more groups age out than are served, so the
+# order decides which go first (and, with little memory, which loads then fit).
+BUDGETS = dict(loads_per_frame=6, unloads_per_frame=2, age_threshold=3, geometry_bytes=96 << 10)
+FRAMES = 24
+
+
+@pytest.fixture(scope="module")
+def scene():
+    a = build_lod(*P.demo_mesh(1500), LodConfig(cluster_triangles=16, group_clusters=8))
+    return js.Scene.grid(a, 2, unique=True)
+
+
+@pytest.fixture(scope="module")
+def cams():
+    return moving_cameras(FRAMES, near=2.0, far=300.0)
+
+
+def config(**kw):
+    return StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **kw)
+
+
+def run_both(scene, cams, unload_order):
+    """Both sides frame by frame: every stat the oracle has, the device tables, the unload
+    list of each request, the host's table and the render list."""
+    cfg = config(unload_order=unload_order)
+    jx = js.Streamer(scene, cfg, cfg.budgets(**BUDGETS))
+    ref = ReferenceStreamer(scene, **CAPS, **RT, **BUDGETS, unload_order=unload_order)
+    lists = []
+    for f, cam in enumerate(cams):
+        got = jx.step(cam)
+        want = ref.step(cam.position, cam.threshold(1.0))
+        jx.check()
+        ref.check()
+        for key, v in want.items():
+            if key.startswith("delivered_error"):
+                assert got[key] == pytest.approx(v, rel=1e-5, abs=1e-9), (f, key)
+            else:
+                assert got[key] == v, (unload_order, f, key, got[key], v)
+        st = jx.state
+        for name in ("address", "resident_group", "resident_age", "resident_active_pos"):
+            assert np.array_equal(np.asarray(getattr(st, name)), getattr(ref, name)), (unload_order, f, name)
+        assert np.array_equal(np.asarray(jx.host.in_table), ref.in_table), (unload_order, f)
+        rl = jx.rendered()
+        assert np.array_equal(rl.instance_ids, ref.render_instance), (unload_order, f)
+        lists.append(list(ref.unload_list))
+    return jx.history, lists
+
+
+@pytest.fixture(scope="module")
+def age_run(scene, cams):
+    return run_both(scene, cams, "age")
+
+
+@pytest.mark.parametrize("unload_order", UNLOAD_ORDERS)
+def test_unload_order_equals_oracle(scene, cams, age_run, unload_order):
+    h, lists = age_run if unload_order == "age" else run_both(scene, cams, unload_order)
+    RUNS[unload_order] = lists
+    # The budget truncates: more groups age out in a frame than a task may unload (and than
+    # the list holds), and the host serves up to its budget.
+    assert h["unloads_requested"].max() > CAPS["max_unloads"] > BUDGETS["unloads_per_frame"]
+    assert (h["unloads_served"] == BUDGETS["unloads_per_frame"]).sum() >= 3
+    if unload_order != "age":  # another order: the lists differ from first-come's
+        assert lists != age_run[1]
+    if len(RUNS) == len(UNLOAD_ORDERS):  # and from each other
+        assert RUNS["oldest"] != RUNS["finest"]
+
+
+RUNS = {}
+
+
+def test_unload_order_lists(scene, cams):
+    """The oracle's lists keep their rule: old enough, sorted by the order's key."""
+    for order in ("oldest", "finest"):
+        ref = ReferenceStreamer(scene, **CAPS, **RT, **BUDGETS, unload_order=order)
+        seen = cut = 0
+        for cam in cams:
+            ref.step(cam.position, cam.threshold(1.0))
+            lst = [int(g) for g in ref.unload_list]
+            assert len(lst) == min(ref.unload_count, CAPS["max_unloads"])
+            rid = [int(np.flatnonzero(ref.resident_group == g)[0]) for g in lst]
+            age = [int(ref.resident_age[r]) for r in rid]
+            assert all(a > BUDGETS["age_threshold"] for a in age)
+            if order == "oldest":
+                key = [-a for a in age]
+            else:
+                key = [(int(ref.group_level[g]), -a) for g, a in zip(lst, age)]
+            assert key == sorted(key)
+            seen += len(lst) > 1 and len(set(map(str, key))) > 1
+            # The old-enough groups left off sort no earlier than the list's last entry.
+            left = [int(r) for r in ref.active if ref.resident_age[r] > BUDGETS["age_threshold"]
+                    and int(ref.resident_group[r]) not in lst]  # fmt: skip
+            assert len(left) == ref.unload_count - len(lst)
+            for r in left:
+                a = int(ref.resident_age[r])
+                k = -a if order == "oldest" else (int(ref.group_level[ref.resident_group[r]]), -a)
+                assert k >= key[-1]
+            cut += bool(left)
+        assert seen > 0 and cut > 0  # lists with distinct keys, and clamped ones, were checked
+
+
+def test_age_is_the_default(scene, cams, age_run):
+    """"age" is the default and today's rule: the same static settings (the same compiled
+    code), the same history bit for bit as a Streamer built without the option."""
+    assert config(unload_order="age").static() == config().static()
+    assert StreamingConfig().unload_order == "age"
+    cfg = config()
+    plain = js.Streamer(scene, cfg, cfg.budgets(**BUDGETS)).run(cams)
+    h = age_run[0]
+    assert set(plain) == set(h)
+    for k, v in plain.items():
+        assert np.array_equal(v, h[k]), k
+
+
+def test_bad_unload_order(scene):
+    with pytest.raises(ValueError, match="unload_order.*'age', 'oldest', 'finest'"):
+        StreamingConfig(unload_order="nearest")
+    with pytest.raises(ValueError, match="unload_order"):
+        ReferenceStreamer(scene, **CAPS, **RT, unload_order="lru")
