@@ -3,6 +3,7 @@
     python scripts/bench_policies.py            # measure on the default JAX backend
     python scripts/bench_policies.py --quick    # a short smoke run (the real mesh and (b), few frames)
     python scripts/bench_policies.py --report   # only re-render docs/policies.md and its PNG
+    python scripts/bench_policies.py --unload-only  # only the unload orders, merged into the saved run
 
 Each run writes docs/policies_<backend>.json; the page docs/policies.md and
 docs/policies_error_frames.png are rendered from every such file present.
@@ -18,12 +19,20 @@ every frame for the ideal cut). Each policy is one compiled replay whose budgets
 so every budget of a policy shares its compile. The time per frame is measured apart, with
 the accounting off, on one scene: the policies' replays at its tightest budget, timed in
 interleaved rounds in one process (medians).
+
+The unload section (`StreamingConfig(unload_order=...)`: "age", the sample's active-list
+order and the default; "oldest"; "finest") runs the first-come load order on the same paths
+of the real mesh and scene (b) under tight memory and a small `unloads_per_frame`, so that
+more groups age out than the host may unload and the order decides which leave first. Its
+results are kept under the run's "unload" key; `--unload-only` measures only them and merges
+them into the saved docs/policies_<backend>.json, keeping its other results.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -48,6 +57,10 @@ FRACTIONS = (0.125, 0.25, 0.5, 0.75, 1.0)  # geometry budget: fractions of the s
 BANDWIDTH_GROUPS = 4  # the bandwidth-limited case: transfer budget = this many median groups a frame
 PIXEL_ERROR = 1.0
 MIB = float(1 << 20)
+# The unload section: (memory fraction, unloads_per_frame) cases, first-come loads.
+UNLOAD_ORDERS = ("age", "oldest", "finest")
+UNLOAD_CASES = ((0.25, 2), (0.5, 2), (0.5, 8))
+UNLOAD_SCENES = ("mesh", "b")
 FIGURES = ("error_frames_px", "holes", "frames_with_holes", "pops", "regret_missing_mean", "regret_missing_fraction",
            "settle_cut_frames_max", "loads_per_frame", "transfer_mib_per_frame", "resident_mib_peak")  # fmt: skip
 
@@ -112,6 +125,56 @@ def measure_scene(key, scene, frames) -> dict:
             "cases": cases, "rows": rows}  # fmt: skip
 
 
+def unload_config(order: str):
+    return dataclasses.replace(ba.base_config(), unload_order=order, transients=True)
+
+
+def unload_cases(scene) -> list[dict]:
+    total = ba.streamable_bytes(scene, ba.base_config())
+    return [{"case": f"memory {f:g}, {u} unloads/frame", "fraction": f, "geometry_bytes": max(16, int(total * f)),
+             "unloads_per_frame": u} for f, u in UNLOAD_CASES]  # fmt: skip
+
+
+def measure_unloads(key, scene, frames) -> dict:
+    """Each unload order (one compiled replay, the budgets traced) over the unload cases."""
+    path = ba.path_of(scene)
+    cams = path.cameras(frames)
+    cuts = path.cut_frames(frames)
+    cases = unload_cases(scene)
+    rows = []
+    for order in UNLOAD_ORDERS:
+        t = time.perf_counter()
+        cfg = unload_config(order)
+        run = compiled_replay(scene, cfg, cams, cfg.budgets())
+        compile_s = time.perf_counter() - t
+        for case in cases:
+            b = cfg.budgets(geometry_bytes=case["geometry_bytes"], unloads_per_frame=case["unloads_per_frame"])
+            h = run(b)
+            row = {"order": order, **case, "compile_s": compile_s}
+            row.update(js.summarize(h, cuts))
+            row.update(js.transient_summary(h))
+            row["load_failures"] = int(np.sum(h["load_failures"]))
+            row["unloads_served"] = int(np.sum(h["unloads_served"]))
+            row["unloads_requested_max"] = int(np.max(h["unloads_requested"]))
+            # Frames whose old-enough count exceeded what a task may unload: the order decided.
+            row["frames_cut"] = int(np.sum(h["unloads_requested"] > case["unloads_per_frame"]))
+            rows.append(row)
+        print(f"  unloads {ba.SCENE_NAMES[key]} {order}: {time.perf_counter() - t:.1f} s", flush=True)
+    return {"scene": ba.SCENE_NAMES[key], "key": key, "frames": frames, "cases": cases, "rows": rows}
+
+
+def run_unloads(args, keys) -> dict:
+    info = bp.machine()
+    info.update(frames=args.frames, pixel_error=PIXEL_ERROR, unload_cases=[list(c) for c in UNLOAD_CASES])
+    t0 = time.perf_counter()
+    scenes = ba.make_scenes(keys, Path(args.meshes))
+    out = {"info": info, "scenes": []}
+    for k, sc in scenes.items():
+        out["scenes"].append(measure_unloads(k, sc, args.frames))
+    info["wall_s"] = time.perf_counter() - t0
+    return out
+
+
 def measure_times(key, scene, frames, rounds) -> dict:
     """ms per frame of each policy with the accounting off, at the tightest memory budget:
     every policy compiled first, then `rounds` interleaved rounds (one replay each), medians."""
@@ -153,6 +216,7 @@ def run(args) -> dict:
         bp.save_run(Path(args.docs), "policies", out)  # after every scene: a run cut short keeps what it measured
     tk = "b" if "b" in scenes else next(iter(scenes))
     out["times"] = measure_times(tk, scenes[tk], args.frames, args.rounds)
+    out["unload"] = run_unloads(args, [k for k in keys if k in UNLOAD_SCENES])
     info["wall_s"] = time.perf_counter() - t0
     return out
 
@@ -317,7 +381,48 @@ def render(docs: Path) -> Path:
                       f"{s['streamable_mib']:.1f} MiB streamable", ""]  # fmt: skip
             lines += scene_table(s)
         lines += [f"Wall time of the run: {r['info'].get('wall_s', 0):.0f} s.", ""]
+        lines += unload_section(r)
     return bp.write_page(docs, "policies", lines)
+
+
+def unload_section(run_: dict) -> list[str]:
+    """The unload orders: per scene and case, the figures of each order, and in words how
+    the others compare with "age"."""
+    u = run_.get("unload")
+    if not u:
+        return []
+    lines = ["### Which groups to unload first when the unload budget is small", "",
+             "The first-come load order under tight memory and a small `unloads_per_frame`; the unload orders "
+             "(`StreamingConfig(unload_order=...)`, [streaming_model.md](streaming_model.md#unload-orders)) choose "
+             "which of the groups older than the age threshold (16 frames) go first. *cut frames*: frames whose "
+             "old-enough count exceeded `unloads_per_frame`, where the order decided. "
+             f"Measured {u['info']['date']} at {u['info']['code']}, {u['info'].get('wall_s', 0):.0f} s.", ""]  # fmt: skip
+    for s in u["scenes"]:
+        parts = []
+        for c in s["cases"]:
+            rows = {r["order"]: r for r in s["rows"] if r["case"] == c["case"]}
+            base = rows["age"]
+            if all(rows[o]["holes"] == base["holes"] and rows[o]["error_frames_px"] == base["error_frames_px"]
+                   and rows[o]["pops"] == base["pops"] for o in UNLOAD_ORDERS):  # fmt: skip
+                parts.append(f"{c['case']}: all alike ({base['frames_cut']} cut frames)")
+                continue
+            parts.append(f"{c['case']} ({base['frames_cut']} cut frames), against age: " + ", ".join(
+                f"*{o}* {_ratio(rows[o]['error_frames_px'], base['error_frames_px'])} error-frames, "
+                f"{_ratio(rows[o]['holes'], base['holes'])} holes, {_ratio(rows[o]['pops'], base['pops'])} pops"
+                for o in UNLOAD_ORDERS[1:]))  # fmt: skip
+        lines.append(f"- **{s['scene']}** ({s['frames']} frames): " + "; ".join(parts) + ".")
+    lines.append("")
+    head = ["scene", "budget", "unload order", "error-frames (px)", "holes (cluster-frames)", "frames with holes",
+            "pops", "regret (missing clusters/frame)", "loads/frame", "unloads served", "most old enough",
+            "cut frames"]  # fmt: skip
+    rows = []
+    for s in u["scenes"]:
+        for r in s["rows"]:
+            rows.append([s["scene"], f"{r['case']} ({r['geometry_bytes'] / MIB:.1f} MiB)", r["order"],
+                         _f(r["error_frames_px"], "{:.0f}"), r["holes"], r["frames_with_holes"], r["pops"],
+                         _f(r["regret_missing_mean"], "{:.1f}"), _f(r["loads_per_frame"]), r["unloads_served"],
+                         r["unloads_requested_max"], r["frames_cut"]])  # fmt: skip
+    return lines + bp.md_table(head, rows, right=set(range(3, len(head))))
 
 
 def findings(run_: dict) -> list[str]:
@@ -360,7 +465,8 @@ def _ratio(a, b) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=120, help="frames of each path (scene (c): --frames-c)")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="frames of each path (scene (c): --frames-c); 120, or with --unload-only the saved run's")
     ap.add_argument("--frames-c", type=int, default=80)
     ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
     ap.add_argument("--scenes", default=None, help="comma-separated of a, b, c, mesh")
@@ -368,13 +474,26 @@ def main() -> None:
     ap.add_argument("--docs", default=str(ROOT / "docs"))
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--report", action="store_true")
+    ap.add_argument("--unload-only", action="store_true",
+                    help="measure only the unload orders (--scenes of mesh, b) and merge them into the saved run")
     args = ap.parse_args()
+    saved = Path(args.docs) / f"policies_{jax.default_backend()}.json"
+    if args.frames is None:
+        args.frames = json.loads(saved.read_text())["info"]["frames"] if args.unload_only and saved.exists() else 120
     for name in ("frames", "frames_c", "rounds"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be at least 1")
     if args.quick:
         args.frames, args.frames_c, args.rounds = min(args.frames, 40), min(args.frames_c, 30), 1
-    if not args.report:
+    if args.unload_only and not args.report:
+        docs = Path(args.docs)
+        if not saved.exists():
+            raise SystemExit(f"--unload-only merges into {saved}, which does not exist: run the whole benchmark")
+        out = json.loads(saved.read_text())
+        keys = args.scenes.split(",") if args.scenes else list(UNLOAD_SCENES)
+        out["unload"] = run_unloads(args, keys)
+        print("wrote", bp.save_run(docs, "policies", out))
+    elif not args.report:
         out = run(args)
         print("wrote", bp.save_run(Path(args.docs), "policies", out))
     print("wrote", render(Path(args.docs)))
