@@ -136,3 +136,24 @@ def test_bad_unload_order(scene):
         StreamingConfig(unload_order="nearest")
     with pytest.raises(ValueError, match="unload_order"):
         ReferenceStreamer(scene, **CAPS, **RT, unload_order="lru")
+
+
+@pytest.mark.parametrize("capacity", [3, 16])
+def test_order_unloads_by_hand(capacity):
+    """`order_unloads` on an active list written by hand, against `sorted` with the order's
+    key: ties kept in list order, a list shorter than its capacity (and than the table:
+    capacity 16 > R = 10) padded with 0."""
+    import jax.numpy as jnp
+
+    from jaxstream.runtime.policies import order_unloads
+
+    group = np.array([7, 3, 9, 1, 4, 8, 2, 6, 5, 0], np.int32)
+    age = np.array([5, 9, 5, 2, 9, 7, 5, 1, 9, 3], np.int32)
+    level = np.array([1, 0, 0, 2, 1, 0, 1, 0, 0, 3], np.int32)
+    old = age > 2
+    for order, key in (("oldest", lambda k: (-age[k], k)), ("finest", lambda k: (level[k], -age[k], k))):
+        want = [int(group[k]) for k in sorted(np.flatnonzero(old), key=key)][:capacity]
+        got, n = order_unloads(jnp.asarray(group), jnp.asarray(age), jnp.asarray(level), jnp.asarray(old), order,
+                               capacity)  # fmt: skip
+        assert int(n) == int(old.sum()) == 8
+        assert np.asarray(got).tolist() == want + [0] * (capacity - len(want)), order
