@@ -410,7 +410,11 @@ def unload_section(run_: dict) -> list[str]:
                 f"*{o}* {_ratio(rows[o]['error_frames_px'], base['error_frames_px'])} error-frames, "
                 f"{_ratio(rows[o]['holes'], base['holes'])} holes, {_ratio(rows[o]['pops'], base['pops'])} pops"
                 for o in UNLOAD_ORDERS[1:]))  # fmt: skip
-        lines.append(f"- **{s['scene']}** ({s['frames']} frames): " + "; ".join(parts) + ".")
+        note = ""
+        if all(r["frames_cut"] == 0 for r in s["rows"]):
+            note = (" No frame had more groups old enough than a task may unload (the groups in use are traversed "
+                    "every frame and never age out), so the order never decided.")  # fmt: skip
+        lines.append(f"- **{s['scene']}** ({s['frames']} frames): " + "; ".join(parts) + "." + note)
     lines.append("")
     head = ["scene", "budget", "unload order", "error-frames (px)", "holes (cluster-frames)", "frames with holes",
             "pops", "regret (missing clusters/frame)", "loads/frame", "unloads served", "most old enough",
