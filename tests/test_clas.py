@@ -523,7 +523,7 @@ def test_persistent_clas_live_outside_the_buffer(scene, scheme):
         assert int(c.max_sized_left) == (cs.initial_blocks // cs.sector_blocks) * cs.pieces_per_sector
 
 
-@pytest.mark.parametrize("scheme", ["allocator", "compaction"])
+@pytest.mark.parametrize("scheme", ["allocator", pytest.param("compaction", marks=pytest.mark.slow)])
 def test_tight_clas_buffer_never_fails_and_replay_matches(scene, scheme):
     """A small CLAS buffer (the allocator grows it ahead of need, compaction reserves it all)
     that then limits loads: every invariant holds every frame, the host never schedules a load

@@ -229,13 +229,14 @@ def test_loop_schedules_give_the_same_traversal(assets):
     arrays, shape = scene_arrays(scene), scene_shape(scene)
     lo, hi = scene.bounds()
     eyes = [(lo + hi) / 2, (lo + hi) / 2 + rng.normal(size=3) * 8]
+    run = jax.jit(traversal_run, static_argnums=(3, 4))  # one compile per variant, both views
     for eye in eyes:
         view = View.make(eye, 2e-3, 0.01, 2e-3)
         out = []
         for sch, ps in LOOP_VARIANTS:
             cfg = RuntimeConfig(max_traversal_items=1 << 12, max_render_clusters=1 << 14, node_chunk=16,
                                 node_chunk_small=4, group_chunk=8, group_chunk_small=2, schedule=sch, prefix_sum=ps)  # fmt: skip
-            result, work = traversal_run(arrays, view, make_workspace(arrays, cfg), cfg, shape)
+            result, work = run(arrays, view, make_workspace(arrays, cfg), cfg, shape)
             n = int(result.render_count)
             out.append((readback(result), np.asarray(work.render_instance)[:n], np.asarray(work.render_cluster)[:n]))
         s0, i0, c0 = out[0]
