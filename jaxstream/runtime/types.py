@@ -135,7 +135,9 @@ CHUNK_DEFAULTS = {
     "gpu": dict(node_chunk=65536, node_chunk_small=4096, group_chunk=16384, group_chunk_small=1024),
 }
 # Measured (docs/schedule.md): on XLA:CPU (jax 0.10) the "phases" schedule with `jnp.cumsum`
-# is the fastest of the four; on a GPU, see that page.
+# is the fastest of the four. The GPU's is not measured yet (no GPU was lent for it): "levels"
+# because it takes the fewest loop iterations, each a few kernel launches and a host-read loop
+# test there; scripts/device_issue14.sh measures it.
 LOOP_DEFAULTS = {
     "cpu": dict(schedule="phases", prefix_sum="cumsum"),
     "gpu": dict(schedule="levels", prefix_sum="scan"),
