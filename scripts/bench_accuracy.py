@@ -210,10 +210,7 @@ def run(args) -> dict:
 # ----------------------------------------------------------------------------- the page
 
 
-def _f(x, fmt="{:.2f}") -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "-"
-    return fmt.format(x)
+_f = bp.cell  # a number's table cell, '-' when missing
 
 
 def _ratio(a, b) -> float:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -224,10 +223,7 @@ def run(args) -> dict:
 # ----------------------------------------------------------------------------- the page
 
 
-def _f(x, fmt="{:.2f}") -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "-"
-    return fmt.format(x)
+_f = bp.cell  # a number's table cell, '-' when missing
 
 
 def _rows(scene: dict, case: str) -> dict:

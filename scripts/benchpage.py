@@ -9,6 +9,7 @@ sit side by side), and renders its page from every such file present with `write
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import subprocess
@@ -90,6 +91,13 @@ def mixed_runs_note(runs: list[dict]) -> list[str]:
         "compares different work until both are rerun on the same code.",
         "",
     ]
+
+
+def cell(x, fmt: str = "{:.2f}") -> str:
+    """A table cell of a number: `fmt` of it, "-" for a missing one (None or NaN)."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return fmt.format(x)
 
 
 def md_table(head: list[str], rows: list[list], right: set[int] | None = None) -> list[str]:

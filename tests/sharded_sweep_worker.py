@@ -79,13 +79,16 @@ def main() -> None:
             }
         )
 
+    full = "--full" in sys.argv  # else the suite's short case: one padded size on 4 devices
     case(4, 3, ref, settings)  # padded to 4
     case(4, 4, ref, settings)  # the same compile
-    case(4, 6, ref, settings)  # padded to 8: a second compile
+    if full:
+        case(4, 6, ref, settings)  # padded to 8: a second compile
     case(4, 4, ref_other, other)  # new budget values: no compile
     case(4, 4, ref_other, other, devices=None)  # the default: all 4 local devices, same compile
-    case(2, 3, ref, settings)  # padded to 4 on 2 devices
-    case(2, 4, ref, settings)  # the same compile
+    if full:
+        case(2, 3, ref, settings)  # padded to 4 on 2 devices
+        case(2, 4, ref, settings)  # the same compile
 
     # The compiled sharded program: no collectives, outputs split along the batch axis.
     call = sweep_call(scene, settings[:3], cams, config, devices=devs)

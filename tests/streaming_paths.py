@@ -5,6 +5,24 @@ from __future__ import annotations
 import math
 
 import jaxstream as js
+from jaxstream.lod import LodConfig, build_lod
+from jaxstream.lod import procedural as P
+from jaxstream.runtime import RuntimeConfig
+from jaxstream.runtime.streaming import StreamingConfig
+
+
+# The policy tests' scene and traversal capacities: two unique copies of a small demo mesh in
+# small clusters and groups, so that a tight budget leaves the order to decide.
+POLICY_RT = dict(max_traversal_items=1 << 11, max_render_clusters=1 << 11)
+
+
+def policy_scene() -> js.Scene:
+    a = build_lod(*P.demo_mesh(1500), LodConfig(cluster_triangles=16, group_clusters=8))
+    return js.Scene.grid(a, 2, unique=True)
+
+
+def policy_config(caps: dict, **kw) -> StreamingConfig:
+    return StreamingConfig(**caps, runtime=RuntimeConfig(**POLICY_RT), **kw)
 
 
 def moving_cameras(n, near=3.0, far=60.0):

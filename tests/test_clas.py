@@ -472,7 +472,8 @@ def small_rt(scheme, **kw):
     return StreamingConfig(**base)
 
 
-def test_effects_switch_and_raster_unchanged(scene):
+@pytest.mark.parametrize("scheme", ["allocator", pytest.param("compaction", marks=pytest.mark.slow)])
+def test_effects_switch_and_raster_unchanged(scene, scheme):
     """Ray tracing adds state, passes and stats but never changes what is rendered or loaded
     (with a buffer big enough not to limit loads); raster carries no CLAS at all."""
     cams = cams_for(scene, 30)
@@ -483,22 +484,19 @@ def test_effects_switch_and_raster_unchanged(scene):
         StreamingConfig(ray_tracing=True, clas_scheme="buddy")
     hr = js.replay(scene, StreamingConfig(runtime=RT_CAPS, age_threshold=3), cams)
     assert not any(k.startswith("clas") for k in hr) and "warn_clas_groups_left" not in hr
-    for scheme in ("allocator", "compaction"):
-        cfg = StreamingConfig(
-            runtime=RT_CAPS, age_threshold=3, ray_tracing=True, clas_scheme=scheme, clas_max_bytes=256 << 20
-        )
-        s = js.Streamer(scene, cfg)
-        assert (s.state.clas.bitmap is None) == (scheme == "compaction")
-        h = js.replay(scene, cfg, cams)
-        for k in hr:
-            assert np.array_equal(hr[k], h[k]), (scheme, k)
-        for k in ("clas_used_bytes", "clas_wasted_bytes", "clas_reserved_bytes", "clas_moved_bytes", "clas_max_sized_left"):
-            assert k in h
-        # A roomy buffer: the sample's "few CLAS groups left" never comes on.
-        assert not h["warn_clas_groups_left"].any() and h["clas_groups_left_fraction"].min() > 0.5
-        assert 0 < h["clas_use"].max() < 0.5 and h["clas_budget_bytes"][0] == 256 << 20
-        assert h["clas_persistent_bytes"][0] > 0  # the persistent groups' CLAS, in a buffer of their own
-        assert h["clas_alloc_failures"].sum() == 0 and h["load_fail_clas"].sum() == 0
+    cfg = StreamingConfig(runtime=RT_CAPS, age_threshold=3, ray_tracing=True, clas_scheme=scheme, clas_max_bytes=256 << 20)
+    s = js.Streamer(scene, cfg)
+    assert (s.state.clas.bitmap is None) == (scheme == "compaction")
+    h = js.replay(scene, cfg, cams)
+    for k in hr:
+        assert np.array_equal(hr[k], h[k]), (scheme, k)
+    for k in ("clas_used_bytes", "clas_wasted_bytes", "clas_reserved_bytes", "clas_moved_bytes", "clas_max_sized_left"):
+        assert k in h
+    # A roomy buffer: the sample's "few CLAS groups left" never comes on.
+    assert not h["warn_clas_groups_left"].any() and h["clas_groups_left_fraction"].min() > 0.5
+    assert 0 < h["clas_use"].max() < 0.5 and h["clas_budget_bytes"][0] == 256 << 20
+    assert h["clas_persistent_bytes"][0] > 0  # the persistent groups' CLAS, in a buffer of their own
+    assert h["clas_alloc_failures"].sum() == 0 and h["load_fail_clas"].sum() == 0
 
 
 @pytest.mark.parametrize("scheme", ["allocator", "compaction"])

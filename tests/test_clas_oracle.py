@@ -163,6 +163,7 @@ def test_compaction_matches_oracle(scene):
     assert h["warn_clas_groups_left"].any()
 
 
+@pytest.mark.slow  # the default rules' oracle tests above are its short case
 def test_earlier_rules_match_oracle(scene):
     """The named options that keep the earlier rules: growth only when a load needs it, the
     adaptive load read after the host step, allocated blocks as the allocator's CLAS load

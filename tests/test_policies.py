@@ -10,17 +10,13 @@ import pytest
 
 import jaxstream as js
 from jaxstream.host.invariants import INVARIANT_BITS, StreamingError, check_invariants, invariant_bits
-from jaxstream.lod import LodConfig, build_lod
-from jaxstream.lod import procedural as P
 from jaxstream.reference.streaming import ReferenceStreamer
-from jaxstream.runtime import RuntimeConfig
 from jaxstream.runtime.policies import group_parents, orphan_loads
 from jaxstream.runtime.scene_arrays import geometry_offsets
-from jaxstream.runtime.streaming import StreamingConfig
-from streaming_paths import moving_cameras
+from streaming_paths import POLICY_RT as RT
+from streaming_paths import moving_cameras, policy_config, policy_scene
 
 CAPS = dict(max_groups=512, max_clusters=1 << 13, max_loads=16, max_request_candidates=64)
-RT = dict(max_traversal_items=1 << 11, max_render_clusters=1 << 11)
 # Tight: few loads a frame and little memory, so the order decides what arrives first.
 BUDGETS = dict(loads_per_frame=3, age_threshold=5)
 FRAMES = 24
@@ -28,8 +24,7 @@ FRAMES = 24
 
 @pytest.fixture(scope="module")
 def scene():
-    a = build_lod(*P.demo_mesh(1500), LodConfig(cluster_triangles=16, group_clusters=8))
-    return js.Scene.grid(a, 2, unique=True)
+    return policy_scene()
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +33,7 @@ def cams():
 
 
 def config(**kw):
-    return StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **kw)
+    return policy_config(CAPS, **kw)
 
 
 def run_both(scene, cams, load_order, transients=True, orphans=False, **static):

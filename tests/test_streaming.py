@@ -330,6 +330,7 @@ def test_the_fma_guard_survives_compilation(scene):
     assert "xor(" in text
 
 
+@pytest.mark.slow  # short case: tests/test_traversal.py::test_loop_schedules_give_the_same_traversal
 def test_loop_schedules_stream_the_same(scene):
     """Streaming under either loop schedule: the same requests, loads, residency and render
     figures frame for frame (the mean error to float rounding of its chunked sum)."""

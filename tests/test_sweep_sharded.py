@@ -17,8 +17,10 @@ import pytest
 HERE = Path(__file__).resolve().parent
 
 
-@pytest.fixture(scope="module")
-def report():
+@pytest.fixture(scope="module", params=["short", pytest.param("full", marks=pytest.mark.slow)])
+def report(request):
+    """The worker's report: "short" (the suite's case) runs one padded size on 4 devices; "full"
+    adds a second padded size and 2 devices."""
     env = dict(os.environ)
     # Four CPU devices; LLVM's optimisation off halves the compile times (both sides of every
     # comparison are compiled with the same flags).
@@ -26,11 +28,12 @@ def report():
                         " --xla_backend_optimization_level=0").strip()  # fmt: skip
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    r = subprocess.run(
-        [sys.executable, str(HERE / "sharded_sweep_worker.py")], env=env, capture_output=True, text=True, timeout=600
-    )
+    args = [sys.executable, str(HERE / "sharded_sweep_worker.py")] + (["--full"] if request.param == "full" else [])
+    r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out["mode"] = request.param
+    return out
 
 
 def test_four_simulated_devices(report):
@@ -38,7 +41,7 @@ def test_four_simulated_devices(report):
 
 
 def test_sharded_equals_unsharded_every_key_every_setting(report):
-    assert len(report["cases"]) == 7
+    assert len(report["cases"]) == (7 if report["mode"] == "full" else 4)
     for c in report["cases"]:
         assert c["differ"] == [], c
 
@@ -51,6 +54,10 @@ def test_padding_is_dropped(report):
 
 def test_one_compile_per_padded_batch_and_device_count(report):
     compiled = [(c["devices"], c["settings"], c["compiled"]) for c in report["cases"]]
+    if report["mode"] == "short":  # one padded size: one compile throughout
+        assert compiled == [(4, 3, 1), (4, 4, 1), (4, 4, 1), (4, 4, 1)]
+        assert report["compiled_4_after_lower"] == 1
+        return
     assert compiled == [
         (4, 3, 1),  # padded to 4
         (4, 4, 1),  # the same padded size

@@ -8,16 +8,13 @@ import numpy as np
 import pytest
 
 import jaxstream as js
-from jaxstream.lod import LodConfig, build_lod
-from jaxstream.lod import procedural as P
 from jaxstream.reference.streaming import ReferenceStreamer
-from jaxstream.runtime import RuntimeConfig
 from jaxstream.runtime.policies import UNLOAD_ORDERS
 from jaxstream.runtime.streaming import StreamingConfig
-from streaming_paths import moving_cameras
+from streaming_paths import POLICY_RT as RT
+from streaming_paths import moving_cameras, policy_config, policy_scene
 
 CAPS = dict(max_groups=512, max_clusters=1 << 13, max_loads=16, max_unloads=8, max_request_candidates=64)
-RT = dict(max_traversal_items=1 << 11, max_render_clusters=1 << 11)
 # Few unloads a frame and a short age threshold: more groups age out than are served, so the
 # order decides which go first (and, with little memory, which loads then fit).
 BUDGETS = dict(loads_per_frame=6, unloads_per_frame=2, age_threshold=3, geometry_bytes=96 << 10)
@@ -26,8 +23,7 @@ FRAMES = 24
 
 @pytest.fixture(scope="module")
 def scene():
-    a = build_lod(*P.demo_mesh(1500), LodConfig(cluster_triangles=16, group_clusters=8))
-    return js.Scene.grid(a, 2, unique=True)
+    return policy_scene()
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +32,7 @@ def cams():
 
 
 def config(**kw):
-    return StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), **kw)
+    return policy_config(CAPS, **kw)
 
 
 def run_both(scene, cams, unload_order):
