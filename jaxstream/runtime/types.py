@@ -135,12 +135,13 @@ CHUNK_DEFAULTS = {
     "gpu": dict(node_chunk=65536, node_chunk_small=4096, group_chunk=16384, group_chunk_small=1024),
 }
 # Measured (docs/schedule.md): on XLA:CPU (jax 0.10) the "phases" schedule with `jnp.cumsum`
-# is the fastest of the four. The GPU's is not measured yet (no GPU was lent for it): "levels"
-# because it takes the fewest loop iterations, each a few kernel launches and a host-read loop
-# test there; scripts/device_issue14.sh measures it.
+# is the fastest of the four; on an H200 (jax 0.11) "phases" with the scan beats "levels"
+# (traversal of (c) 1.94 against 2.54 ms, its replay 399 against 259 fps): with the GPU's wide
+# chunks "phases" already takes about one iteration per hierarchy level, and a merged
+# iteration runs both steps' kernels.
 LOOP_DEFAULTS = {
     "cpu": dict(schedule="phases", prefix_sum="cumsum"),
-    "gpu": dict(schedule="levels", prefix_sum="scan"),
+    "gpu": dict(schedule="phases", prefix_sum="scan"),
 }
 
 
