@@ -46,12 +46,11 @@ def child(scene_key: str, frames: int, repeat: int) -> dict:
     import jax
     import numpy as np
 
+    import bench_streaming as bs
     import bench_traversal as bt
     import jaxstream as js
-    from jaxstream.host.streamer import _replay, finish_stats, frame_inputs, initial_carry
     from jaxstream.runtime import RuntimeConfig
-    from jaxstream.runtime.streaming import StreamingConfig, scene_tables
-    from jaxstream.runtime.scene_arrays import scene_arrays, scene_shape
+    from jaxstream.runtime.streaming import StreamingConfig
 
     big = bt.asset("demo100k", 100_000, build=False)
     if big is None:
@@ -62,21 +61,11 @@ def child(scene_key: str, frames: int, repeat: int) -> dict:
         scene = bt.grid_scene([big] * 16, 4096, SPACING)
     cfg = StreamingConfig(runtime=RuntimeConfig())
     cams = js.CameraPath.flythrough(*scene.bounds()).cameras(frames)
-    static = cfg.static(scene_tables(scene, to_device=False, config=cfg))
-    budgets = cfg.budgets()
-    arrays, tables, shape = scene_arrays(scene), scene_tables(scene, config=cfg), scene_shape(scene)
-    carry = initial_carry(arrays, tables, static)
-    inputs = frame_inputs(list(cams), 1.0)
-    t = time.perf_counter()
-    compiled = _replay.lower(arrays, tables, carry, inputs, budgets, static, shape).compile()
-    compile_s = time.perf_counter() - t
+    run, compile_s = bs.compile_replay(scene, cams, cfg)  # bench_streaming's, unchanged since 3ef51e0
     runs, stats = [], None
     for _ in range(repeat):
-        t = time.perf_counter()
-        out = jax.block_until_ready(compiled(arrays, tables, carry, inputs, budgets))
-        runs.append(time.perf_counter() - t)
-        stats = out[1]
-    stats = finish_stats(jax.device_get(stats))
+        seconds, stats = run()
+        runs.append(seconds)
     digest = {k: hashlib.sha1(np.ascontiguousarray(np.asarray(v)).tobytes()).hexdigest()[:16]
               for k, v in sorted(stats.items())}  # fmt: skip
     return {"compile_s": compile_s, "runs": runs, "digest": digest,

@@ -95,31 +95,54 @@ def compiled_replay(scene, config, cams, budgets):
     return run
 
 
-def measure_scene(key, scene, frames) -> dict:
-    path = ba.path_of(scene)
+def replay_rows(label, scene, configs, cases, path, frames, budget_keys, extra) -> list[dict]:
+    """Every variant (`configs`: its name -> StreamingConfig) over every case, one compiled
+    replay per variant with the case's budgets (`budget_keys` of the case) traced: a row per
+    (variant, case) of the summary and transient figures, the load failures, and what
+    `extra(history, case)` adds."""
     cams = path.cameras(frames)
     cuts = path.cut_frames(frames)
-    cases = budget_cases(scene)
     rows = []
-    for policy in POLICIES:
+    for v, cfg in configs.items():
         t = time.perf_counter()
-        cfg = config_of(policy)
         run = compiled_replay(scene, cfg, cams, cfg.budgets())
         compile_s = time.perf_counter() - t
         for case in cases:
-            b = cfg.budgets(**{k: v for k, v in case.items() if k in ("geometry_bytes", "transfer_bytes_per_frame")})
-            h = run(b)
-            row = {"policy": policy, **case, "compile_s": compile_s}
+            h = run(cfg.budgets(**{k: case[k] for k in budget_keys if k in case}))
+            row = {label: v, **case, "compile_s": compile_s}
             row.update(js.summarize(h, cuts))
             row.update(js.transient_summary(h))
             row["load_failures"] = int(np.sum(h["load_failures"]))
-            row["loads_requested_mean"] = float(np.mean(h["loads_requested"]))
-            if "loads_waiting_parents" in h:
-                row["loads_waiting_parents"] = int(np.sum(h["loads_waiting_parents"]))
+            row.update(extra(h, case))
             rows.append(row)
-        print(f"  {ba.SCENE_NAMES[key]} {policy}: {time.perf_counter() - t:.1f} s", flush=True)
+        print(f"  {label} {v}: {time.perf_counter() - t:.1f} s", flush=True)
+    return rows
+
+
+def _load_extra(h, case) -> dict:
+    out = {"loads_requested_mean": float(np.mean(h["loads_requested"]))}
+    if "loads_waiting_parents" in h:
+        out["loads_waiting_parents"] = int(np.sum(h["loads_waiting_parents"]))
+    return out
+
+
+def _unload_extra(h, case) -> dict:
+    return {
+        "unloads_served": int(np.sum(h["unloads_served"])),
+        "unloads_requested_max": int(np.max(h["unloads_requested"])),
+        # Frames whose old-enough count exceeded what a task may unload: the order decided.
+        "frames_cut": int(np.sum(h["unloads_requested"] > case["unloads_per_frame"])),
+    }
+
+
+def measure_scene(key, scene, frames) -> dict:
+    path = ba.path_of(scene)
+    cases = budget_cases(scene)
+    print(f" {ba.SCENE_NAMES[key]}", flush=True)
+    rows = replay_rows("policy", scene, {p: config_of(p) for p in POLICIES}, cases, path, frames,
+                       ("geometry_bytes", "transfer_bytes_per_frame"), _load_extra)  # fmt: skip
     return {"scene": ba.SCENE_NAMES[key], "key": key, "instances": scene.num_instances,
-            "triangles": int(scene.total_triangles), "frames": frames, "cuts": cuts,
+            "triangles": int(scene.total_triangles), "frames": frames, "cuts": path.cut_frames(frames),
             "streamable_mib": ba.streamable_bytes(scene, ba.base_config()) / MIB,
             "cases": cases, "rows": rows}  # fmt: skip
 
@@ -136,29 +159,10 @@ def unload_cases(scene) -> list[dict]:
 
 def measure_unloads(key, scene, frames) -> dict:
     """Each unload order (one compiled replay, the budgets traced) over the unload cases."""
-    path = ba.path_of(scene)
-    cams = path.cameras(frames)
-    cuts = path.cut_frames(frames)
     cases = unload_cases(scene)
-    rows = []
-    for order in UNLOAD_ORDERS:
-        t = time.perf_counter()
-        cfg = unload_config(order)
-        run = compiled_replay(scene, cfg, cams, cfg.budgets())
-        compile_s = time.perf_counter() - t
-        for case in cases:
-            b = cfg.budgets(geometry_bytes=case["geometry_bytes"], unloads_per_frame=case["unloads_per_frame"])
-            h = run(b)
-            row = {"order": order, **case, "compile_s": compile_s}
-            row.update(js.summarize(h, cuts))
-            row.update(js.transient_summary(h))
-            row["load_failures"] = int(np.sum(h["load_failures"]))
-            row["unloads_served"] = int(np.sum(h["unloads_served"]))
-            row["unloads_requested_max"] = int(np.max(h["unloads_requested"]))
-            # Frames whose old-enough count exceeded what a task may unload: the order decided.
-            row["frames_cut"] = int(np.sum(h["unloads_requested"] > case["unloads_per_frame"]))
-            rows.append(row)
-        print(f"  unloads {ba.SCENE_NAMES[key]} {order}: {time.perf_counter() - t:.1f} s", flush=True)
+    print(f" unloads {ba.SCENE_NAMES[key]}", flush=True)
+    rows = replay_rows("order", scene, {o: unload_config(o) for o in UNLOAD_ORDERS}, cases, ba.path_of(scene), frames,
+                       ("geometry_bytes", "unloads_per_frame"), _unload_extra)  # fmt: skip
     return {"scene": ba.SCENE_NAMES[key], "key": key, "frames": frames, "cases": cases, "rows": rows}
 
 
