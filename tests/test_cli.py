@@ -459,8 +459,14 @@ def test_no_input_nor_foreign_file_is_overwritten_and_an_asset_needs_force(tmp_p
         assert _sums(tmp_path) == before, argv
     # The mesh's cache name held by a file that is not an asset: never replaced.
     (tmp_path / "nut.ply.lod.npz").write_text("not an asset")
-    assert main(["build", str(mesh), "--quiet"]) == 2
-    assert "its cache file" in capsys.readouterr().err and (tmp_path / "nut.ply.lod.npz").read_text() == "not an asset"
+    for argv in (["build", str(mesh)], ["replay", str(mesh), "--frames", "2", "--out", str(tmp_path / "r2")],
+                 ["render", str(mesh), "--frames", "2", "--frame", "1", "--out", str(tmp_path / "p2")]):
+        assert main([*argv, "--quiet"]) == 2, argv  # every command that builds a mesh's cache
+        err = capsys.readouterr().err
+        assert "its cache file" in err and err.count("\n") == 1, (argv, err)
+        assert (tmp_path / "nut.ply.lod.npz").read_text() == "not an asset", argv
+        assert not (tmp_path / "r2").exists() and not (tmp_path / "p2").exists(), argv
+    assert main(["preview", str(mesh), "--frames", "2"]) == 2 and "its cache file" in capsys.readouterr().err
     (tmp_path / "nut.ply.lod.npz").unlink()
     # --force replaces an asset (and a report), and nothing else changes.
     assert main(["build", str(mesh), "--out", str(tmp_path / "old.lod.npz"), "--force", "--quiet",

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from .common import lod_config
 from .options import Help, build_options, force_option, ray_options, validate
-from .outputs import REPORT_KEY, check_asset_out, check_report_out, is_asset_file, write_text_atomic
+from .outputs import REPORT_KEY, check_asset_out, check_mesh_cache, check_report_out, write_text_atomic
 
 __all__ = ["add_parser", "run"]
 
@@ -103,12 +103,7 @@ def build_one(args: argparse.Namespace) -> int:
         check_report_out("--json", args.json, [*inputs, out], args.force)
     config = lod_config(args)
     if args.mesh is not None and args.out is None:
-        from ..lod.assetio import cache_paths
-
-        for cache in cache_paths(args.mesh, None, config):  # build_lod_file replaces a bad cache
-            if cache.exists() and not is_asset_file(cache):
-                raise ValueError(f"{args.mesh}: its cache file {cache} exists and is not a jaxstream asset; it is "
-                                 "never overwritten (move it, or save the asset elsewhere with --out)")  # fmt: skip
+        check_mesh_cache(args.mesh, config)  # build_lod_file replaces a bad cache
     t0 = time.perf_counter()
     if args.mesh is None:
         print(f"jaxstream build: the built-in procedural mesh (a bumpy torus, {args.triangles:,} triangles)")

@@ -74,6 +74,10 @@ def load_scene(source: str | None, config=None, demo_unique: bool = False):
         from ..lod.assetio import load_asset
 
         return Scene.from_assets([load_asset(source)])
+    from .outputs import check_mesh_cache
+    from ..lod.config import LodConfig
+
+    check_mesh_cache(source, LodConfig() if config is None else config)
     return Scene.from_file(source, config=config)
 
 

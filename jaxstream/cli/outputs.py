@@ -137,6 +137,18 @@ def check_asset_out(option: str, path, inputs=(), force: bool = False) -> Path:
     return path
 
 
+def check_mesh_cache(mesh, config) -> None:
+    """A mesh's asset cache (next to it, or in the user's cache folder) is never a file that
+    is not a jaxstream asset: building it would replace that file (a damaged asset is
+    rebuilt and replaced). Checked before the build, by every command that reads a mesh."""
+    from ..lod.assetio import cache_paths
+
+    for cache in cache_paths(mesh, None, config):
+        if cache.exists() and not is_asset_file(cache):
+            raise ValueError(f"{mesh}: its cache file {cache} exists and is not a jaxstream asset; it is never "
+                             "overwritten (move it, or build the asset elsewhere: jaxstream build MESH --out FILE)")  # fmt: skip
+
+
 def check_report_out(option: str, path, inputs=(), force: bool = False) -> Path:
     """A build report's output file: as `check_asset_out`, for a report jaxstream wrote."""
     path = check_out_file(option, path)
