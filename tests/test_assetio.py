@@ -467,3 +467,17 @@ def test_bad_mesh_file_writes_no_cache(tmp_path, builds):
     with pytest.raises(MeshFileError, match="broken.obj"):
         build_lod_file(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.obj"] and not builds
+
+
+def test_is_asset_file_knows_our_files_whole_or_damaged_and_nothing_else(saved, tmp_path):
+    assert assetio.is_asset_file(saved)
+    data = bytearray(saved.read_bytes())
+    data[len(data) // 2] ^= 0x01  # damaged inside an array: still ours (a rebuild may replace it)
+    flipped = tmp_path / "flipped.lod.npz"
+    flipped.write_bytes(bytes(data))
+    assert assetio.is_asset_file(flipped)
+    text = tmp_path / "notes.lod.npz"
+    text.write_text("my notes")
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.arange(3))
+    assert not any(assetio.is_asset_file(p) for p in (text, other, tmp_path / "missing.lod.npz", tmp_path))

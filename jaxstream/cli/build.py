@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from .common import lod_config
+from .common import check_mesh_cache, lod_config
 from .options import Help, build_options, force_option, ray_options, validate
-from .outputs import REPORT_KEY, check_asset_out, check_mesh_cache, check_report_out, write_text_atomic
+from .outputs import REPORT_KEY, check_asset_out, check_report_out, write_text_atomic
 
 __all__ = ["add_parser", "run"]
 

@@ -74,11 +74,22 @@ def load_scene(source: str | None, config=None, demo_unique: bool = False):
         from ..lod.assetio import load_asset
 
         return Scene.from_assets([load_asset(source)])
-    from .outputs import check_mesh_cache
     from ..lod.config import LodConfig
 
     check_mesh_cache(source, LodConfig() if config is None else config)
     return Scene.from_file(source, config=config)
+
+
+def check_mesh_cache(mesh, config) -> None:
+    """A mesh's asset cache (next to it, or in the user's cache folder) is never a file that
+    is not a jaxstream asset: building the mesh would replace it (a damaged asset is rebuilt
+    and replaced). Checked before the build, by every command that reads a mesh."""
+    from ..lod.assetio import cache_paths, is_asset_file
+
+    for cache in cache_paths(mesh, None, config):
+        if cache.exists() and not is_asset_file(cache):
+            raise ValueError(f"{mesh}: its cache file {cache} exists and is not a jaxstream asset; it is never "
+                             "overwritten (move it, or build the asset elsewhere: jaxstream build MESH --out FILE)")  # fmt: skip
 
 
 def chosen_path(args: argparse.Namespace):

@@ -10,6 +10,8 @@ import json
 import os
 from pathlib import Path
 
+from ..lod.assetio import is_asset_file
+
 __all__ = [
     "OUT_MARK",
     "check_out_dir",
@@ -80,23 +82,6 @@ def write_text_atomic(path: Path, text: str) -> None:
         raise OSError(f"{path}: could not write ({error.strerror or error})") from None
 
 
-def is_asset_file(path) -> bool:
-    """A file jaxstream's asset writer made (a zip whose metadata names its format), whole or
-    damaged; False for anything else."""
-    import zipfile
-
-    from ..lod.assetio import FORMAT_NAME
-
-    try:
-        with zipfile.ZipFile(path) as z:
-            names = [n for n in z.namelist() if n.startswith("__meta__")]
-            if not names:
-                return False
-            return FORMAT_NAME.encode() in z.read(names[0])
-    except (OSError, zipfile.BadZipFile, KeyError, ValueError):
-        return False
-
-
 REPORT_KEY = "jaxstream_build_report"
 
 
@@ -135,18 +120,6 @@ def check_asset_out(option: str, path, inputs=(), force: bool = False) -> Path:
         if not force:
             raise ValueError(f"{option} {path}: a jaxstream asset exists there; pass --force to replace it")
     return path
-
-
-def check_mesh_cache(mesh, config) -> None:
-    """A mesh's asset cache (next to it, or in the user's cache folder) is never a file that
-    is not a jaxstream asset: building it would replace that file (a damaged asset is
-    rebuilt and replaced). Checked before the build, by every command that reads a mesh."""
-    from ..lod.assetio import cache_paths
-
-    for cache in cache_paths(mesh, None, config):
-        if cache.exists() and not is_asset_file(cache):
-            raise ValueError(f"{mesh}: its cache file {cache} exists and is not a jaxstream asset; it is never "
-                             "overwritten (move it, or build the asset elsewhere: jaxstream build MESH --out FILE)")  # fmt: skip
 
 
 def check_report_out(option: str, path, inputs=(), force: bool = False) -> Path:

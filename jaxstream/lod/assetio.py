@@ -38,6 +38,7 @@ __all__ = [
     "AssetFileError",
     "AssetFileMissingError",
     "AssetCacheWarning",
+    "is_asset_file",
     "save_asset",
     "load_asset",
     "build_lod_file",
@@ -363,6 +364,22 @@ def default_cache_dir() -> Path:
     """`$XDG_CACHE_HOME/jaxstream`, by default `~/.cache/jaxstream`."""
     root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(root) / "jaxstream"
+
+
+def is_asset_file(path: str | os.PathLike) -> bool:
+    """Whether `path` is a file this module's writer made (a zip whose metadata names the
+    format), whole or damaged; False for anything else (a missing file, another zip, text).
+    What may be replaced by a rebuilt cache: `jaxstream`'s commands never replace anything else."""
+    import zipfile  # noqa: PLC0415
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = [n for n in z.namelist() if n.startswith("__meta__")]
+            if not names:
+                return False
+            return FORMAT_NAME.encode() in z.read(names[0])
+    except (OSError, zipfile.BadZipFile, KeyError, ValueError):
+        return False
 
 
 def cache_paths(
