@@ -828,15 +828,20 @@ def test_replay_checks_every_frame(run):
         raise_on_invariant_bits(raw)
 
 
-def test_replay_chunked_checks_every_frame(run, monkeypatch):
-    """replay_chunked(check=True): equal to stepping; a corruption of the initial state that
-    persists is named from inside the scan of the first chunk (the in-scan bits, frame 0), and
-    one that only the NumPy check sees is named after the first chunk."""
+def test_replay_chunked_checks_every_frame(run, monkeypatch, capsys):
+    """replay_chunked(check=True): equal to stepping (with its progress bar: compiled first,
+    under a bar of its own, so that the frames' bar times frames alone); a corruption of the
+    initial state that persists is named from inside the scan of the first chunk (the in-scan
+    bits, frame 0), and one that only the NumPy check sees is named after the first chunk."""
     import jaxstream.host.drivers as drivers
 
     st, _, _ = run
     sc, cams = st.scene, moving()
-    chex.assert_trees_all_equal(js.replay_chunked(sc, CONFIG, cams, chunk=FRAMES // 2, check=True), st.history)
+    got = js.replay_chunked(sc, CONFIG, cams, chunk=FRAMES // 2, check=True, progress=True)
+    chex.assert_trees_all_equal(got, st.history)
+    err = capsys.readouterr().err
+    compiling, frames = err.find(f"replay: compiling the frame ({FRAMES // 2}-frame scans)"), err.find(f"{FRAMES}/{FRAMES}")
+    assert 0 <= compiling < frames, err
     real = drivers.setup
 
     def corrupted(field):

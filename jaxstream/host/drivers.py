@@ -224,21 +224,36 @@ def replay_chunked(scene, config=None, cameras=(), pixel_error=1.0, budgets=None
                    check: bool = False) -> dict:  # fmt: skip
     """`replay` in compiled chunks of `chunk` frames carried over, with a progress bar; the same
     results as `replay` (at most two compiled lengths: the chunk and the remainder). `check`:
-    as `replay`'s, with `check_invariants` on the state after each chunk."""
+    as `replay`'s, with `check_invariants` on the state after each chunk.
+
+    With `progress`, both lengths are compiled first (ahead of time, under a bar that says so),
+    then the bar restarts for the frames: its rate and time left are the frames' alone."""
     cameras = list(cameras)
     s = setup(scene, config, budgets)
     check_frames(len(cameras), s.static)
     state = s.state
     inputs = frame_inputs(cameras, pixel_error, s.config)
+    starts = range(0, len(cameras), chunk)
+    sliced = lambda start: jax.tree_util.tree_map(lambda x: x[start : start + chunk], inputs)  # noqa: E731
+    run = lambda state, part: replay_jit(s.model, state, part, s.budgets, check=check)  # noqa: E731
     bar = None
     if progress:
         from tqdm import tqdm
 
+        lengths = sorted({min(chunk, len(cameras) - start) for start in starts})
+        bar = tqdm(total=len(lengths), unit="length", desc=f"replay: compiling the frame ({' and '.join(map(str, lengths))}-frame scans)")
+        compiled = {}
+        for n in lengths:
+            part = sliced(len(cameras) - n if n < chunk else 0)
+            compiled[n] = replay_jit.lower(s.model, state, part, s.budgets, check=check).compile()
+            bar.update(1)
+        bar.close()
+        run = lambda state, part: compiled[int(part.eye.shape[0])](s.model, state, part, s.budgets)  # noqa: E731
         bar = tqdm(total=len(cameras), unit="frame", desc="replay")
     parts = []
-    for start in range(0, len(cameras), chunk):
-        part = jax.tree_util.tree_map(lambda x: x[start : start + chunk], inputs)
-        state, stats = replay_jit(s.model, state, part, s.budgets, check=check)
+    for start in starts:
+        part = sliced(start)
+        state, stats = run(state, part)
         raw = jax.device_get(stats.to_raw())
         if check:
             raise_on_invariant_bits(raw)
