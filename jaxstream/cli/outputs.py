@@ -108,31 +108,28 @@ def _refuse_input(option: str, path, inputs) -> None:
             raise ValueError(f"{option} {path}: is an input of this command{also}; it is never overwritten")
 
 
-def check_asset_out(option: str, path, inputs=(), force: bool = False) -> Path:
-    """An asset's output file: never an input, never a file that is not an asset; an asset
-    that exists only with `force`. Checked before the work."""
+def _check_own_out(option: str, path, inputs, force: bool, ours, what: str) -> Path:
+    """An output file of a kind jaxstream writes (`ours(path)` tells one, `what` names it):
+    never an input, never a file of another kind; one of its kind only with `force`."""
     path = check_out_file(option, path)
     _refuse_input(option, path, inputs)
     if path.exists():
-        if not is_asset_file(path):
-            raise ValueError(f"{option} {path}: exists and is not a jaxstream asset; it is never overwritten "
-                             "(choose another file)")  # fmt: skip
+        if not ours(path):
+            raise ValueError(f"{option} {path}: exists and is not {what}; it is never overwritten (choose another file)")
         if not force:
-            raise ValueError(f"{option} {path}: a jaxstream asset exists there; pass --force to replace it")
+            raise ValueError(f"{option} {path}: {what} exists there; pass --force to replace it")
     return path
+
+
+def check_asset_out(option: str, path, inputs=(), force: bool = False) -> Path:
+    """An asset's output file: never an input, never a file that is not an asset; an asset
+    that exists only with `force`. Checked before the work."""
+    return _check_own_out(option, path, inputs, force, is_asset_file, "a jaxstream asset")
 
 
 def check_report_out(option: str, path, inputs=(), force: bool = False) -> Path:
     """A build report's output file: as `check_asset_out`, for a report jaxstream wrote."""
-    path = check_out_file(option, path)
-    _refuse_input(option, path, inputs)
-    if path.exists():
-        if not is_report_file(path):
-            raise ValueError(f"{option} {path}: exists and is not a jaxstream build report; it is never "
-                             "overwritten (choose another file)")  # fmt: skip
-        if not force:
-            raise ValueError(f"{option} {path}: a jaxstream build report exists there; pass --force to replace it")
-    return path
+    return _check_own_out(option, path, inputs, force, is_report_file, "a jaxstream build report")
 
 
 def _ours(folder: Path) -> bool:

@@ -456,7 +456,7 @@ def _check_requests(c: _Context, need, last) -> None:
 def _check_device_host(c: _Context, need, last) -> None:
     """The device's table with the queued tasks applied in order is the host's; the host's
     copy of the active list is the device's; the adaptive error."""
-    h, s, G, rg, rid, g_in, queued, n, R, static = c.h, c.s, c.G, c.rg, c.rid, c.g_in, c.queued, c.n, c.R, c.static
+    h, s, G, rg, rid, g_in, queued, n, static = c.h, c.s, c.G, c.rg, c.rid, c.g_in, c.queued, c.n, c.static
     Q = static.max_tasks
     head, size = int(h.q_head), int(h.q_size)
     dev = {int(g): int(r) for r, g in enumerate(rg) if 0 <= g < G}
