@@ -27,7 +27,7 @@ from .invariants import FRAME_LIMIT, StreamingError, check_invariants, describe_
 from .plan import init_host
 from .sharding import batch_call
 from .stats import finish_stats
-from .step import Model, State, frame_inputs, step
+from .step import Model, ModelParts, State, frame_inputs, step
 
 __all__ = [
     "Setup",
@@ -47,7 +47,7 @@ __all__ = [
 
 
 @dataclasses.dataclass
-class Setup:
+class Setup(ModelParts):
     """A scene set up for streaming: the configuration, its static settings (in `model`), the
     checked budgets, the scene's device tables (`model`) and the initial state. Build it once
     (`setup`) and compile replays or sweeps of it (`compile_replay`, `sweep_call`)."""
@@ -57,14 +57,6 @@ class Setup:
     budgets: StreamingBudgets
     model: Model
     state: State
-
-    @property
-    def static(self):
-        return self.model.static
-
-    @property
-    def shape(self):
-        return self.model.shape
 
     def compile_replay(self, cameras, pixel_error=1.0, budgets: StreamingBudgets | None = None, check: bool = False,
                        compiler_options: dict | None = None) -> "CompiledReplay":  # fmt: skip

@@ -48,6 +48,7 @@ from .stats import ClasFrameStats, FrameStats, TransientStats
 
 __all__ = [
     "Model",
+    "ModelParts",
     "State",
     "FrameInputs",
     "camera_inputs",
@@ -67,6 +68,29 @@ class Model:
     tables: SceneTables
     static: object = dataclasses.field(default=None, metadata={"static": True})  # StreamingStatic
     shape: SceneShape = dataclasses.field(default=None, metadata={"static": True})
+
+
+class ModelParts:
+    """`static`, `shape`, `arrays` and `tables` read through a holder's `model` (a Model): the
+    drivers' Setup and the stepping Streamer hold one."""
+
+    model: Model
+
+    @property
+    def static(self):
+        return self.model.static
+
+    @property
+    def shape(self) -> SceneShape:
+        return self.model.shape
+
+    @property
+    def arrays(self) -> SceneArrays:
+        return self.model.arrays
+
+    @property
+    def tables(self) -> SceneTables:
+        return self.model.tables
 
 
 @pytree_dataclass

@@ -35,7 +35,7 @@ from .drivers import (
     sweep_call,
 )
 from .stats import WARNINGS, finish_stats, packer
-from .step import FrameInputs, Model, State, camera_inputs, check_pixel_error, frame, frame_inputs
+from .step import FrameInputs, Model, ModelParts, State, camera_inputs, check_pixel_error, frame, frame_inputs
 
 __all__ = [
     "Streamer",
@@ -86,7 +86,7 @@ def _packer(model: Model, state: State, inputs: FrameInputs, budgets: StreamingB
     return _PACKERS[key]
 
 
-class Streamer:
+class Streamer(ModelParts):
     """Holds the streaming state of one scene and steps it frame by frame.
 
     `step(camera)` runs the host's decisions and one device frame and returns that frame's
@@ -118,23 +118,7 @@ class Streamer:
         # code); a subclass may wrap it (a benchmark times it).
         self.frame_fn = _step_packed
 
-    # ---- what the Streamer holds
-    @property
-    def static(self):
-        return self.model.static
-
-    @property
-    def shape(self):
-        return self.model.shape
-
-    @property
-    def arrays(self):
-        return self.model.arrays
-
-    @property
-    def tables(self):
-        return self.model.tables
-
+    # ---- what the Streamer holds (static, shape, arrays, tables: ModelParts)
     @property
     def state(self) -> StreamingState:
         return self.carry.state
