@@ -244,14 +244,14 @@ def test_cli_sweep_and_build_on_ray_equal_their_local_runs(cluster, tmp_path, ca
     save_asset(build_lod(*demo_mesh(2_000)), asset)
     common = [str(asset), "--frames", "8", "--pixel-error", "1,4", "--geometry-mb", "0.05,8", "--quiet"]
     assert main(["sweep", *common, "--no-timing", "--out", str(tmp_path / "local")]) == 0
-    assert main(["sweep", *common, "--ray", "--ray-batch", "2", "--out", str(tmp_path / "ray"),
+    assert main(["sweep", *common, "--ray", "--ray-batch", "4", "--out", str(tmp_path / "ray"),
                  "--resume", str(tmp_path / "done")]) == 0  # fmt: skip
     capsys.readouterr()
     local = json.loads((tmp_path / "local" / "sweep.json").read_text())
     on_ray = json.loads((tmp_path / "ray" / "sweep.json").read_text())
     assert on_ray["rows"] == local["rows"] and len(local["rows"]) == 4
     assert on_ray["info"]["ray"]["computed"] == 4 and on_ray["info"]["failed_settings"] == {}
-    assert main(["sweep", *common, "--ray", "--ray-batch", "2", "--out", str(tmp_path / "ray"),
+    assert main(["sweep", *common, "--ray", "--ray-batch", "4", "--out", str(tmp_path / "ray"),
                  "--resume", str(tmp_path / "done")]) == 0  # fmt: skip
     again = json.loads((tmp_path / "ray" / "sweep.json").read_text())
     assert again["rows"] == local["rows"] and again["info"]["ray"]["resumed"] == 4 and again["info"]["ray"]["computed"] == 0
