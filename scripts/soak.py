@@ -48,11 +48,12 @@ import jaxstream as js  # noqa: E402
 from jaxstream.host.invariants import StreamingError  # noqa: E402
 from jaxstream.lod import LodConfig, build_lod  # noqa: E402
 from jaxstream.lod import procedural as P  # noqa: E402
+from jaxstream.process import bound_mappings  # noqa: E402
 from jaxstream.runtime import RuntimeConfig  # noqa: E402
 from jaxstream.runtime.streaming import StreamingConfig  # noqa: E402
 
 OUT = ROOT / "docs" / "soak.json"
-FRAMES_PER_CASE = 64
+FRAMES_PER_CASE = 160  # a case is compile-bound (20-100 s on 2 cores): longer cases reach 10,000 frames in fewer compiles
 INSTANCES = 3
 RT = RuntimeConfig(max_traversal_items=1 << 11, max_render_clusters=1 << 11)
 BASE = StreamingConfig(max_groups=512, max_clusters=1 << 13, runtime=RT, age_threshold=3, latency_frames=2)
@@ -236,6 +237,7 @@ def soak(target_frames: int, seconds: float, out: Path | None, fresh: bool = Fal
             continue
         c0 = time.perf_counter()
         problems = run_case(case)
+        bound_mappings()  # every case compiles programs of its own shapes: drop them before they pile up
         record["frames"] += case["frames"]
         record["stepped_frames"] += case["frames"] if case["stepped"] else 0
         record["cases"] += 1

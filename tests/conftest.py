@@ -23,26 +23,13 @@ os.environ.setdefault("JAX_ENABLE_COMPILATION_CACHE", "false")
 
 # Each compiled XLA:CPU executable holds about a dozen memory mappings until JAX drops it, and
 # one worker process of the suite compiles thousands (every jit and every eager op of a new
-# shape), so a worker can reach the kernel's limit on mappings (vm.max_map_count, 65530 by
-# default), and then LLVM aborts mid-compile ("Fatal Python error: Aborted"). After any test
-# that leaves the process with many mappings, the JAX caches are cleared: the executables and
-# their mappings go, and later tests compile what they need again.
-_MAP_LIMIT = 25_000
-
-
-def _mappings() -> int:
-    try:
-        with open("/proc/self/maps", "rb") as f:
-            return f.read().count(b"\n")
-    except OSError:  # not Linux
-        return 0
-
-
+# shape), so a worker can reach the kernel's limit on mappings (vm.max_map_count); after any
+# test that leaves the process with many mappings, JAX's caches are cleared
+# (`jaxstream.process.bound_mappings`), and later tests compile what they need again.
 @pytest.fixture(autouse=True)
 def _bounded_mappings():
     yield
-    if "jax" in sys.modules and _mappings() > _MAP_LIMIT:
-        import gc
+    if "jax" in sys.modules:
+        from jaxstream.process import bound_mappings
 
-        sys.modules["jax"].clear_caches()
-        gc.collect()
+        bound_mappings()

@@ -89,3 +89,4 @@ def test_static_settings_have_no_defaults_of_their_own():
     for name in ("task_model", "request_order", "storage_model", "cluster_ids", "load_order", "unload_order",
                  "adaptive_timing"):  # fmt: skip
         assert getattr(static, name) == getattr(c, name), name
+
