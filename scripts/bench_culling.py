@@ -98,8 +98,8 @@ def measure(scene, cams, changes: dict, repeat: int) -> dict:
     n = len(cams)
     return {
         "rendered_triangles_median": float(np.median(h["rendered_triangles"])),
-        "resident_end_mib": float(h["geometry_bytes"][-1] / MIB),
-        "resident_peak_mib": float(h["geometry_bytes"].max() / MIB),
+        "resident_end_mib": float(h["geometry_used_bytes"][-1] / MIB),
+        "resident_peak_mib": float(h["geometry_used_bytes"].max() / MIB),
         "loads": int(h["loads_served"].sum()),
         "transfer_mib": float(h["transfer_bytes"].sum() / MIB),
         "ms_per_frame": float(np.median(times) / n * 1e3),

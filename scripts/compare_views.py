@@ -65,7 +65,7 @@ def main(argv=None) -> int:
             mib = 1 << 20
             row = dict(scene=b.name, view=name, cut_triangles=int(cut["rendered_triangles"]),
                        rendered_median=float(np.median(h["rendered_triangles"])),
-                       resident_end_mib=h["geometry_bytes"][-1] / mib, resident_peak_mib=h["geometry_bytes"].max() / mib,
+                       resident_end_mib=h["geometry_used_bytes"][-1] / mib, resident_peak_mib=h["geometry_used_bytes"].max() / mib,
                        loads=int(h["loads_served"].sum()), transfer_mib=h["transfer_bytes"].sum() / mib)  # fmt: skip
             rows.append(row)
             print("  " + ", ".join(f"{k} {v:,.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
