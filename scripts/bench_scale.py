@@ -270,8 +270,9 @@ def render(docs: Path) -> Path:
         g1024 = [r for r in grid if r["geometries"] == 1024]
         if g1024:
             d = g1024[0]["variants"]["default"]
-            lines += [f"The default at 1024 geometries: {d['fps']:.1f} fps (target >= {FPS_TARGET_1024:g} on this CPU: "
-                      f"{'met' if d['fps'] >= FPS_TARGET_1024 or info['backend'] != 'cpu' else 'missed'}), first call "
+            fps_verdict = ((f"target >= {FPS_TARGET_1024:g} on this CPU: " + ("met" if d["fps"] >= FPS_TARGET_1024 else "missed"))
+                           if info["backend"] == "cpu" else f"the {FPS_TARGET_1024:g} fps target is the CPU's, not judged here")
+            lines += [f"The default at 1024 geometries: {d['fps']:.1f} fps ({fps_verdict}), first call "
                       f"{d['first_call_s']:.1f} s (target <= {FIRST_CALL_TARGET_S:g} s: "
                       f"{'met' if d['first_call_s'] <= FIRST_CALL_TARGET_S else 'missed'}).", ""]  # fmt: skip
         staged = [r for r in run["rows"] if "stages_ms" in r]
