@@ -363,7 +363,9 @@ def render(docs: Path) -> Path:
     ]
     lines = ["## The answer", ""]
     for r in runs:
-        lines += [f"On {bp.machine_line(r['info'])}:", "", *answer(r), ""]
+        noise = (" (one timed replay per setting: its time ratios carry the machine's noise, which on a shared "
+                 "machine can exceed the differences; memory, transfer and triangles are exact)") if r["info"].get("repeat", 1) < 2 else ""
+        lines += [f"On {bp.machine_line(r['info'])}{noise}:", "", *answer(r), ""]
     lines += agreement(runs)
     lines += ["What else the tables show:", ""]
     for r in runs:
