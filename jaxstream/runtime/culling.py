@@ -24,7 +24,7 @@ import numpy as np
 from .metric import exact_product
 from .types import culling_bounds
 
-__all__ = ["instance_matrices", "box_visible", "cull_frustum"]
+__all__ = ["instance_matrices", "box_corners", "corners_in_frustum", "box_visible", "cull_frustum"]
 
 
 def instance_matrices(matrix: jax.Array, transform: jax.Array, zero: jax.Array) -> jax.Array:
@@ -42,9 +42,10 @@ def instance_matrices(matrix: jax.Array, transform: jax.Array, zero: jax.Array) 
     return jnp.stack(rows, axis=-2)
 
 
-def box_visible(box: jax.Array, matrices: jax.Array, zero: jax.Array) -> jax.Array:
-    """False only for boxes (..., 6) whose 8 corners all lie outside one clip plane of their
-    matrices (..., 4, 4) (`instance_matrices`, broadcast against the boxes)."""
+def box_corners(box: jax.Array, matrices: jax.Array, zero: jax.Array) -> list:
+    """The 8 corners of boxes (..., 6) projected by their matrices (..., 4, 4): a list (corner
+    n takes the high coordinate of axis a where bit a of n is set) of [x, y, z, w] clip
+    coordinates, each (...) float32 in the oracle's order."""
     m = lambda a, b: exact_product(a, b, zero)  # noqa: E731
     lo, hi = box[..., 0:3], box[..., 3:6]
     # Per clip row i and axis a, the products with the low and the high coordinate; a corner
@@ -56,6 +57,11 @@ def box_visible(box: jax.Array, matrices: jax.Array, zero: jax.Array) -> jax.Arr
         pick = [(n >> a) & 1 for a in range(3)]
         corners.append([((prod[i][0][pick[0]] + prod[i][1][pick[1]]) + prod[i][2][pick[2]]) + matrices[..., i, 3]
                         for i in range(4)])  # fmt: skip
+    return corners
+
+
+def corners_in_frustum(corners: list) -> jax.Array:
+    """False where all 8 projected corners (`box_corners`) lie outside one clip plane."""
     planes = (
         lambda x, y, z, w: x < -w,
         lambda x, y, z, w: x > w,
@@ -73,6 +79,12 @@ def box_visible(box: jax.Array, matrices: jax.Array, zero: jax.Array) -> jax.Arr
             every = t if every is None else every & t
         out = every if out is None else out | every
     return ~out
+
+
+def box_visible(box: jax.Array, matrices: jax.Array, zero: jax.Array) -> jax.Array:
+    """False only for boxes (..., 6) whose 8 corners all lie outside one clip plane of their
+    matrices (..., 4, 4) (`instance_matrices`, broadcast against the boxes)."""
+    return corners_in_frustum(box_corners(box, matrices, zero))
 
 
 def cull_frustum(camera, mode: str) -> np.ndarray | None:

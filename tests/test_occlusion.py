@@ -1,0 +1,140 @@
+"""HiZ occlusion culling: the pyramid and the box test in JAX equal the NumPy oracle bit for bit
+(random depth images of odd sizes and 1 x 1, random boxes: in view, crossing the eye plane,
+tiny), the rules hold on cases built by hand, and the empty pyramid lets everything pass."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxstream as js
+from jaxstream.lod.select import box_in_frustum, cull_matrices
+from jaxstream.reference.occlusion import occlusion_parts, pyramid_levels, texture_side
+from jaxstream.runtime.culling import instance_matrices
+from jaxstream.runtime.occlusion import HizLayout, boxes_unoccluded, hiz_pyramid
+
+ZERO = jnp.int32(0)
+
+
+def _depth_image(rng, w, h):
+    """Reversed-Z depth: blocks of depths in (0, 1], empty (0) pixels between them."""
+    d = rng.uniform(0.001, 0.2, size=(h, w)).astype(np.float32)
+    d[rng.random((h, w)) < 0.2] = 0.0
+    return d
+
+
+@pytest.mark.parametrize("size", [(1, 1), (2, 1), (1, 5), (3, 3), (7, 5), (16, 9), (33, 17), (64, 64), (97, 45)])
+def test_pyramid_equals_the_oracle(size):
+    rng = np.random.default_rng(size[0] * 131 + size[1])
+    w, h = size
+    depth = _depth_image(rng, w, h)
+    flat = np.asarray(jax.jit(hiz_pyramid)(jnp.asarray(depth)))
+    levels = pyramid_levels(depth)
+    layout = HizLayout(w, h)
+    assert layout.side == texture_side(w, h) and layout.levels == len(levels)
+    assert [lv.shape[::-1] for lv in levels] == list(layout.sizes)
+    np.testing.assert_array_equal(flat, np.concatenate([lv.reshape(-1) for lv in levels]))
+    # The last level is the min of every texel level 0 reads (an odd last row or column is
+    # not read, as in the sample: mip 0 is W // 2 x H // 2).
+    rows, cols = max(2, 2 * (h // 2)), max(2, 2 * (w // 2))
+    assert levels[-1].shape == (1, 1) and levels[-1][0, 0] == depth[:rows, :cols].min()
+
+
+def test_layout_of_the_sample_view():
+    """1152 x 562: 576 x 281 used inside a 1024 texture, 11 levels (down to 1 x 1)."""
+    layout = HizLayout(1152, 562)
+    assert (layout.side, layout.levels, layout.sizes[0], layout.sizes[-1]) == (1024, 11, (576, 281), (1, 1))
+    assert layout.factors[0] == np.float32(576 / 1024) and layout.factors[3] == np.float32(279 / 1024)
+
+
+def _camera(rng, w, h):
+    far = math.inf if rng.random() < 0.5 else float(rng.uniform(20, 60))
+    return js.Camera((0.0, 0.0, 0.0), tuple(rng.normal(size=3) * 0.05 + (0, 0, -1)), near=float(rng.uniform(0.05, 0.5)),
+                     far=far, width=w, height=h)  # fmt: skip
+
+
+def _boxes(rng, n):
+    """Boxes in front of the eye and behind it, some crossing the eye plane, some tiny."""
+    centre = rng.normal(size=(n, 3)) * (3, 3, 8) + (0, 0, -6)
+    half = np.exp(rng.uniform(-7, 1, size=(n, 3)))
+    return np.concatenate([centre - half, centre + half], axis=1).astype(np.float32)
+
+
+def _transforms(rng, n):
+    out = []
+    for _ in range(n):
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        q = q * np.sign(np.diag(r)) * 10 ** rng.uniform(-0.3, 0.3)
+        out.append(np.concatenate([q, rng.normal(size=(3, 1)) * 0.5], axis=1))
+    return np.asarray(out, np.float32)
+
+
+@pytest.mark.parametrize("size", [(1, 1), (5, 3), (40, 23), (97, 45), (128, 64)])
+def test_box_test_equals_the_oracle(size):
+    w, h = size
+    rng = np.random.default_rng(w * 7 + h)
+    n = 400
+    cam = _camera(rng, w, h)
+    view_proj = cam.cull_matrix().astype(np.float32)
+    transforms = _transforms(rng, n)
+    boxes = _boxes(rng, n)
+    # Depths near those of the boxes (z / w = near / distance), so both outcomes occur.
+    depth = (np.float32(cam.near) / rng.uniform(5, 7, size=(h, w))).astype(np.float32)
+    depth[: h // 3, : w // 3] = 0.0
+    mats = instance_matrices(jnp.asarray(view_proj), jnp.asarray(transforms), ZERO)
+    parts = jax.jit(boxes_unoccluded, static_argnums=3)(jnp.asarray(boxes), mats, hiz_pyramid(jnp.asarray(depth)),
+                                                        (w, h), ZERO)  # fmt: skip
+    want = occlusion_parts(boxes, cull_matrices(transforms, view_proj), pyramid_levels(depth), (w, h))
+    for name, got, exp in zip(parts._fields, parts, want):
+        np.testing.assert_array_equal(np.asarray(got), exp, err_msg=name)
+    # The frustum part is the frustum test's; the cases cover every part both ways.
+    np.testing.assert_array_equal(np.asarray(parts.in_frustum), box_in_frustum(boxes, transforms, view_proj))
+    for name, v in zip(parts._fields[:2], want[:2]):
+        assert v.any() and (~v).any(), name
+    if w * h > 100:  # a real image (in 1 x 1 nothing is wider than a pixel): sizes both ways, and
+        # some valid boxes in view are hidden, some not
+        assert want[2].any() and (~want[2]).any()
+        valid = want[0] & want[1] & want[2]
+        assert (valid & want[3]).any() and (valid & ~want[3]).any()
+
+
+def test_hand_made_cases():
+    """A wall at depth 0.5 hides a box behind it, not one in front; a box crossing the eye plane
+    or the far plane is not tested (clip not valid); a box under a pixel is culled; nothing
+    empty hides anything."""
+    w, h = 64, 32
+    cam = js.Camera((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), near=1.0, far=math.inf, width=w, height=h, fov_y_degrees=60.0)
+    vp = cam.cull_matrix().astype(np.float32)
+    ident = np.eye(3, 4, dtype=np.float32)
+    wall = np.full((h, w), 0.5, np.float32)  # z / w = near / distance: a wall at distance 2
+    boxes = np.array([
+        [-0.5, -0.5, -6.0, 0.5, 0.5, -5.0],    # behind the wall
+        [-0.2, -0.2, -1.6, 0.2, 0.2, -1.5],    # in front of it
+        [-0.5, -0.5, -6.0, 0.5, 0.5, 1.0],     # crossing the eye plane
+        [-1e-3, -1e-3, -6.0, 1e-3, 1e-3, -5.99],  # under a pixel
+    ], np.float32)  # fmt: skip
+    mats = instance_matrices(jnp.asarray(vp), jnp.asarray(np.broadcast_to(ident, (4, 3, 4))), ZERO)
+    for depth, hidden in ((wall, [False, True, True, False]), (np.zeros_like(wall), [True, True, True, False])):
+        t = boxes_unoccluded(jnp.asarray(boxes), mats, hiz_pyramid(jnp.asarray(depth)), (w, h), ZERO)
+        assert np.asarray(t.visible).tolist() == hidden
+        want = occlusion_parts(boxes, cull_matrices(ident, vp), pyramid_levels(depth), (w, h))
+        assert np.array_equal(np.asarray(t.visible), want[0] & (~want[1] | (want[2] & want[3])))
+    assert np.asarray(t.clip_valid).tolist() == [True, True, False, True]
+
+
+def test_empty_pyramid_passes_every_valid_box():
+    """With no depth (0 = far everywhere), the HiZ part passes every box: only the size test culls."""
+    rng = np.random.default_rng(5)
+    w, h = 96, 54
+    cam = _camera(rng, w, h)
+    boxes = _boxes(rng, 300)
+    ident = np.broadcast_to(np.eye(3, 4, dtype=np.float32), (300, 3, 4))
+    mats = instance_matrices(jnp.asarray(cam.cull_matrix().astype(np.float32)), jnp.asarray(ident), ZERO)
+    t = boxes_unoccluded(jnp.asarray(boxes), mats, hiz_pyramid(jnp.zeros((h, w), jnp.float32)), (w, h), ZERO)
+    valid = np.asarray(t.clip_valid)
+    assert valid.any() and np.asarray(t.hiz)[valid].all()
+    np.testing.assert_array_equal(np.asarray(t.visible), np.asarray(t.in_frustum & (~t.clip_valid | t.size)))
