@@ -12,7 +12,7 @@ in its own module; this class only composes them and derives the static settings
   loading          LoadPolicy         runtime/policies.py   which missing groups are requested first
   unloading        UnloadPolicy       runtime/policies.py   which old groups are unloaded first
   diagnostics      TransientOptions   runtime/policies.py   pops and distance to the ideal cut
-  view_culling     CullingOptions     runtime/types.py      frustum culling
+  view_culling     CullingOptions     runtime/types.py      frustum and occlusion culling
   raytracing       RayTracingOptions  runtime/clas.py       CLAS memory
   runtime          RuntimeConfig      runtime/types.py      traversal capacities and loop schedule
 
@@ -50,6 +50,7 @@ from .runtime.streaming import (
     allocation_capacity,
     group_size,
 )
+from .runtime.occlusion import OcclusionStatic
 from .runtime.types import CullingOptions, RuntimeConfig, culling_mode
 
 __all__ = ["StreamingConfig", "GROUPS", "option_group"]
@@ -124,6 +125,9 @@ class StreamingConfig:
             elif name in flat:
                 group = dataclasses.replace(group, **flat[name])
             object.__setattr__(self, name, group)
+        if self.view_culling.occlusion and self.raytracing.ray_tracing:
+            raise ValueError("StreamingConfig: occlusion=True needs the raster path (ray_tracing=False): the sample "
+                             "culls ray-traced instances by an error scale, never by occlusion")  # fmt: skip
 
     def __getattr__(self, name: str):
         group = _FLAT.get(name)
@@ -223,6 +227,7 @@ class StreamingConfig:
             prefetch_frames=self.prefetch_frames if self.load_order == "prefetch" else 0,
             unload_order=self.unload_order,
             transients=self.transients,
+            occlusion=OcclusionStatic(*self.occlusion_viewport, self.occlusion_triangles) if self.occlusion else None,
         )
 
     def budgets(self, **changes) -> StreamingBudgets:

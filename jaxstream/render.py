@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .runtime.raster import project, rasterize
+from .runtime.raster import camera_rows, project, rasterize
 
 __all__ = [
     "COLOUR_MODES",
@@ -183,14 +183,6 @@ def _raster(vertices, tri_v, tri_inst, valid, transforms, cam, near, zero, width
     cos = jnp.abs(jnp.sum(n * view, axis=1)) / jnp.maximum(jnp.linalg.norm(n, axis=1) * jnp.linalg.norm(view, axis=1), 1e-30)
     shade = 0.3 + 0.7 * cos
     return ids, shade, stats
-
-
-def camera_rows(camera) -> np.ndarray:
-    """(5, 3) float32: eye, right, up, forward, and (k, 0, 0) with k = height / (2 tan(fov/2))."""
-    k = camera.height / (2.0 * camera.tan_half_fov_y)
-    return np.array(
-        [camera.position, camera.right, camera.true_up, camera.forward, (k, 0.0, 0.0)], np.float32
-    )
 
 
 # --------------------------------------------------------------------------- colours

@@ -47,7 +47,7 @@ def streaming_static(cs, max_loads=2, adaptive=False, timing="before_host"):
         adaptive_error=adaptive, max_tasks=3, runtime=RuntimeConfig().resolved(), clas=cs, adaptive_timing=timing,
         task_model="queue", request_order="bfs", max_request_candidates=0,  # states below are the queue's
         culling="off", storage_model="sum", cluster_ids="count", storage_nodes=0, load_order="traversal",
-        prefetch_frames=0, unload_order="age", transients=False,
+        prefetch_frames=0, unload_order="age", transients=False, occlusion=None,
     )  # fmt: skip
 
 

@@ -18,6 +18,8 @@ from jaxstream.reference import traverse_vectorized
 from jaxstream.reference.streaming import ReferenceStreamer
 from jaxstream.runtime import PreloadedRenderer, RuntimeConfig, readback, scene_arrays
 from jaxstream.runtime.culling import box_visible, cull_frustum, instance_matrices
+from jaxstream.runtime.occlusion import depth_map
+from jaxstream.runtime.raster import camera_rows
 from jaxstream.runtime.streaming import StreamingConfig
 from jaxstream.runtime.types import culling_mode
 from streaming_paths import assert_same_frame
@@ -222,7 +224,7 @@ def test_render_preloaded_culling_api(assets):
         js.render_preloaded(scene, cam, px, SMALL, culling=True, ray_tracing=True, culled_error_scale=0.5)
 
 
-def turning_cameras(n, radius=6.0):
+def turning_cameras(n, radius=6.0, size=(1600, 900)):
     """Beside the 2 x 2 grid, turning while drifting round it: the grid leaves and enters the
     view, now whole, now cut by a plane, now behind the eye."""
     out = []
@@ -230,12 +232,13 @@ def turning_cameras(n, radius=6.0):
         a = 2.0 * math.pi * 1.5 * f / n
         eye = (radius * math.cos(0.3 * a), 1.0, radius * math.sin(0.3 * a))
         target = (eye[0] + math.cos(a), 0.8, eye[2] + math.sin(a))
-        out.append(js.Camera(eye, target, fov_y_degrees=50.0, width=1600, height=900))
+        out.append(js.Camera(eye, target, fov_y_degrees=50.0, width=size[0], height=size[1]))
     return out
 
 
 def run_both(scene, cams, static: dict, budgets: dict, px=1.0):
-    """The JAX Streamer and the oracle, compared every frame (as test_streaming_oracle.py)."""
+    """The JAX Streamer and the oracle, compared every frame (as test_streaming_oracle.py);
+    with occlusion, the oracle draws its depth image at the same camera."""
     config = StreamingConfig(**CAPS, runtime=RuntimeConfig(**RT), culling=True, **static)
     jx = js.Streamer(scene, config, config.budgets(**budgets))
     kw = dict(CAPS, **RT, **static, **budgets, culling=True)
@@ -244,7 +247,9 @@ def run_both(scene, cams, static: dict, budgets: dict, px=1.0):
     ref = ReferenceStreamer(scene, **kw)
     for f, cam in enumerate(cams):
         got = jx.step(cam, px)
-        want = ref.step(cam.position, cam.threshold(1.0), px, cam.near, frustum=cull_frustum(cam, config.culling_mode))
+        raster = (camera_rows(cam), depth_map(cam)) if config.occlusion else None
+        want = ref.step(cam.position, cam.threshold(1.0), px, cam.near, frustum=cull_frustum(cam, config.culling_mode),
+                        raster=raster)  # fmt: skip
         jx.check()
         ref.check()
         assert_same_frame(got, want, jx, ref, f)
@@ -285,6 +290,22 @@ def test_streaming_culling_matches_the_oracle(grid, bounds):
     for f in range(len(cams)):
         want = cull_frustum(cams[max(f - 1, 0)], jx.config.culling_mode)
         assert np.array_equal(np.asarray(inputs.frustum[f]), want), f
+
+
+def test_streaming_occlusion_matches_the_oracle(grid):
+    """HiZ occlusion culling while streaming: the JAX frame equals the oracle frame for frame
+    (its own pyramid, depth image and box tests), with a triangle capacity some frames
+    overflow (the clusters past it not drawn); occlusion culls more than the frustum alone."""
+    size = (160, 90)
+    cams = turning_cameras(24, size=size)
+    occ = dict(occlusion=True, occlusion_viewport=size, occlusion_triangles=3000)
+    jx, ref = run_both(grid, cams, occ, dict(age_threshold=4))
+    h = jx.history
+    assert h["loads_served"].sum() > 20 and h["unloads_served"].sum() > 5
+    assert h["occlusion_undrawn_clusters"].max() > 0 and h["occlusion_drawn_triangles"].max() <= 3000
+    frustum = oracle_history(grid, cams, culling=True, age_threshold=4)
+    assert h["rendered_clusters"].sum() < frustum["rendered_clusters"].sum()
+    assert h["loads_requested"].sum() <= frustum["loads_requested"].sum()
 
 
 def test_streaming_culling_ray_tracing_matches_the_oracle(grid):
@@ -362,8 +383,24 @@ def test_culling_off_compiles_to_nothing(assets):
     base = dict(CAPS, runtime=SMALL)
     plain = device_program(StreamingConfig(**base))
     assert "<4x4xf32>" not in plain and "<6x4xf32>" not in plain
-    assert "<4x4xf32>" in device_program(StreamingConfig(**base, culling=True))
+    frustum = device_program(StreamingConfig(**base, culling=True))
+    assert "<4x4xf32>" in frustum
     assert "<6x4xf32>" in device_program(StreamingConfig(**base, culling=True, culling_bounds="spheres"))
+    # Occlusion: off, no pyramid in the state and none of its ops (its flat texels, the depth
+    # image, the triangles) in the program; on, all of them.
+    from jaxstream.runtime.occlusion import HizLayout
+
+    port = (56, 30)  # a layout of 28 x 15 texels at level 0: 620 in all
+    texels = HizLayout(*port).texels
+    occ = StreamingConfig(**base, culling=True, occlusion=True, occlusion_viewport=port, occlusion_triangles=1000)
+    assert setup(scene, StreamingConfig(**base, culling=True)).state.hiz is None
+    assert setup(scene, occ).state.hiz.shape == (texels,) and setup(scene, StreamingConfig(**base)).model.occluders is None
+    cam_occ = js.Camera(eye=(0.0, 1.0, 6.0), target=(0.0, 0.0, 0.0), width=port[0], height=port[1])
+    s = setup(scene, occ)
+    inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([cam_occ], 1.0, s.config))
+    on = jax.jit(frame).lower(s.model, s.state, inp, s.budgets).as_text()
+    for marker in (f"<{texels}xf32>", f"<{port[1]}x{port[0]}xf32>", "<1000x3x3xf32>"):
+        assert marker in on and marker not in frustum + plain, marker
 
 
 def test_bad_culling_settings_are_refused(grid):
@@ -375,6 +412,18 @@ def test_bad_culling_settings_are_refused(grid):
         StreamingConfig(culled_error_scale=float("nan"))
     with pytest.raises(ValueError, match="culling_bounds"):
         StreamingConfig(culling=True, culling_bounds="cones")
+    with pytest.raises(ValueError, match="occlusion=True needs culling=True"):
+        StreamingConfig(occlusion=True)
+    with pytest.raises(ValueError, match="occlusion=True tests boxes"):
+        StreamingConfig(culling=True, occlusion=True, culling_bounds="spheres")
+    with pytest.raises(ValueError, match="occlusion=True needs the raster path"):
+        StreamingConfig(culling=True, occlusion=True, ray_tracing=True)
+    with pytest.raises(ValueError, match="occlusion_viewport"):
+        StreamingConfig(culling=True, occlusion=True, occlusion_viewport=(0, 10))
+    with pytest.raises(ValueError, match="occlusion_triangles"):
+        StreamingConfig(culling=True, occlusion=True, occlusion_triangles=0)
+    with pytest.raises(ValueError, match="occlusion_viewport.*camera's viewport is 1600 x 900"):
+        js.Streamer(grid, StreamingConfig(**CAPS, culling=True, occlusion=True)).step(turning_cameras(2)[0])
     ref = ReferenceStreamer(grid, **CAPS, culling=True)
     with pytest.raises(ValueError, match="frustum"):
         ref.step((0.0, 0.0, 5.0), 1e-3)

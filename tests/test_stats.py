@@ -33,6 +33,7 @@ CONFIGS = {
                                                     clas_sector_shift=7, clas_initial_bytes=1 << 20,
                                                     clas_max_bytes=4 << 20, clas_grow_bytes=1 << 19),
     "queue, async, exact sums": dict(task_model="queue", async_transfer=True, storage_model="sum", cluster_ids="count"),
+    "culling, occlusion": dict(culling=True, occlusion=True, occlusion_triangles=4096),
 }  # fmt: skip
 
 
@@ -93,6 +94,7 @@ def test_every_field_reaches_the_raw_and_public_forms(scene, name):
     assert (stats.transients is not None) == s.config.transients
     assert (stats.orphan_loads is not None) == (s.config.load_order == "coarse_to_fine")
     assert (stats.host.storage is not None) == (s.config.storage_model == "blocks")
+    assert (stats.occlusion is not None) == s.config.occlusion
 
 
 def test_packed_read_back_is_exact(scene):

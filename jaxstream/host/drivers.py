@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..runtime.occlusion import scene_occluders
 from ..runtime.scene_arrays import scene_arrays, scene_shape
 from ..config import StreamingConfig
 from ..runtime.streaming import TASK_SLOTS, UNIT_BYTES, StreamingBudgets, device_tables, init_state, scene_tables
@@ -79,6 +80,7 @@ def initial_state(model: Model) -> State:
         state=init_state(model.tables, model.static),
         work=make_workspace(model.arrays, model.static.runtime),
         host=init_host(model.tables, model.static),
+        hiz=None if model.static.occlusion is None else jnp.zeros(model.static.occlusion.layout.texels, jnp.float32),
     )
 
 
@@ -93,7 +95,9 @@ def setup(scene, config: StreamingConfig | None = None, budgets: StreamingBudget
     if check:
         check_budgets(budgets, static)
     arrays = scene_arrays(scene, culling=static.culling)
-    model = Model(arrays=arrays, tables=device_tables(tables_np), static=static, shape=scene_shape(scene))
+    occluders = scene_occluders(scene) if static.occlusion is not None else None
+    model = Model(arrays=arrays, tables=device_tables(tables_np), static=static, shape=scene_shape(scene),
+                  occluders=occluders)
     return Setup(config, tables_np, budgets, model, initial_state(model))
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "RangesStats",
     "ClasFrameStats",
     "TransientStats",
+    "OcclusionStats",
     "FrameStats",
     "FAIL_CAUSES",
     "WARNINGS",
@@ -142,6 +143,14 @@ class TransientStats:
 
 
 @pytree_dataclass
+class OcclusionStats:
+    """The frame's depth image (`StreamingConfig(occlusion=True)`)."""
+
+    occlusion_undrawn_clusters: jax.Array  # rendered clusters past the triangle capacity: not in the depth
+    occlusion_drawn_triangles: jax.Array  # triangles drawn into the depth image
+
+
+@pytree_dataclass
 class FrameStats:
     """One frame: the host's record and the device's figures (`_px` float32, else int32)."""
 
@@ -167,6 +176,7 @@ class FrameStats:
     orphan_loads: jax.Array | None = None  # load_order "coarse_to_fine": loads applied without their parents
     clas: ClasFrameStats | None = None
     transients: TransientStats | None = None
+    occlusion: OcclusionStats | None = None
     invariant_bits: jax.Array | None = None  # replay/sweep with check=True
 
     def to_raw(self) -> dict:

@@ -41,10 +41,12 @@ from ..runtime.streaming import (
 )
 from ..runtime.traversal import RequestOrder, Residency, SceneShape, Workspace, traversal_run
 from ..runtime.culling import cull_frustum
+from ..runtime.occlusion import Occluders, depth_map, draw_depth, hiz_pyramid
+from ..runtime.raster import camera_rows
 from ..runtime.types import SceneArrays, View, culling_kind, pytree_dataclass
 from ..scene.camera import Camera
 from .plan import HostState, host_begin
-from .stats import ClasFrameStats, FrameStats, TransientStats
+from .stats import ClasFrameStats, FrameStats, OcclusionStats, TransientStats
 
 __all__ = [
     "Model",
@@ -67,16 +69,20 @@ class Model:
     tables: SceneTables
     static: object = dataclasses.field(default=None, metadata={"static": True})  # StreamingStatic
     shape: SceneShape = dataclasses.field(default=None, metadata={"static": True})
+    occluders: "Occluders | None" = None  # occlusion culling only: the triangles of the depth image
 
 
 @pytree_dataclass
 class State:
     """What a frame reads and writes: the device's streaming state, the traversal's
-    workspace (its lists' buffers) and the host's state."""
+    workspace (its lists' buffers) and the host's state; with occlusion culling, `hiz`, the
+    flat pyramid of the depth the last frame drew (`runtime.occlusion.hiz_pyramid`; before
+    the first frame all 0, the far plane: nothing is hidden)."""
 
     state: StreamingState
     work: Workspace
     host: HostState
+    hiz: "jax.Array | None" = None
 
 
 # Any camera: an empty replay takes the shapes and dtypes of its inputs from it.
@@ -95,6 +101,10 @@ class FrameInputs:
     view-projection; and, when ray tracing, `culled_error_scale` (), the error scale of
     out-of-view instances.
 
+    With occlusion culling (else None): `raster_view` (5, 3), the camera's eye, right, up,
+    forward and (k, 0, 0) (`raster.camera_rows`: the depth image is drawn with this frame's
+    camera), and `depth_map` (2,) (`runtime.occlusion.depth_map`: its reversed depth).
+
     With load_order "prefetch" (else None): `ahead_eye`, `ahead_pixel_scale`, `ahead_near` and,
     with culling, `ahead_frustum`: the camera `prefetch_frames` ahead on the path (the last
     camera near the path's end), culled against its own frustum."""
@@ -110,6 +120,8 @@ class FrameInputs:
     ahead_pixel_scale: "jax.Array | None" = None
     ahead_near: "jax.Array | None" = None
     ahead_frustum: "jax.Array | None" = None
+    raster_view: "jax.Array | None" = None
+    depth_map: "jax.Array | None" = None
 
 
 def camera_inputs(camera, pixel_error=1.0, config=None, cull_camera=None,
@@ -119,6 +131,11 @@ def camera_inputs(camera, pixel_error=1.0, config=None, cull_camera=None,
     With a prefetching `config`, the view of the camera `ahead` (default `camera`)."""
     mode = "off" if config is None else config.culling_mode
     prefetch = config is not None and config.load_order == "prefetch"
+    occlusion = config is not None and config.occlusion
+    if occlusion and (camera.width, camera.height) != tuple(config.occlusion_viewport):
+        raise ValueError(f"occlusion culling draws a {config.occlusion_viewport[0]} x {config.occlusion_viewport[1]} "
+                         f"depth image (StreamingConfig.occlusion_viewport), but the camera's viewport is "
+                         f"{camera.width} x {camera.height}")  # fmt: skip
     ahead = ahead or camera
     return FrameInputs(
         eye=np.asarray(camera.position, np.float32),
@@ -132,6 +149,8 @@ def camera_inputs(camera, pixel_error=1.0, config=None, cull_camera=None,
         ahead_pixel_scale=np.float32(ahead.threshold(1.0)) if prefetch else None,
         ahead_near=np.float32(ahead.near) if prefetch else None,
         ahead_frustum=cull_frustum(ahead, mode) if prefetch else None,
+        raster_view=camera_rows(camera) if occlusion else None,
+        depth_map=depth_map(camera) if occlusion else None,
     )
 
 
@@ -157,7 +176,11 @@ def frame_inputs(cameras, pixel_error=1.0, config=None) -> FrameInputs:
     cams = list(cameras) if isinstance(cameras, (list, tuple)) else [cameras]
     pe = np.broadcast_to(np.asarray(pixel_error, np.float32), (len(cams),))
     if not cams:  # an empty replay: empty leaves of the right shapes
-        probe = camera_inputs(_PROBE_CAMERA, 1.0, config)
+        probe_camera = _PROBE_CAMERA
+        if config is not None and config.occlusion:
+            w, h = config.occlusion_viewport
+            probe_camera = dataclasses.replace(_PROBE_CAMERA, width=w, height=h)
+        probe = camera_inputs(probe_camera, 1.0, config)
         return jax.tree_util.tree_map(lambda x: jnp.zeros((0,) + np.shape(x), np.asarray(x).dtype), probe)
     k = config.prefetch_frames if config is not None and config.load_order == "prefetch" else 0
     rows = [camera_inputs(c, p, config, cams[max(f - 1, 0)], cams[min(f + k, len(cams) - 1)])
@@ -229,8 +252,18 @@ def frame(model: Model, state: State, inputs: FrameInputs, budgets: StreamingBud
         clas, clas_carry, clas_stats = clas_before_traversal(s.clas, task, tables, resident_group_before, static.clas,
                                                              s.active, s.active_count, s.resident_active_pos)  # fmt: skip
         s = dataclasses.replace(s, clas=clas)
+    occ = static.occlusion
+    if occ is not None:
+        view = dataclasses.replace(view, hiz=state.hiz)
     result, work, residency = traversal_run(arrays, view, work, static.runtime, shape, _residency(s, tables, static),
-                                            static.culling)  # fmt: skip
+                                            static.culling, occ.viewport if occ is not None else None)  # fmt: skip
+    hiz, occlusion_stats = state.hiz, None
+    if occ is not None:  # this frame's depth, for the next frame's tests
+        depth, undrawn, drawn = draw_depth(model.occluders, arrays, work.render_instance, work.render_cluster,
+                                           result.render_count, inputs.raster_view, inputs.depth_map, inputs.near, occ,
+                                           inputs.zero)  # fmt: skip
+        hiz = hiz_pyramid(depth)
+        occlusion_stats = OcclusionStats(occlusion_undrawn_clusters=undrawn, occlusion_drawn_triangles=drawn)
     # The load policy's order, and what it watches.
     residency, orphans = load_policy_pass(static.load_order, residency, task, s.address, tables, arrays, ahead, work,
                                           static.runtime, shape, static.culling, static.max_loads)  # fmt: skip
@@ -263,7 +296,7 @@ def frame(model: Model, state: State, inputs: FrameInputs, budgets: StreamingBud
         transients = TransientStats(**t_stats)
     slot = request.frame % static.request_ring
     requests = jax.tree_util.tree_map(lambda ring, x: ring.at[slot].set(x), host.requests, request)
-    state = State(state=s, work=work, host=dataclasses.replace(host, requests=requests))
+    state = State(state=s, work=work, host=dataclasses.replace(host, requests=requests), hiz=hiz)
     # The statistics.
     rg = s.resident_group
     held = jnp.maximum(rg, 0)
@@ -292,6 +325,7 @@ def frame(model: Model, state: State, inputs: FrameInputs, budgets: StreamingBud
         orphan_loads=orphans,
         clas=clas_frame,
         transients=transients,
+        occlusion=occlusion_stats,
     )
     return state, task, stats
 

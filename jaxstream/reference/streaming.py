@@ -132,6 +132,11 @@ whose sphere is out of view is skipped before anything else (not appended, not a
 requested); a cluster whose sphere is out of view is not rendered (and so not forced).
 Ray tracing: nothing is culled; every test of an out-of-view instance takes
 `culled_error_scale` as its error scale, every other test 1.
+Occlusion (`occlusion=True`, raster boxes only): every box test of the traversal (instances,
+child nodes, clusters; not those of "prefetch") is the sample's gate against the pyramid of
+the depth the previous step drew (`jaxstream.reference.occlusion`; before the first step all
+far: nothing hidden); after the traversal, the frame's rendered clusters are drawn
+(`_draw_depth`) into the pyramid the next step tests against.
 
 The scene's global tables (`tables`: the traversal's arrays and the per-group facts) and the
 CLAS sizes are the oracle's own, built from the assets with NumPy by
@@ -148,7 +153,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..lod.select import FLT_MAX, coarse_enough, in_frustum
+from ..lod.select import FLT_MAX, coarse_enough, cull_matrices, in_frustum
+from .occlusion import occlusion_visible, pyramid_levels
+from .raster import rasterize_reference
 from .clas import CLAS_ERROR_BIT, CLAS_STATS_KEYS, ClasDevice, ClasHost, ClasStatus, clas_settings
 from .offset_allocator import SAMPLE_BLOCK_UNITS, BlockStorage, IdRanges
 from .scene_tables import UNIT_BYTES, reference_tables
@@ -424,6 +431,9 @@ class ReferenceStreamer:
         prefetch_frames=4,
         unload_order="age",
         transients=False,
+        occlusion=False,
+        occlusion_viewport=(1152, 562),
+        occlusion_triangles=1 << 18,
     ):
         if persistent not in ("root", "terminal"):
             raise ValueError(f"ReferenceStreamer: persistent must be 'root' or 'terminal', got {persistent!r}")
@@ -467,6 +477,15 @@ class ReferenceStreamer:
             raise ValueError(f"ReferenceStreamer: culling_bounds must be 'boxes' or 'spheres', got {culling_bounds!r}")
         self.culling_bounds = culling_bounds
         self._cull_planes = None  # the frustum of the previous step (culling)
+        self.occlusion = bool(occlusion)
+        if self.occlusion and (not self.culling or culling_bounds != "boxes" or ray_tracing):
+            raise ValueError("ReferenceStreamer: occlusion needs culling=True, culling_bounds='boxes' and raster")
+        if self.occlusion:
+            self.occlusion_viewport = (int(occlusion_viewport[0]), int(occlusion_viewport[1]))
+            self.occlusion_triangles = _check_int("occlusion_triangles", occlusion_triangles, 1)
+            self._scene_assets = list(scene.assets)
+            # Every pyramid texel 0 (the far plane) before the first frame: nothing is hidden.
+            self.hiz_levels = pyramid_levels(np.zeros(self.occlusion_viewport[::-1], f32))
         if adaptive_timing not in ("before_host", "after_host"):
             raise ValueError(f"ReferenceStreamer: adaptive_timing must be 'before_host' or 'after_host', got {adaptive_timing!r}")
         self.adaptive_timing = adaptive_timing
@@ -613,10 +632,13 @@ class ReferenceStreamer:
         return min(self.max_resident_clusters, self.CS)
 
     # ------------------------------------------------------------------ one frame
-    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01, frustum=None, ahead=None) -> dict:
+    def step(self, eye, pixel_scale, pixel_error=1.0, near=0.01, frustum=None, ahead=None, raster=None) -> dict:
         """One frame. `frustum`: this step's camera frustum, required with culling: its
         culling view-projection (4, 4) with `culling_bounds` "boxes", its planes (6, 4) with
         "spheres".
+        `raster` (occlusion): (rows (5, 3): the camera's eye, right, up, forward and (k, 0, 0)
+        with k = height / (2 tan(fov_y / 2)); (a, b): its reversed depth a / w + b), the camera
+        this frame's depth image is drawn with.
         `ahead` (load_order "prefetch"): (eye, pixel_scale, near, frustum) of the camera
         `prefetch_frames` ahead on the path; default this step's own."""
         f = self.frame
@@ -653,6 +675,10 @@ class ReferenceStreamer:
         pixel = f32(pixel_scale)
         threshold = f32(pixel * self.pixel_error)
         bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats, planes)
+        if self.occlusion:
+            if raster is None:
+                raise ValueError("ReferenceStreamer.step: occlusion needs the camera's raster view (raster=)")
+            self._draw_depth(raster, f32(near), stats)
         if self.load_order == "prefetch":
             a_eye, a_pixel, a_near, a_planes = ahead if ahead is not None else (eye, pixel_scale, near, frustum)
             a_planes = self._frustum(a_planes) if self.culling else None
@@ -712,6 +738,8 @@ class ReferenceStreamer:
             keys = keys + ("orphan_loads", "loads_waiting_parents")
         if self.transients:
             keys = keys + TRANSIENT_STATS_KEYS
+        if self.occlusion:
+            keys = keys + ("occlusion_undrawn_clusters", "occlusion_drawn_triangles")
         return keys + (BLOCK_STATS_KEYS if self.storage is not None else ()) + (
             RANGE_STATS_KEYS if self.cluster_pool else ())
 
@@ -1112,10 +1140,19 @@ class ReferenceStreamer:
                              f"{what}, shape {shape}; got shape {value.shape}")  # fmt: skip
         return value
 
-    def _out_of_view(self, planes, nodes=None, clusters=None):
+    def _out_of_view(self, planes, nodes=None, clusters=None, occlusion=False):
         """out_of_view(i, first, count): True per node (or cluster) first .. first + count - 1
-        of instance i that lies outside the frustum `planes` (boxes or spheres, by its shape)."""
+        of instance i that lies outside the frustum `planes` (boxes or spheres, by its shape);
+        with `occlusion`, also those the last frame's pyramid hides (`reference.occlusion`)."""
         a = self.arrays
+        if occlusion:
+            box = a.node_box if nodes is not None else a.cluster_box
+
+            def hidden(i, first, count):
+                m = cull_matrices(a.instance_transform[i], planes)
+                return ~occlusion_visible(box[first : first + count], m, self.hiz_levels, self.occlusion_viewport)
+
+            return hidden
         boxes = planes.shape == (4, 4)
         if nodes is not None:
             spheres, box = a.node_metric[:, :4], a.node_box
@@ -1138,8 +1175,8 @@ class ReferenceStreamer:
         drop = planes is not None and not self.ray_tracing  # raster culling drops what is out of view
 
         if planes is not None:
-            node_out = self._out_of_view(planes, nodes=True)
-            cluster_out = self._out_of_view(planes, clusters=True)
+            node_out = self._out_of_view(planes, nodes=True, occlusion=self.occlusion)
+            cluster_out = self._out_of_view(planes, clusters=True, occlusion=self.occlusion)
 
         # Per instance: in view (its root's sphere), and the error scale of its tests.
         inst_es = [f32(1.0)] * self.num_instances
@@ -1269,6 +1306,42 @@ class ReferenceStreamer:
         if r_count > rcap:
             bits |= STREAMING_ERROR_BITS["render_overflow"]
         return bits
+
+    def _draw_depth(self, raster, near, stats) -> None:
+        """Occlusion: this frame's rendered clusters, in render order, whole while their
+        triangles fit `occlusion_triangles` (the first that does not fit ends the drawing),
+        drawn one triangle at a time (`reference.raster`) at the frame's camera, the depth
+        mapped to reversed-Z, reduced to the pyramid the next frame tests against."""
+        rows, (a_, b_) = np.asarray(raster[0], f32), (f32(raster[1][0]), f32(raster[1][1]))
+        W, H = self.occlusion_viewport
+        base = np.cumsum([0] + [x.num_clusters for x in self._scene_assets])
+        corners, drawn, undrawn = [], 0, 0
+        for k, (i, c) in enumerate(zip(self.render_instance, self.render_cluster)):
+            g = int(np.searchsorted(base, c, side="right")) - 1
+            asset, local = self._scene_assets[g], int(c - base[g])
+            n = int(asset.cluster_triangle_count[local])
+            if drawn + n > self.occlusion_triangles:
+                undrawn = len(self.render_cluster) - k
+                break
+            first = int(asset.cluster_triangle_offset[local])
+            p = np.asarray(asset.vertices, f32)[np.asarray(asset.triangles[first : first + n])]
+            t = self.arrays.instance_transform[i]
+            corners.append(np.stack([((t[r, 0] * p[..., 0] + t[r, 1] * p[..., 1]) + t[r, 2] * p[..., 2]) + t[r, 3]
+                                     for r in range(3)], axis=-1))  # fmt: skip
+            drawn += n
+        undrawn += max(stats["rendered_clusters"] - len(self.render_cluster), 0)
+        world = np.concatenate(corners) if corners else np.zeros((0, 3, 3), f32)
+        eye, right, up, forward, k = rows[0], rows[1], rows[2], rows[3], rows[4, 0]
+        d = world - eye
+        xc, yc, w = (((d[..., 0] * v[0] + d[..., 1] * v[1]) + d[..., 2] * v[2]) for v in (right, up, forward))
+        safe = np.where(w > 0, w, f32(1.0))
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            xy = np.stack([f32(W / 2) + (k * xc) / safe, f32(H / 2) - (k * yc) / safe], axis=-1)
+        _, inv_w = rasterize_reference(xy, w, np.ones(len(world), bool), near, W, H)
+        z = np.where(inv_w > 0, np.maximum((a_ * inv_w) + b_, f32(0.0)), f32(0.0)).astype(f32)
+        self.hiz_levels = pyramid_levels(z)
+        stats["occlusion_undrawn_clusters"] = undrawn
+        stats["occlusion_drawn_triangles"] = drawn
 
     def _prefetch(self, f, eye, threshold, near, planes) -> None:
         """load_order "prefetch": the node walk of `_traverse` at the view ahead, for its

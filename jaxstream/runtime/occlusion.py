@@ -50,8 +50,24 @@ import numpy as np
 
 from .culling import box_corners, corners_in_frustum
 from .metric import exact_product
+from .raster import project, rasterize
+from .types import pytree_dataclass
 
-__all__ = ["HizLayout", "OcclusionTest", "hiz_pyramid", "boxes_unoccluded", "reversed_depth", "EPSILON", "DEPTH_NUDGE"]
+__all__ = [
+    "HizLayout",
+    "OcclusionStatic",
+    "OcclusionTest",
+    "Occluders",
+    "hiz_pyramid",
+    "boxes_unoccluded",
+    "reversed_depth",
+    "scene_occluders",
+    "occluder_triangles",
+    "draw_depth",
+    "depth_map",
+    "EPSILON",
+    "DEPTH_NUDGE",
+]
 
 EPSILON = np.float32(1.2e-7)  # |w| below this: the corner is not valid (the sample's c_epsilon)
 DEPTH_NUDGE = np.float32(2.0 / (1 << 24))  # the sample's c_depthNudge
@@ -130,11 +146,12 @@ class OcclusionTest(NamedTuple):
         return self.in_frustum & (~self.clip_valid | (self.size & self.hiz))
 
 
-def reversed_depth(inv_w: jax.Array, depth_map: jax.Array, zero: jax.Array) -> jax.Array:
+def reversed_depth(inv_w: jax.Array, dmap: jax.Array, zero: jax.Array) -> jax.Array:
     """The rasteriser's depth (1 / w, 0 where empty) as the sample's reversed-Z depth
-    a * (1 / w) + b (`depth_map` (2,) = (a, b), the culling projection's depth row: clip z / w
-    = a / w + b; 0 where empty)."""
-    return jnp.where(inv_w > 0, exact_product(depth_map[0], inv_w, zero) + depth_map[1], jnp.float32(0.0))
+    max(a * (1 / w) + b, 0) (`dmap` (2,) = (a, b), `depth_map`: clip z / w = a / w + b; beyond
+    the far plane, where the sample's depth clipping draws nothing, 0; 0 where empty)."""
+    z = exact_product(dmap[0], inv_w, zero) + dmap[1]
+    return jnp.where(inv_w > 0, jnp.maximum(z, jnp.float32(0.0)), jnp.float32(0.0))
 
 
 def hiz_pyramid(depth: jax.Array) -> jax.Array:
@@ -220,3 +237,106 @@ def boxes_unoccluded(box: jax.Array, matrices: jax.Array, pyramid: jax.Array, vi
             depth = v if depth is None else jnp.minimum(depth, v)
     hiz = hi[..., 2] >= depth - DEPTH_NUDGE
     return OcclusionTest(in_frustum, valid, size, hiz)
+
+
+# ---------------------------------------------------------------------------- the frame's depth
+
+
+@dataclass(frozen=True)
+class OcclusionStatic:
+    """Occlusion culling's static settings (`StreamingConfig(occlusion=True)`): the depth
+    image's size (the cameras' viewport) and the triangles it draws at most."""
+
+    width: int
+    height: int
+    max_triangles: int
+
+    @property
+    def viewport(self) -> tuple:
+        return (self.width, self.height)
+
+    @property
+    def layout(self) -> HizLayout:
+        return HizLayout(self.width, self.height)
+
+
+@pytree_dataclass
+class Occluders:
+    """The triangles the depth image is drawn from (occlusion culling only).
+
+      cluster_first  (C,) int32        first row of each global cluster's triangles in `corners`
+                                       (its count: `SceneArrays.cluster_link[:, 1]`)
+      corners        (T, 3, 3) float32 object-space corners of every triangle, each distinct
+                                       asset once (unique copies of one asset share its rows)
+    """
+
+    cluster_first: jax.Array
+    corners: jax.Array
+
+
+def scene_occluders(scene, to_device: bool = True) -> Occluders:
+    """The scene's `Occluders` (global cluster ids as `scene_arrays` numbers them)."""
+    rows: dict[int, int] = {}
+    blocks, first = [], []
+    at = 0
+    for a in scene.assets:
+        if id(a) not in rows:
+            rows[id(a)] = at
+            blocks.append(np.asarray(a.vertices, np.float32)[np.asarray(a.triangles)])
+            at += int(a.triangles.shape[0])
+        first.append(rows[id(a)] + np.asarray(a.cluster_triangle_offset, np.int64))
+    corners = np.concatenate(blocks) if blocks else np.zeros((0, 3, 3), np.float32)
+    if corners.shape[0] >= 1 << 31:
+        raise ValueError("scene_occluders: more than 2^31 triangles")
+    out = Occluders(cluster_first=np.concatenate(first).astype(np.int32), corners=corners.astype(np.float32))
+    return jax.tree_util.tree_map(jnp.asarray, out) if to_device else out
+
+
+def depth_map(camera) -> np.ndarray:
+    """(a, b) float32 of a camera: its culling projection's reversed depth is a / w + b
+    (`Camera.cull_matrix()`: n f / (f - n) and -n / (f - n); an infinite far plane: n and 0)."""
+    n, f = float(camera.near), float(camera.far)
+    if np.isinf(f):
+        return np.array([n, 0.0], np.float32)
+    return np.array([n * f / (f - n), -n / (f - n)], np.float32)
+
+
+def occluder_triangles(occ: Occluders, cluster_link, transform, render_instance, render_cluster, render_count,
+                       capacity: int, zero):  # fmt: skip
+    """The first rendered clusters whose triangles fit `capacity` (whole clusters, in render
+    order; the first that does not fit ends the drawing): (world corners (capacity, 3, 3),
+    valid (capacity,), clusters not drawn (), triangles drawn ()). Clusters past the render
+    list's capacity are not drawn either."""
+    i32 = jnp.int32
+    R = render_cluster.shape[0]
+    live = jnp.arange(R, dtype=i32) < jnp.minimum(render_count, R)
+    count = jnp.where(live, cluster_link[render_cluster, 1], 0)
+    end = jnp.cumsum(count)
+    fits = live & (end <= capacity)
+    drawn = jnp.sum(jnp.where(fits, count, 0), dtype=i32)
+    undrawn = jnp.sum(live & ~fits, dtype=i32) + jnp.maximum(render_count - R, 0)
+    slot = jnp.arange(capacity, dtype=i32)
+    owner = jnp.minimum(jnp.searchsorted(end, slot, side="right").astype(i32), R - 1)
+    valid = slot < drawn
+    row = occ.cluster_first[render_cluster[owner]] + slot - (end[owner] - count[owner])
+    p = occ.corners[jnp.where(valid, row, 0)]  # (capacity, 3, 3)
+    t = transform[render_instance[owner]][:, None]  # (capacity, 1, 3, 4)
+    m = lambda a, b: exact_product(a, b, zero)  # noqa: E731
+    world = jnp.stack([((m(t[..., r, 0], p[..., 0]) + m(t[..., r, 1], p[..., 1])) + m(t[..., r, 2], p[..., 2]))
+                       + t[..., r, 3] for r in range(3)], axis=-1)  # fmt: skip
+    return world, valid, undrawn, drawn
+
+
+def draw_depth(occ: Occluders, arrays, render_instance, render_cluster, render_count, raster_view, dmap, near,
+               static: OcclusionStatic, zero):  # fmt: skip
+    """The frame's reversed-Z depth image (height, width) of its rendered clusters, and
+    (clusters not drawn, triangles drawn). `raster_view` (5, 3): eye, right, up, forward,
+    (k, 0, 0) (`raster.camera_rows`); `dmap` (2,): `depth_map`."""
+    world, valid, undrawn, drawn = occluder_triangles(occ, arrays.cluster_link, arrays.instance_transform,
+                                                      render_instance, render_cluster, render_count,
+                                                      static.max_triangles, zero)  # fmt: skip
+    W, H = static.viewport
+    xy, w = project(world, raster_view[0], raster_view[1], raster_view[2], raster_view[3], raster_view[4, 0], W, H,
+                    zero)  # fmt: skip
+    _, inv_w, _ = rasterize(xy, w, valid, near, zero, W, H)
+    return reversed_depth(inv_w, dmap, zero), undrawn, drawn

@@ -43,10 +43,11 @@ from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .metric import exact_product
 
-__all__ = ["rasterize", "subpixel_bits", "guard_band", "project", "RASTER_DROP_REASONS", "MAX_RASTER_SIDE"]
+__all__ = ["camera_rows", "rasterize", "subpixel_bits", "guard_band", "project", "RASTER_DROP_REASONS", "MAX_RASTER_SIDE"]
 
 # The largest image side the int32 edge functions allow (subpixel_bits >= 1).
 MAX_RASTER_SIDE = 8191
@@ -75,6 +76,14 @@ def subpixel_bits(width: int, height: int) -> int:
     while bits > 1 and span << bits >= 1 << 15:
         bits -= 1
     return bits
+
+
+def camera_rows(camera) -> np.ndarray:
+    """(5, 3) float32: eye, right, up, forward, and (k, 0, 0) with k = height / (2 tan(fov/2))."""
+    k = camera.height / (2.0 * camera.tan_half_fov_y)
+    return np.array(
+        [camera.position, camera.right, camera.true_up, camera.forward, (k, 0.0, 0.0)], np.float32
+    )
 
 
 def project(world: jax.Array, eye, right, up, forward, k, width: int, height: int, zero):

@@ -164,6 +164,7 @@ class StreamingStatic:
     prefetch_frames: int  # 0 unless load_order is "prefetch"
     unload_order: str  # runtime.policies.UNLOAD_ORDERS
     transients: bool
+    occlusion: "OcclusionStatic | None"  # occlusion culling (runtime.occlusion), else None
 
     @property
     def request_ring(self) -> int:

@@ -25,7 +25,11 @@ planes, `metric.sphere_visible`). "frustum" (raster): roots of out-of-view insta
 seeded, and a child node (inner or group leaf) or a cluster whose own box (sphere) is out of
 view is neither visited, requested nor rendered. "error_scale" (ray tracing): nothing is
 dropped; every test of an out-of-view instance uses `View.culled_error_scale` in place of
-`View.error_scale`.
+`View.error_scale`. Occlusion culling (static `occlusion`, raster boxes only): every box test
+(the instances' roots, child nodes, clusters) is the sample's gate against the pyramid
+`View.hiz` as well (`occlusion.boxes_unoccluded`): a hidden child is neither visited,
+requested nor aged, a hidden cluster not rendered; a traversed group's age is reset whatever
+its clusters' tests say.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ import jax
 import jax.numpy as jnp
 
 from .culling import box_visible, instance_matrices
+from .occlusion import boxes_unoccluded
 from .metric import FLT_MAX, coarse_enough, metric_distance, sphere_visible
 from .types import CULLING_MODES, ERROR_BITS, RuntimeConfig, SceneArrays, TraversalResult, View, culling_bounds, culling_kind
 
@@ -310,11 +315,15 @@ def traversal_run(
     shape: SceneShape,
     residency: "Residency | None" = None,
     culling: str = "off",
+    occlusion: "tuple | None" = None,
 ) -> TraversalResult:
     """One traversal. With `residency` None everything is resident (preloaded); otherwise
     groups are resident where `residency.address >= 0`, traversed resident groups get their
     age reset, and missing groups are requested (docs/streaming_model.md, step 3). `culling`
-    (static) is one of `CULLING_MODES` (module docstring).
+    (static) is one of `CULLING_MODES` (module docstring). `occlusion` (static; raster box
+    culling only): the viewport (width, height) of the pyramid `View.hiz`, against which every
+    box test (instances, child nodes, clusters) is also made (`occlusion.boxes_unoccluded`,
+    the sample's gate); None: frustum culling only.
 
     The pass (`_Traversal`): the instances' roots seed the node list (`start`); node items
     and traversed groups are taken in chunks under the loop schedule (`run`: `node_step`,
@@ -322,16 +331,19 @@ def traversal_run(
 
     Returns (result, workspace), or (result, workspace, residency) when streaming."""
     config = config.resolved()
-    _check_culling(scene, view, culling)
-    t = _Traversal(scene, view, config, shape, residency, culling)
+    _check_culling(scene, view, culling, occlusion)
+    t = _Traversal(scene, view, config, shape, residency, culling, occlusion)
     nc, gc = t.run(*t.start(work, residency))
     return t.finish(nc, gc)
 
 
-def _check_culling(scene: SceneArrays, view: View, culling: str) -> None:
+def _check_culling(scene: SceneArrays, view: View, culling: str, occlusion=None) -> None:
     """The inputs a culling mode needs (ValueError naming what is missing)."""
     if culling not in CULLING_MODES:
         raise ValueError(f"traversal_run: culling must be one of {CULLING_MODES}, got {culling!r}")
+    if occlusion is not None and (culling != "frustum" or view.hiz is None):
+        raise ValueError(f"traversal_run: occlusion culling needs culling 'frustum' (got {culling!r}) and the "
+                         "pyramid View.hiz (runtime.occlusion.hiz_pyramid)")  # fmt: skip
     cull, boxes = culling_kind(culling) == "frustum", culling_bounds(culling) == "boxes"
     if culling != "off":
         want = (4, 4) if boxes else (6, 4)
@@ -354,7 +366,7 @@ class _Traversal:
     """One call of `traversal_run`: its static settings and the values every step reads
     (a plain object, built and used while tracing; nothing of it outlives the call)."""
 
-    def __init__(self, scene, view, config, shape, residency, culling):
+    def __init__(self, scene, view, config, shape, residency, culling, occlusion=None):
         self.scene, self.view, self.config, self.shape = scene, view, config, shape
         window = config.append == "window"
         self.append = functools.partial(append_where, how=config.prefix_sum, window=window)
@@ -367,6 +379,7 @@ class _Traversal:
         self.scale_out = culling_kind(culling) == "error_scale"  # keep it, coarser (ray tracing)
         self.boxes = culling_bounds(culling) == "boxes"
         self.culling = culling
+        self.occlusion = occlusion  # the pyramid's viewport, or None
         self.streaming = residency is not None
         if self.streaming:
             self.G = scene.group_link.shape[0]
@@ -386,7 +399,7 @@ class _Traversal:
             self.inst_matrix = instance_matrices(view.frustum, scene.instance_transform, view.zero)
         if self.culling != "off":
             if self.boxes:
-                in_view = box_visible(scene.node_box[root0], self.inst_matrix, view.zero)
+                in_view = self.box_test(scene.node_box[root0], self.inst_matrix)
             else:
                 in_view = sphere_visible(
                     scene.node_metric[root0, :4], scene.instance_transform, scene.instance_scale, view.frustum, view.zero
@@ -410,8 +423,14 @@ class _Traversal:
     def visible(self, items, sphere, box, transform, scale):
         """In view: the boxes (..., 6) or spheres (..., 4) of rows of instances `items` (K,)."""
         if self.boxes:
-            return box_visible(box, self.inst_matrix[items][:, None], self.view.zero)
+            return self.box_test(box, self.inst_matrix[items][:, None])
         return sphere_visible(sphere, transform, scale, self.view.frustum, self.view.zero)
+
+    def box_test(self, box, matrices):
+        """The box test: in view, and with occlusion culling the sample's gate as well."""
+        if self.occlusion is None:
+            return box_visible(box, matrices, self.view.zero)
+        return boxes_unoccluded(box, matrices, self.view.hiz, self.occlusion, self.view.zero).visible
 
     def error_scale(self, items):
         """The error scale of each item's tests, shaped to broadcast against its children."""

@@ -176,11 +176,30 @@ class CullingOptions:
     culling: bool = False
     culled_error_scale: float = 2.0
     culling_bounds: CullingBounds = "boxes"
+    # HiZ occlusion culling (raster, boxes; off by default: a depth image and its pyramid every
+    # frame, docs/culling.md): each frame's rendered clusters drawn into a depth image of
+    # `occlusion_viewport` (width, height: the cameras' own), at most `occlusion_triangles`
+    # triangles (whole clusters; the rest are not drawn, which only hides less), reduced to
+    # the pyramid the next frame tests instances, nodes and clusters against.
+    occlusion: bool = False
+    occlusion_viewport: tuple = (1152, 562)
+    occlusion_triangles: int = 1 << 18
 
     def __post_init__(self) -> None:
         check_flag("culling", self.culling)
         check_culled_error_scale(OWNER, self.culled_error_scale)
         check_choice("culling_bounds", self.culling_bounds, CULLING_BOUNDS)
+        check_flag("occlusion", self.occlusion)
+        check_count("occlusion_triangles", self.occlusion_triangles)
+        port = self.occlusion_viewport
+        if (not isinstance(port, tuple) or len(port) != 2
+                or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 1 <= v <= 8191 for v in port)):  # fmt: skip
+            raise ValueError(f"{OWNER}: occlusion_viewport must be (width, height), ints in [1, 8191] pixels, got {port!r}")
+        if self.occlusion and not self.culling:
+            raise ValueError(f"{OWNER}: occlusion=True needs culling=True (the occlusion test is part of culling)")
+        if self.occlusion and self.culling_bounds != "boxes":
+            raise ValueError(f"{OWNER}: occlusion=True tests boxes; it needs culling_bounds='boxes', "
+                             f"got {self.culling_bounds!r}")  # fmt: skip
 
 
 SCHEDULES = ("levels", "phases", "unrolled")  # RuntimeConfig.schedule
@@ -344,6 +363,8 @@ class View:
                    normals, d may be inf); `runtime.culling.cull_frustum(camera, mode)`
       culled_error_scale () float32  culling when ray tracing only (else None): the error
                                  scale of instances out of view (the sample's 2)
+      hiz          occlusion culling only (else None): the flat pyramid of the depth the
+                   frustum's frame drew (`runtime.occlusion.hiz_pyramid`)
     """
 
     eye: jax.Array
@@ -354,6 +375,7 @@ class View:
     zero: jax.Array
     frustum: "jax.Array | None" = None
     culled_error_scale: "jax.Array | None" = None
+    hiz: "jax.Array | None" = None
 
     @staticmethod
     def make(eye, threshold, near, pixel_scale, error_scale=1.0, frustum=None, culled_error_scale=None) -> "View":
