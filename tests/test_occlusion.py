@@ -138,3 +138,134 @@ def test_empty_pyramid_passes_every_valid_box():
     valid = np.asarray(t.clip_valid)
     assert valid.any() and np.asarray(t.hiz)[valid].all()
     np.testing.assert_array_equal(np.asarray(t.visible), np.asarray(t.in_frustum & (~t.clip_valid | t.size)))
+
+
+# ---------------------------------------------------------------------------- in the streaming frame
+
+PORT = (96, 64)
+
+
+@pytest.fixture(scope="module")
+def walled():
+    """A small sphere (geometry 1) behind a wall (geometry 0, a thin box between it and the
+    camera at +z)."""
+    import trimesh
+
+    from jaxstream.lod import LodConfig, build_lod
+
+    wall = trimesh.creation.box(extents=(4.0, 3.0, 0.2))
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.6)
+    cfg = LodConfig(cluster_triangles=32, group_clusters=8)
+    assets = [build_lod(np.asarray(m.vertices), np.asarray(m.faces), cfg) for m in (wall, ball)]
+    place = lambda z: np.concatenate([np.eye(3), [[0.0], [0.0], [z]]], axis=1)  # noqa: E731
+    return js.Scene.from_assets(assets, [(0, place(0.0)), (1, place(-3.0))])
+
+
+def _camera_at(eye, target=(0.0, 0.0, -3.0)):
+    return js.Camera(tuple(eye), tuple(target), width=PORT[0], height=PORT[1])
+
+
+BESIDE, BEHIND, PAST = (8.0, 0.0, 4.0), (0.0, 0.0, 6.0), (0.0, 0.0, -1.0)  # the eye: ball seen, hidden, seen
+
+
+def _walk(scene, cams, occlusion: bool, px=0.25):
+    """Step a Streamer along `cams`; per frame: the ball's groups requested and its
+    non-persistent groups resident."""
+    from jaxstream.runtime import RuntimeConfig
+    from jaxstream.runtime.scene_arrays import geometry_offsets
+
+    config = js.StreamingConfig(max_groups=256, max_clusters=4096, age_threshold=4, culling=True, occlusion=occlusion,
+                                occlusion_viewport=PORT, occlusion_triangles=8192,
+                                runtime=RuntimeConfig(max_traversal_items=1 << 10, max_render_clusters=1 << 10))  # fmt: skip
+    st = js.Streamer(scene, config)
+    first = int(geometry_offsets(scene)["group"][1])
+    persistent = np.asarray(st.tables.group_persistent)
+    rows = []
+    for f, cam in enumerate(cams):
+        st.step(cam, px)
+        req = jax.device_get(st.host.requests)
+        k = int(np.flatnonzero(np.asarray(req.frame) == f)[0])
+        asked = {int(g) for g in req.load_list[k][: min(int(req.load_count[k]), req.load_list.shape[1])]}
+        s = jax.device_get(st.state)
+        resident = {int(g) for g in s.resident_group if g >= 0}
+        rows.append(dict(asked={g for g in asked if g >= first}, ball={g for g in resident if g >= first and not persistent[g]}))
+    return rows
+
+
+def test_hidden_instance_is_not_requested_and_unloads(walled):
+    """Seen beside the wall, the ball loads; moved behind the wall, it is no longer requested
+    and its groups unload after the age threshold (4 frames, with the latency); once the eye
+    is past the wall it loads again. Frustum culling alone keeps it resident behind the wall."""
+    cams = [_camera_at(BESIDE)] * 12 + [_camera_at(BEHIND)] * 16 + [_camera_at(PAST)] * 10
+    on, off = _walk(walled, cams, True), _walk(walled, cams, False)
+    assert on[11]["ball"] and on[11]["ball"] == off[11]["ball"]  # seen: the same groups resident
+    # Behind the wall: from the second frame on (the first still tests against the frame before
+    # the move), nothing of the ball is requested, and after the age threshold and the
+    # latency nothing of it is resident; without occlusion it stays.
+    assert all(not r["asked"] for r in on[14:28])
+    assert not on[27]["ball"] and off[27]["ball"]
+    # Past the wall: requested and loaded again.
+    assert any(r["asked"] for r in on[28:]) and on[-1]["ball"]
+
+
+def test_hidden_from_the_start_is_requested_only_in_the_first_frame(walled):
+    """Behind the wall from the first frame: the empty pyramid of frame 0 hides nothing, so
+    frame 0 requests the ball's coarse groups; no later frame requests any (frustum culling
+    alone goes on requesting finer ones)."""
+    cams = [_camera_at(BEHIND)] * 12
+    on, off = _walk(walled, cams, True), _walk(walled, cams, False)
+    assert on[0]["asked"] and on[0]["asked"] == off[0]["asked"]
+    assert all(not r["asked"] for r in on[1:])
+    assert any(r["asked"] for r in off[1:])
+    assert not on[-1]["ball"] and off[-1]["ball"]
+
+
+def _patch(cx, n=8, size=1.0, seed=0):
+    """An n x n grid of quads (2 n^2 triangles) near the plane z = 0 (bumpy, so that its
+    coarser levels have an error), centred at (cx, 0, 0)."""
+    xs = np.linspace(-size / 2, size / 2, n + 1)
+    bump = np.random.default_rng(seed).normal(size=(n + 1) ** 2) * 0.05
+    v = np.array([(cx + x, y, 0.0) for y in xs for x in xs]) + np.outer(bump, (0.0, 0.0, 1.0))
+    f = []
+    for j in range(n):
+        for i in range(n):
+            a = j * (n + 1) + i
+            f += [(a, a + 1, a + n + 2), (a, a + n + 2, a + n + 1)]
+    return v, np.array(f)
+
+
+def test_group_with_every_cluster_culled_stays_alive():
+    """Two patches far apart, one mesh: its finest group holds clusters of both, so its node's
+    box spans the gap while each cluster's box lies on one side. Looking into the gap (a narrow
+    view), the node is visible and every cluster is culled: the group is traversed, renders
+    nothing, and stays resident (its age is reset every frame, as the sample resets it before
+    the per-cluster tests). Turned away, its node is culled too, and it unloads."""
+    from jaxstream.lod import LodConfig, build_lod
+    from jaxstream.runtime import RuntimeConfig
+
+    (v1, f1), (v2, f2) = _patch(-3.0, seed=1), _patch(3.0, seed=2)
+    asset = build_lod(np.concatenate([v1, v2]), np.concatenate([f1, f2 + len(v1)]),
+                      LodConfig(cluster_triangles=64, group_clusters=8))  # fmt: skip
+    scene = js.Scene.from_assets([asset])
+    finest = int(np.flatnonzero(asset.group_lod_level == 0)[0])
+    clusters = np.arange(asset.group_cluster_offset[finest], asset.group_cluster_offset[finest] + asset.group_cluster_count[finest])
+    into_gap = js.Camera((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), fov_y_degrees=20.0, width=PORT[0], height=PORT[1])
+    away = js.Camera((0.0, 0.0, 5.0), (0.0, 0.0, 10.0), fov_y_degrees=20.0, width=PORT[0], height=PORT[1])
+    ident = np.eye(3, 4, dtype=np.float32)
+    vp = into_gap.cull_matrix().astype(np.float32)
+    leaf = int(np.flatnonzero(asset.node_group == finest)[0])
+    assert box_in_frustum(asset.node_box[leaf : leaf + 1], ident, vp)[0]
+    assert not box_in_frustum(asset.cluster_box[clusters], ident, vp).any()
+    config = js.StreamingConfig(max_groups=64, max_clusters=1024, age_threshold=4, culling=True, occlusion=True,
+                                occlusion_viewport=PORT, occlusion_triangles=4096,
+                                runtime=RuntimeConfig(max_traversal_items=256, max_render_clusters=256))  # fmt: skip
+    st = js.Streamer(scene, config)
+    for f in range(20):
+        st.step(into_gap, 0.05)
+        if f >= 4:  # loaded by then (latency 2): resident, traversed (age 1 after the filter), nothing drawn of it
+            s = jax.device_get(st.state)
+            assert s.address[finest] >= 0 and s.resident_age[s.address[finest]] == 1, f
+            assert not np.isin(st.rendered().cluster_ids, clusters).any(), f
+    for _ in range(8):
+        st.step(away, 0.05)
+    assert jax.device_get(st.state).address[finest] < 0
