@@ -269,3 +269,25 @@ def test_group_with_every_cluster_culled_stays_alive():
     for _ in range(8):
         st.step(away, 0.05)
     assert jax.device_get(st.state).address[finest] < 0
+
+
+def test_render_preloaded_occlusion(walled):
+    """Everything resident: behind the wall the ball is drawn on a first frame (nothing drawn
+    yet to hide it) and hidden on the second (`render_preloaded(occlusion=True)` renders the
+    camera twice); beside the wall it stays. Occlusion needs raster box culling."""
+    from jaxstream.runtime import PreloadedRenderer, RuntimeConfig
+
+    small = RuntimeConfig(max_traversal_items=1 << 10, max_render_clusters=1 << 10)
+    behind, beside = _camera_at(BEHIND), _camera_at(BESIDE)
+    frustum = js.render_preloaded(walled, behind, 0.25, small, culling=True)
+    occluded = js.render_preloaded(walled, behind, 0.25, small, culling=True, occlusion=True)
+    assert len(frustum.for_instance(1)) and not len(occluded.for_instance(1))
+    assert np.array_equal(occluded.for_instance(0), frustum.for_instance(0))  # the wall itself
+    assert occluded.stats["occlusion_drawn_triangles"] > 0
+    seen = js.render_preloaded(walled, beside, 0.25, small, culling=True, occlusion=True)
+    assert np.array_equal(seen.for_instance(1), js.render_preloaded(walled, beside, 0.25, small, culling=True).for_instance(1))
+    r = PreloadedRenderer(walled, small, culling=True, occlusion=True)
+    first, second = r.render(behind, 0.25), r.render(behind, 0.25)
+    assert len(first.for_instance(1)) and not len(second.for_instance(1))
+    with pytest.raises(ValueError, match="occlusion=True needs culling=True"):
+        PreloadedRenderer(walled, small, culling=True, ray_tracing=True, occlusion=True)

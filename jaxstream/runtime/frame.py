@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from dataclasses import dataclass, field
 from functools import partial
@@ -14,6 +15,8 @@ from ..scene.scene import Scene
 from .scene_arrays import geometry_offsets, scene_arrays, scene_shape
 from .traversal import SceneShape, Workspace, make_workspace, traversal_run
 from .culling import cull_frustum
+from .occlusion import OcclusionStatic, depth_map, draw_depth, hiz_pyramid, scene_occluders
+from .raster import camera_rows
 from .types import (
     ERROR_BITS,
     RuntimeConfig,
@@ -25,7 +28,7 @@ from .types import (
     culling_mode,
 )
 
-__all__ = ["preloaded_frame", "PreloadedRenderer", "RenderList", "render_preloaded", "view_of", "readback"]
+__all__ = ["preloaded_frame", "preloaded_occlusion_frame", "PreloadedRenderer", "RenderList", "render_preloaded", "view_of", "readback"]
 
 
 @partial(jax.jit, static_argnames=("config", "shape", "culling"), donate_argnames=("work",))
@@ -35,6 +38,18 @@ def preloaded_frame(
     """One preloaded frame: the traversal with every group resident. Pure; `work` is donated.
     `culling` is a `types.CULLING_MODES` entry (the view must then carry its frustum)."""
     return traversal_run(scene, view, work, config, shape, culling=culling)
+
+
+@partial(jax.jit, static_argnames=("config", "shape", "occlusion"), donate_argnames=("work",))
+def preloaded_occlusion_frame(scene: SceneArrays, view: View, work: Workspace, config: RuntimeConfig, shape: SceneShape,
+                              occluders, raster_view, dmap, occlusion: OcclusionStatic):  # fmt: skip
+    """One preloaded frame with occlusion culling ("frustum" boxes and the pyramid
+    `view.hiz`), then its rendered clusters drawn at `raster_view` into the pyramid the next
+    frame tests against. Returns (result, workspace, pyramid, (clusters not drawn, triangles drawn))."""
+    result, work = traversal_run(scene, view, work, config, shape, culling="frustum", occlusion=occlusion.viewport)
+    depth, undrawn, drawn = draw_depth(occluders, scene, work.render_instance, work.render_cluster, result.render_count,
+                                       raster_view, dmap, view.near, occlusion, view.zero)  # fmt: skip
+    return result, work, hiz_pyramid(depth), (undrawn, drawn)
 
 
 def view_of(
@@ -112,7 +127,15 @@ class PreloadedRenderer:
     `culled_error_scale` (the sample's 2). `culling_bounds`: "boxes" (the sample's test of
     each instance's, node's and cluster's box by its 8 projected corners) or "spheres"
     (bounding spheres against the frustum's planes). `run(view)` then needs a view with the
-    frustum (`view_of(camera, culling=renderer.culling)`)."""
+    frustum (`view_of(camera, culling=renderer.culling)`).
+
+    `occlusion=True` (raster box culling only) adds the sample's HiZ occlusion culling:
+    `render` tests against the pyramid of the depth its previous call drew, with the previous
+    call's camera (the sample's single pass: last frame's view-projection and depth), then
+    draws this call's rendered clusters (at most `occlusion_triangles` triangles, whole
+    clusters) into the next pyramid. The first call, and the first after the viewport
+    changes, has an empty pyramid (all far: nothing is hidden; only boxes of at most a pixel
+    are culled). `reset_occlusion()` forgets the last depth."""
 
     def __init__(
         self,
@@ -122,6 +145,8 @@ class PreloadedRenderer:
         ray_tracing: bool = False,
         culled_error_scale: float = 2.0,
         culling_bounds: str = "boxes",
+        occlusion: bool = False,
+        occlusion_triangles: int = 1 << 18,
     ):
         self.scene = scene
         self.config = config or RuntimeConfig()
@@ -131,6 +156,19 @@ class PreloadedRenderer:
         self.shape = scene_shape(scene)
         self.work = make_workspace(self.arrays, self.config)
         self._cluster_offset = geometry_offsets(scene)["cluster"][:-1]
+        self.occlusion = bool(occlusion)
+        if self.occlusion and self.culling != "frustum":
+            raise ValueError("PreloadedRenderer: occlusion=True needs culling=True with the raster path "
+                             f"(ray_tracing=False) and culling_bounds='boxes' (culling mode {self.culling!r})")  # fmt: skip
+        if self.occlusion and (not isinstance(occlusion_triangles, int) or occlusion_triangles < 1):
+            raise ValueError(f"PreloadedRenderer: occlusion_triangles must be a positive int, got {occlusion_triangles!r}")
+        self.occlusion_triangles = occlusion_triangles
+        self.occluders = scene_occluders(scene) if self.occlusion else None
+        self.reset_occlusion()
+
+    def reset_occlusion(self) -> None:
+        """Forget the last depth: the next `render` hides nothing."""
+        self._hiz = self._last_camera = self._occlusion_static = None
 
     def set_transforms(self, transforms) -> None:
         """New instance transforms (I, 3, 4): traced data, so no recompile."""
@@ -152,9 +190,28 @@ class PreloadedRenderer:
         """The view this renderer needs for a camera (with its frustum when culling)."""
         return view_of(camera, pixel_error, culling=self.culling, culled_error_scale=self.culled_error_scale)
 
+    def _render_occluded(self, camera: Camera, pixel_error: float) -> tuple:
+        import jax.numpy as jnp
+
+        occ = OcclusionStatic(camera.width, camera.height, self.occlusion_triangles)
+        if occ != self._occlusion_static:  # a new viewport: a new, empty pyramid (the sample's resize)
+            self._hiz, self._occlusion_static = jnp.zeros(occ.layout.texels, jnp.float32), occ
+        view = view_of(camera, pixel_error, culling=self.culling, cull_camera=self._last_camera or camera)
+        view = dataclasses.replace(view, hiz=self._hiz)
+        result, self.work, self._hiz, (undrawn, drawn) = preloaded_occlusion_frame(
+            self.arrays, view, self.work, self.config, self.shape, self.occluders, jnp.asarray(camera_rows(camera)),
+            jnp.asarray(depth_map(camera)), occ,
+        )  # fmt: skip
+        self._last_camera = camera
+        extra = {"occlusion_undrawn_clusters": int(undrawn), "occlusion_drawn_triangles": int(drawn)}
+        return result, extra
+
     def render(self, camera: Camera, pixel_error: float = 1.0) -> RenderList:
-        result = self.run(self.view(camera, pixel_error))
-        stats = readback(result)
+        if self.occlusion:
+            result, extra = self._render_occluded(camera, pixel_error)
+        else:
+            result, extra = self.run(self.view(camera, pixel_error)), {}
+        stats = {**readback(result), **extra}
         n = min(stats["rendered_clusters"], self.config.max_render_clusters)
         inst = np.asarray(self.work.render_instance)[:n]
         glob = np.asarray(self.work.render_cluster)[:n]
@@ -174,15 +231,22 @@ def render_preloaded(
     ray_tracing: bool = False,
     culled_error_scale: float = 2.0,
     culling_bounds: str = "boxes",
+    occlusion: bool = False,
 ) -> RenderList:
     """Render one camera with everything resident. Device arrays and work lists are cached per
     scene (and settings), so repeated calls neither re-upload nor recompile. `culling`,
-    `ray_tracing`, `culled_error_scale`, `culling_bounds`: as `PreloadedRenderer`."""
+    `ray_tracing`, `culled_error_scale`, `culling_bounds`, `occlusion`: as `PreloadedRenderer`.
+    With `occlusion`, the camera is rendered twice, the second time against the depth of the
+    first (a still camera's second frame), and the second is returned."""
     config = config or RuntimeConfig()
-    key = (config, culling_mode(bool(culling), bool(ray_tracing), culling_bounds))
+    key = (config, culling_mode(bool(culling), bool(ray_tracing), culling_bounds), bool(occlusion))
     per_scene = _renderers.setdefault(scene, {})
     if key not in per_scene:
-        per_scene[key] = PreloadedRenderer(scene, config, culling, ray_tracing, culling_bounds=culling_bounds)
+        per_scene[key] = PreloadedRenderer(scene, config, culling, ray_tracing, culling_bounds=culling_bounds,
+                                           occlusion=occlusion)  # fmt: skip
     renderer = per_scene[key]
     renderer.culled_error_scale = check_culled_error_scale("render_preloaded", culled_error_scale)
+    if occlusion:
+        renderer.reset_occlusion()
+        renderer.render(camera, pixel_error)
     return renderer.render(camera, pixel_error)
