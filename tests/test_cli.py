@@ -233,6 +233,9 @@ def test_replay_checks_the_latency_against_the_task_model_first(tmp_path, capsys
         (["replay", "--pixel-error", "0"], "--pixel-error must be a finite number > 0, got 0.0"),
         (["replay", "--frames", "0"], "--frames must be an integer >= 1, got 0"),
         (["replay", "--latency", "0"], "--latency must be an integer >= 1, got 0"),
+        (["replay", "--occlusion"], "--occlusion needs --culling"),
+        (["sweep", "--occlusion", "--culling", "--culling-bounds", "spheres"], "--occlusion needs --culling"),
+        (["render", "--occlusion", "--culling", "--ray-tracing", "allocator"], "--occlusion needs --culling"),
     ],
 )
 def test_bad_numbers_are_refused_first_naming_the_option(tmp_path, capsys, argv, message):
@@ -492,3 +495,23 @@ def test_replay_bogus_option_shows_the_replay_usage(capsys):
         main(["replay", "--bogus"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "usage: jaxstream replay" in err and "unrecognized arguments: --bogus" in err
+
+
+@pytest.mark.parametrize("command", ["replay", "sweep", "render"])
+def test_occlusion_flag_reaches_the_config(command):
+    """--occlusion (with --culling) switches the sample's occlusion culling on, its depth image
+    at the frames' viewport (--width x --height); off by default."""
+    from jaxstream.cli import common
+    from jaxstream.cli.app import parser
+    from jaxstream.cli.options import validate
+
+    for extra, on in (([], False), (["--culling", "--occlusion"], True)):
+        args = parser().parse_args([command, "--width", "320", "--height", "200", *extra])
+        validate(args, lists=command == "sweep")
+        if command == "sweep":  # lists: the largest of each, as sweep passes them
+            largest = {k: max(getattr(args, k)) for k in ("transfer_mb", "max_loads", "age_threshold")}
+            config = common.streaming_config(args, **largest, geometry_mb=64.0)
+        else:
+            config = common.streaming_config(args)
+        assert config.occlusion is on and config.culling is on
+        assert config.occlusion_viewport == (320, 200)

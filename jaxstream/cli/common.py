@@ -210,6 +210,8 @@ def streaming_config(args: argparse.Namespace, **numbers):
         request_order=args.request_order,
         culling=args.culling,
         culling_bounds=args.culling_bounds,
+        occlusion=args.occlusion,
+        occlusion_viewport=(args.width, args.height),
         runtime=RuntimeConfig(),
         ray_tracing=args.ray_tracing is not None,
         clas_scheme=args.ray_tracing or "allocator",

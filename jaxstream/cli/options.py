@@ -128,6 +128,10 @@ def streaming_options(p: argparse.ArgumentParser, lists: bool = False) -> None:
     g.add_argument("--culling-bounds", choices=("boxes", "spheres"), default="boxes",
                    help="what --culling tests: boxes by their 8 projected corners (the sample's; default) or "
                    "bounding spheres against the frustum's planes")  # fmt: skip
+    g.add_argument("--occlusion", action="store_true",
+                   help="with --culling (boxes, raster): also the sample's HiZ occlusion culling, each frame's depth "
+                   "hiding what lies behind it from the next frame (off by default: it draws a depth image and its "
+                   "pyramid every frame; the sample has it on)")  # fmt: skip
     g.add_argument("--ray-tracing", choices=("allocator", "compaction"),
                    help="also simulate the CLAS memory of ray tracing with this scheme (default: raster only)")  # fmt: skip
     g.add_argument("--clas-mb", type=float, default=2048.0, metavar="MIB",
@@ -246,6 +250,10 @@ def validate(args: argparse.Namespace, lists: bool = False) -> None:
             f"--clas-mb must be a multiple of 4 (one allocator sector, MiB) and at least 128 (the CLAS "
             f"buffer's first size), got {args.clas_mb:g}"
         )
+    if getattr(args, "occlusion", False):
+        if not args.culling or args.culling_bounds != "boxes" or getattr(args, "ray_tracing", None):
+            raise ValueError("--occlusion needs --culling with --culling-bounds boxes and no --ray-tracing (the "
+                             "sample's occlusion test is part of raster box culling)")  # fmt: skip
     if getattr(args, "task_model", None) == "slots" and not 1 <= args.latency <= 3:
         raise ValueError(f"--latency {args.latency}: --task-model slots (the sample's 3 request slots) takes 1 to 3 "
                          "frames; --task-model queue takes any latency")  # fmt: skip

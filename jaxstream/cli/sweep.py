@@ -285,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
             "async_transfer": args.async_transfer,
             "adaptive_error": args.adaptive_error,
             "culling": args.culling,
+            "occlusion": args.occlusion,
             "ray_tracing": args.ray_tracing,
         },
         "timed_replays_per_setting": 0 if args.no_timing or args.ray is not None else args.repeat,
