@@ -43,6 +43,7 @@ SETTINGS = {  # label -> StreamingConfig changes
     "off": {},
     "spheres": {"culling": True, "culling_bounds": "spheres"},
     "boxes": {"culling": True, "culling_bounds": "boxes"},
+    "occlusion": {"culling": True, "occlusion": True},
 }
 MIB = 1 << 20
 
@@ -98,8 +99,8 @@ def measure(scene, cams, changes: dict, repeat: int) -> dict:
     n = len(cams)
     return {
         "rendered_triangles_median": float(np.median(h["rendered_triangles"])),
-        "resident_end_mib": float(h["geometry_bytes"][-1] / MIB),
-        "resident_peak_mib": float(h["geometry_bytes"].max() / MIB),
+        "resident_end_mib": float(h["geometry_used_bytes"][-1] / MIB),
+        "resident_peak_mib": float(h["geometry_used_bytes"].max() / MIB),
         "loads": int(h["loads_served"].sum()),
         "transfer_mib": float(h["transfer_bytes"].sum() / MIB),
         "ms_per_frame": float(np.median(times) / n * 1e3),
@@ -116,6 +117,8 @@ def run(args) -> dict:
         cams = path.cameras(args.frames)
         rows = {}
         for label, changes in SETTINGS.items():
+            if args.settings and label not in args.settings.split(","):
+                continue
             rows[label] = measure(scene, cams, changes, args.repeat)
             r = rows[label]
             print(f"{name} / {label}: {r['rendered_triangles_median']:,.0f} triangles, {r['resident_peak_mib']:.1f} MiB peak, "
@@ -162,8 +165,37 @@ def render(docs: Path):
         "differed by 1.5x between runs); compare them within one table, and the figures of memory and loads, "
         "which are exact, across tables.",
         "",
-        "Not here yet: the sample's HiZ occlusion culling and its two-pass variant (not modelled), so neither "
-        "the pyramid's cost nor a disocclusion's; pictures of what was culled.",
+        "## Occlusion",
+        "",
+        "`StreamingConfig(culling=True, occlusion=True)` adds the sample's single-pass HiZ occlusion culling to "
+        "the box test (the \"occlusion\" rows, in runs made since that setting joined this benchmark). After each frame its rendered "
+        "clusters' triangles are drawn on the device into a depth image of the cameras' viewport "
+        "(`occlusion_viewport`, by default the sample's 1152 x 562; at most `occlusion_triangles`, 2^18 by "
+        "default, whole clusters in render order: the rest are not drawn, which only hides less) and reduced "
+        "to a half-resolution min pyramid; the next frame tests every instance, child node and cluster box "
+        "against it with that frame's view-projection, as the sample does: a hidden node is neither traversed "
+        "nor requested, a hidden cluster not drawn, a box of at most 1 x 1 pixel culled, and a traversed group "
+        "stays resident even when all its clusters are hidden. The first frame's pyramid is empty (all far), so "
+        "it hides nothing. [streaming_model.md](streaming_model.md#culling) states every rule.",
+        "",
+        "It is off by default, while the sample has it on (with culling): it costs a rasterisation of up to "
+        "`occlusion_triangles` triangles and a pyramid every frame, the scene's triangles on the device (36 "
+        "bytes each, in `Model.occluders`) and a pyramid of about a third of the viewport's pixels in the "
+        "state. Measured once on this page's CPU (2 shared cores, jax 0.10.2, code 8e9f469, 30 frames, one "
+        "timed replay each, the demo asset at 1 pixel in the sample's view), against boxes alone: (b) 9.6 "
+        "against 177 ms per frame (18x), rendered triangles 0.90x, loads the same; (c) 30 against 600 ms "
+        "(20x), nothing more culled on its flythrough; a street-level grid of 16 unique copies 6.6 against "
+        "197 ms (30x), rendered triangles 0.70x, loads 0.99x. A GPU rasterises far faster than this CPU; the "
+        "ratio there is not measured yet.",
+        "",
+        "To switch it on: `StreamingConfig(culling=True, occlusion=True, occlusion_viewport=(width, height))` "
+        "(the cameras must have that viewport; raster and `culling_bounds=\"boxes\"` only), on the command "
+        "line `--culling --occlusion` (replay, sweep, render), and for the all-resident cut "
+        "`render_preloaded(scene, camera, culling=True, occlusion=True)` (the camera rendered twice, the "
+        "second time against the first's depth) or `PreloadedRenderer(scene, culling=True, occlusion=True)` "
+        "(each `render` against the previous one's depth and camera).",
+        "",
+        "Not here yet: the sample's two-pass variant, and so a disocclusion's cost; pictures of what was culled.",
     ]
     body = [line for r in runs for line in _section(r)]
     return bp.write_page(docs, "culling", "Culling benchmark", intro, body, bp.sources(runs))
@@ -176,10 +208,15 @@ def main() -> None:
     p.add_argument("--city", type=int, default=144, help="unique copies in the street-level city (default 144)")
     p.add_argument("--docs", default=str(ROOT / "docs"))
     p.add_argument("--report", action="store_true", help="only render docs/culling.md from the JSON files")
+    p.add_argument("--settings", default="", help="comma-separated labels to run (default: all); with a subset "
+                   "nothing is saved, the figures are only printed")  # fmt: skip
     args = p.parse_args()
     if args.frames < 2 or args.repeat < 1 or args.city < 4:
         raise SystemExit("bench_culling: --frames >= 2, --repeat >= 1 and --city >= 4")
     docs = Path(args.docs)
+    if args.settings:
+        run(args)
+        return
     if not args.report:
         bp.save_run(docs, "culling", run(args))
     render(docs)
