@@ -291,3 +291,25 @@ def test_render_preloaded_occlusion(walled):
     assert len(first.for_instance(1)) and not len(second.for_instance(1))
     with pytest.raises(ValueError, match="occlusion=True needs culling=True"):
         PreloadedRenderer(walled, small, culling=True, ray_tracing=True, occlusion=True)
+
+
+@pytest.mark.slow
+def test_sweep_with_occlusion_equals_replay():
+    """A sweep (vmap over settings) with occlusion culling: each setting's stats equal its own
+    replay's bit for bit (the pyramid is per setting state)."""
+    from jaxstream.lod import LodConfig, build_lod
+    from jaxstream.lod import procedural as P
+    from jaxstream.runtime import RuntimeConfig
+
+    scene = js.Scene.grid(build_lod(*P.demo_mesh(2000), LodConfig(cluster_triangles=16, group_clusters=8)), 4, unique=True)
+    lo, hi = scene.bounds()
+    c = (lo + hi) / 2
+    cams = [js.Camera(tuple(c + np.array([0.3 * f, 1.0, 5.0])), tuple(c), width=64, height=40) for f in range(6)]
+    cfg = js.StreamingConfig(max_groups=512, max_clusters=1 << 13, culling=True, occlusion=True, occlusion_viewport=(64, 40),
+                             occlusion_triangles=4096, runtime=RuntimeConfig(max_traversal_items=1 << 11, max_render_clusters=1 << 11))  # fmt: skip
+    rows = js.sweep(scene, [dict(age_threshold=2), dict(age_threshold=8, pixel_error=0.5)], cams, cfg)
+    for r, (age, px) in zip(rows, ((2, 1.0), (8, 0.5))):
+        h = js.replay(scene, cfg.replace(age_threshold=age), cams, pixel_error=px)
+        assert h["occlusion_drawn_triangles"].max() > 0
+        for k in h:
+            assert np.array_equal(np.asarray(r[k]), np.asarray(h[k])), k
