@@ -653,8 +653,10 @@ def test_check_names_each_corrupted_field(run):
     bad_carries = corruptions(st, _copy(good), t)
     _assert_exact(st, good, last, bad_carries, bits_fn, raw)
     named = set().union(*(w for w, _, _ in bad_carries.values()))
-    # The others: below (MORE's parts, "budgets"), test_clas.py ("clas"'s rules), test_policies.py ("coarse_to_fine").
-    assert named | {"apply_frames", "transients", "host_clas", "clas", "budgets", "coarse_to_fine"} == set(INVARIANTS)
+    # The others: below (MORE's parts, "budgets"), test_clas.py ("clas"'s rules), test_policies.py ("coarse_to_fine"),
+    # test_the_occlusion_pyramid_is_checked ("hiz").
+    others = {"apply_frames", "transients", "host_clas", "clas", "budgets", "coarse_to_fine", "hiz"}
+    assert named | others == set(INVARIANTS)
 
 
 @pytest.fixture(scope="module")
@@ -713,7 +715,10 @@ COVERAGE_CONFIGS = {
                                                             storage_model="sum", cluster_ids="count", load_order="error",
                                                             unload_order="finest", **RT_SMALL),
     "prefetch, culling": CONFIG.replace(load_order="prefetch", culling=True, unload_order="oldest"),
+    "occlusion": CONFIG.replace(culling=True, occlusion=True, occlusion_viewport=(96, 48)),
 }  # fmt: skip
+# The occlusion pyramid's leaf is walked by its own run (test_the_occlusion_pyramid_is_checked).
+OCCLUSION_LEAVES = {"hiz"}
 # A mutation other than the default (element 0 set to 2^30; a bool flipped; a float NaN),
 # where the default is a value the field may hold.
 MUTATIONS = {
@@ -790,7 +795,37 @@ def test_each_covered_leaf_fires_its_invariant(run, run_more):
     for path in EARLY:
         bad = _replace_leaf(init, path, mutate(path, _leaf(init, path)))
         assert COVERAGE[path] in broken_names(st, bad, None), path
-    assert set(_leaves(run[1])) | set(_leaves(run_more[1])) == set(COVERAGE)
+    assert set(_leaves(run[1])) | set(_leaves(run_more[1])) == set(COVERAGE) - OCCLUSION_LEAVES
+
+
+@pytest.mark.parametrize("name", list(COVERAGE_CONFIGS))
+def test_a_fresh_streamer_passes_check(name):
+    """Before its first frame a Streamer's state holds every invariant (the task slots'
+    last_read of -1 at frame 0 once broke it), under every configuration of the walk."""
+    js.Streamer(make_scene(), COVERAGE_CONFIGS[name]).check()
+
+
+def test_the_occlusion_pyramid_is_checked():
+    """With occlusion culling, 16 frames stepped with check(); the pyramid (`hiz`) mutated
+    alone fires its invariant (a NaN, a level that is not the min of the one below, depths
+    before the first frame), and nothing else does."""
+    cfg = COVERAGE_CONFIGS["occlusion"]
+    sc = make_scene()
+    st = js.Streamer(sc, cfg)
+    for cam in moving(width=96, height=48):
+        st.step(cam)
+        st.check()
+    good, last = jax.device_get(st.carry), st.last_stats
+    assert good.hiz.any() and broken_names(st, good, last) == set()
+    _assert_each_leaf_fires(st, good, last, skip=set(_leaves(good)) - OCCLUSION_LEAVES)
+    raised = good.hiz.copy()
+    raised[48 * 24 + 3] += 0.25  # a texel of level 1 (level 0 is 48 x 24) no longer the min of its four
+    assert broken_names(st, dataclasses.replace(good, hiz=raised), last) == {"hiz"}
+    fresh = js.Streamer(sc, cfg)
+    init = jax.device_get(fresh.carry)
+    assert not init.hiz.any() and broken_names(fresh, init, None) == set()
+    early = dataclasses.replace(init, hiz=np.full_like(init.hiz, 0.5))  # a consistent pyramid, but before frame 0
+    assert broken_names(fresh, early, None) == {"hiz"}
 
 
 @pytest.mark.slow

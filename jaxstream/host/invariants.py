@@ -109,6 +109,8 @@ INVARIANTS = {
     "cluster_ranges": "cluster ids: in-table ranges and free runs tile the id space",
     "budgets": "the frame served, transferred and stored within its budgets",
     "coarse_to_fine": "load_order coarse_to_fine: every group an applied task loads has all its DAG parents resident",
+    "hiz": "occlusion: the pyramid holds every texel of its layout, finite depths >= 0, all 0 (the far plane) before "
+           "the first frame, and each level above the first the edge-clamped 2x2 min of the level below",
 }  # fmt: skip
 
 # The invariants `invariant_bits` checks on the device, one bit each.
@@ -170,6 +172,7 @@ COVERAGE = {
     "host.ranges.a_first": "cluster_ranges",
     **{f"host.slots.{k}": "task_slots" for k in ("q_end", "link_end", "applied", "done", "applied_at", "req_due",
                                                  "last_read", "done_units")},
+    "hiz": "hiz",
 }  # fmt: skip
 
 
@@ -257,6 +260,7 @@ class _Context:
     r_in: np.ndarray  # their resident ids
     queued: np.ndarray  # queued task rows, oldest first
     tick: int  # the host clock's ticks per frame
+    hiz: "np.ndarray | None" = None  # the occlusion pyramid (occlusion culling only)
 
     @classmethod
     def of(cls, scene, carry, tables, static, budgets) -> "_Context":
@@ -271,7 +275,8 @@ class _Context:
                    max_children=int(max(a.node_child_count.max() for a in scene.assets)), persistent=persistent,
                    frame=int(s.frame), addr=s.address.astype(np.int64), rg=s.resident_group.astype(np.int64),
                    n=int(s.active_count), rid=rid, g_in=g_in, r_in=rid[np.clip(g_in, 0, None)],
-                   queued=_queued(h, static), tick=tick)  # fmt: skip
+                   queued=_queued(h, static), tick=tick,
+                   hiz=None if getattr(carry, "hiz", None) is None else np.asarray(jax.device_get(carry.hiz)))  # fmt: skip
 
 
 def _check_device(c: _Context, need, last) -> None:
@@ -338,6 +343,46 @@ def _check_traversal(c: _Context, need, last) -> None:
             want[np.clip(w.render_cluster[:k], 0, c.C - 1)] = True
             ok = np.array_equal(want, rendered)
         need(ok, "transients", f"the transients ({frames} frames seen) are not the last frames' render lists")
+    occ = getattr(c.static, "occlusion", None)
+    if occ is not None or c.hiz is not None:
+        problem = _hiz_problem(c.hiz, occ, c.frame)
+        need(problem is None, "hiz", f"the occlusion pyramid: {problem}")
+
+
+def _hiz_problem(hiz, occ, frame: int) -> str | None:
+    """What is wrong with an occlusion pyramid (None: nothing), by its layout's level sizes:
+    level 0 is w0 x h0 = the viewport halved (at least 1), each next level halves with the
+    odd texel kept, the levels stored one after the other, row by row."""
+    if occ is None or hiz is None:
+        return "the pyramid and the occlusion setting disagree (one without the other)"
+    sizes, (w, h) = [], (max(1, occ.width // 2), max(1, occ.height // 2))
+    side = 1
+    while side < max(occ.width, occ.height) // 2:
+        side *= 2
+    for _ in range(side.bit_length()):
+        sizes.append((w, h))
+        w, h = (w + 1) // 2, (h + 1) // 2
+    if hiz.shape != (sum(a * b for a, b in sizes),) or hiz.dtype != np.float32:
+        return f"shape {hiz.shape} {hiz.dtype}, not ({sum(a * b for a, b in sizes)},) float32"
+    if not np.all(np.isfinite(hiz)) or hiz.min(initial=0.0) < 0:
+        return "a depth that is not finite or < 0"
+    if frame == 0 and hiz.any():
+        return "depths before the first frame (it must start empty: all 0)"
+    at, below = 0, None
+    for k, (lw, lh) in enumerate(sizes):
+        level = hiz[at : at + lw * lh].reshape(lh, lw)
+        at += lw * lh
+        if below is not None:
+            bh, bw = below.shape
+            ys, xs = np.arange(lh), np.arange(lw)
+            want = np.full((lh, lw), np.inf, np.float32)
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    want = np.minimum(want, below[np.minimum(2 * ys + dy, bh - 1)][:, np.minimum(2 * xs + dx, bw - 1)])
+            if not np.array_equal(level, want):
+                return f"level {k} is not the 2x2 min of level {k - 1}"
+        below = level
+    return None
 
 
 def _check_host_ids(c: _Context, need, last) -> None:
@@ -399,7 +444,7 @@ def _check_tasks(c: _Context, need, last) -> None:
         ok = ok and _in(sl.done_units, 0, int(t.group_units[~persistent].sum()) + 1)  # a task's unloads' units
         link = int(sl.link_end)
         ok = ok and _in(sl.q_end, 0, link + 1) and link == (int(sl.q_end[queued[-1]]) if queued.size else 0)
-        ok = ok and _in(sl.req_due, 0, Lt + 1) and -1 <= int(sl.last_read) <= f - 2
+        ok = ok and _in(sl.req_due, 0, Lt + 1) and -1 <= int(sl.last_read) <= max(f - 2, -1)  # -1: none read yet
         need(ok, "task_slots", "the slots or their clock: more tasks than slots, a free slot holding storage or "
              "time, an applied one's completion or frame, a transfer end, a request's due or last_read out of range")  # fmt: skip
     else:
@@ -800,7 +845,7 @@ def invariant_bits(carry, tables, static, budgets, stats, arrays=None, shape=Non
                               | _out(sl.applied_at, 0, jnp.maximum(frame, 1))
                               | _out(sl.done_units, 0, jnp.sum(jnp.where(persistent, 0, tables.group_units)) + 1)
                               | jnp.any((sl.q_end < 0) | (sl.q_end > sl.link_end)) | (sl.link_end != link_want)
-                              | _out(sl.req_due, 0, L * tick + 1) | (sl.last_read < -1) | (sl.last_read > frame - 2))  # fmt: skip
+                              | _out(sl.req_due, 0, L * tick + 1) | (sl.last_read < -1) | (sl.last_read > jnp.maximum(frame - 2, -1)))  # fmt: skip
     else:
         af = h.q_apply_frame
         qa = af[qk]
