@@ -32,8 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
-import jax  # noqa: E402
-
 import bench_scenes as S  # noqa: E402
 import benchpage as bp  # noqa: E402  (the page writer every benchmark shares)
 import jaxstream as js  # noqa: E402
@@ -110,6 +108,96 @@ def measure(scene, cams, changes: dict, repeat: int) -> dict:
     }
 
 
+HOLE_PACES = (24, 60)  # frames over the street path: a fast walk (and its turn), and one 2.5x slower
+KEPT, HIDDEN, OUTSIDE, HOLE = (170, 176, 188), (230, 60, 50), (70, 120, 230), (250, 40, 200)
+
+
+def _keys(render_list, stride: int) -> np.ndarray:
+    return np.asarray(render_list.instance_ids, np.int64) * stride + np.asarray(render_list.cluster_ids, np.int64)
+
+
+def _recolour(picture, colours: np.ndarray) -> np.ndarray:
+    """A picture drawn in the "residency" mode (every cluster resident, so one grey, shaded)
+    with each render-list entry's colour `colours[item]` instead, keeping the shading."""
+    from jaxstream.render import BACKGROUND, RESIDENCY_COLOURS
+
+    shade = picture.image.astype(np.float32).mean(axis=-1) / np.mean(RESIDENCY_COLOURS["resident"])
+    out = np.empty(picture.image.shape, np.float32)
+    out[:] = BACKGROUND
+    hit = picture.item >= 0
+    out[hit] = colours[picture.item[hit]] * shade[hit, None]
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def disocclusion(scene, path, pictures: Path | None) -> dict:
+    """The single pass's holes on the all-resident cut (no streaming): per frame of the street
+    path, the pixels that frustum culling with the frame's own view draws from clusters the
+    occlusion pass (the previous frame's depth and view) dropped; at each pace of
+    `HOLE_PACES`. With `pictures`, two PNGs there: a bird's-eye view of one street camera's
+    cut coloured by what culling did to each cluster, and the worst frame of the fast walk
+    with its holes marked."""
+    from jaxstream.render import draw_legend, render_picture, save_png
+    from jaxstream.runtime.frame import PreloadedRenderer, render_preloaded
+
+    stride = int(max(a.num_clusters for a in scene.assets)) + 1
+    out = {}
+    worst = None
+    for n in HOLE_PACES:
+        cams = path.cameras(n)
+        occluded = PreloadedRenderer(scene, culling=True, occlusion=True)
+        holes, dropped = [], []
+        for f, cam in enumerate(cams):
+            got = occluded.render(cam)
+            want = render_preloaded(scene, cam, culling=True)
+            missing = ~np.isin(_keys(want, stride), _keys(got, stride))
+            # counted at half the pane's resolution (a quarter of the rasterising), as a fraction of it
+            pic = render_picture(scene, cam, want, mode="residency", legend=False, width=cam.width // 2,
+                                 height=cam.height // 2)  # fmt: skip
+            hole = (pic.item >= 0) & (missing[np.maximum(pic.item, 0)] if missing.size else False)
+            holes.append(float(hole.mean()))
+            dropped.append(int(missing.sum()))
+            if n == HOLE_PACES[0] and (worst is None or holes[-1] > worst[0]):
+                worst = (holes[-1], f, cam, want, missing)
+        h = np.array(holes)
+        out[str(n)] = {"frames": n, "frames_with_holes": int(np.sum(h > 0)), "hole_fraction_median": float(np.median(h)),
+                       "hole_fraction_max": float(h.max()), "worst_frame": int(np.argmax(h)),
+                       "dropped_clusters_median": float(np.median(dropped)), "hole_fraction_per_frame": holes}  # fmt: skip
+    if pictures is not None and worst is not None:
+        pictures.mkdir(parents=True, exist_ok=True)
+        _, f, cam, want, missing = worst
+        pic = render_picture(scene, cam, want, mode="residency", legend=False)
+        hole = (pic.item >= 0) & (missing[np.maximum(pic.item, 0)] if missing.size else False)
+        image = _recolour(pic, np.full((missing.size, 3), KEPT, np.float32))
+        image[hole] = HOLE
+        image = draw_legend(image, [f"frame {f} of {HOLE_PACES[0]} along the street, one pass of occlusion",
+                                    f"holes: {hole.mean():.1%} of the picture"],
+                            [("drawn", KEPT), ("hole: hidden last frame, in view now", HOLE)])  # fmt: skip
+        save_png(pictures / "culling_holes.png", image)
+        # What culling does to one street camera's cut, seen from above.
+        cam = path.cameras(HOLE_PACES[1])[HOLE_PACES[1] // 3]
+        every = render_preloaded(scene, cam)  # no culling: the whole cut
+        framed = render_preloaded(scene, cam, culling=True)
+        kept = render_preloaded(scene, cam, culling=True, occlusion=True)  # a still camera's second frame
+        keys = _keys(every, stride)
+        colours = np.full((keys.size, 3), OUTSIDE, np.float32)
+        colours[np.isin(keys, _keys(framed, stride))] = HIDDEN
+        colours[np.isin(keys, _keys(kept, stride))] = KEPT
+        lo, hi = scene.bounds()
+        eye = np.asarray(cam.position, np.float64)
+        size = float(np.max(hi - lo))
+        above = cam.replace(eye=tuple(eye + np.array([0.0, 0.9 * size, -0.35 * size])),
+                            target=tuple(eye + 0.25 * (np.asarray(cam.target, np.float64) - eye)), far=float("inf"))
+        pic = render_picture(scene, above, every, mode="residency", legend=False)
+        counts = {name: int(np.sum(np.all(colours == np.array(c, np.float32), axis=1))) for name, c in
+                  (("drawn", KEPT), ("hidden (occlusion)", HIDDEN), ("outside the view", OUTSIDE))}  # fmt: skip
+        image = draw_legend(_recolour(pic, colours), ["one street camera's cut, seen from above",
+                                                      f"{keys.size:,} clusters at 1 px without culling"],
+                            [(f"{k}: {v:,} clusters", c) for (k, v), c in zip(counts.items(), (KEPT, HIDDEN, OUTSIDE))])
+        save_png(pictures / "culling_above.png", image)
+        out["above"] = counts
+    return out
+
+
 def run(args) -> dict:
     big = S.demo()
     data = {"info": {**bp.machine(), "frames": args.frames, "repeat": args.repeat, "city": args.city}, "scenes": []}
@@ -125,6 +213,13 @@ def run(args) -> dict:
                   f"{r['loads']} loads, {r['ms_per_frame']:.2f} ms/frame", flush=True)  # fmt: skip
         data["scenes"].append({"name": name, "instances": scene.num_instances, "geometries": scene.num_geometries,
                                "settings": rows})  # fmt: skip
+    if not args.settings:  # the city's street: the single pass's holes, and the pictures
+        scene = city(big, args.city)
+        path, name = street_path(scene), f"city: {args.city} unique copies, street level"
+        t = time.perf_counter()
+        pictures = Path(args.docs) / "images" if args.pictures else None
+        data["disocclusion"] = {"scene": name, **disocclusion(scene, path, pictures)}
+        print(f"disocclusion: {time.perf_counter() - t:.1f} s", flush=True)
     return data
 
 
@@ -147,8 +242,58 @@ def _section(r: dict) -> list[str]:
     return out
 
 
+def _occlusion_lines(runs) -> list[str]:
+    """Per run and scene: boxes + occlusion against boxes alone, from the tables' figures."""
+    out = []
+    for r in runs:
+        for sc in r["scenes"]:
+            x, b = sc["settings"].get("occlusion"), sc["settings"].get("boxes")
+            if x is None or b is None:
+                continue
+            q = lambda k: x[k] / b[k] if b[k] else float("nan")  # noqa: E731
+            out.append(f"- {r['info']['backend'].upper()}, {sc['name']}: {b['ms_per_frame']:.1f} against "
+                       f"{x['ms_per_frame']:.1f} ms per frame ({q('ms_per_frame'):.1f}x); rendered triangles "
+                       f"{q('rendered_triangles_median'):.2f}x, peak resident memory {q('resident_peak_mib'):.2f}x, "
+                       f"loads {q('loads'):.2f}x, transfer {q('transfer_mib'):.2f}x.")  # fmt: skip
+    return out or ["- (no run on this page has the occlusion setting yet)"]
+
+
+def _disocclusion_lines(runs) -> list[str]:
+    """The single pass's holes on the street path, from each run that measured them."""
+    out = []
+    for r in runs:
+        d = r.get("disocclusion")
+        if not d:
+            continue
+        if not out:
+            out += ["### What one pass misses: holes after a fast walk", "",
+                    "The single pass tests a frame against the previous frame's depth and view, so what that "
+                    "depth hid and this frame reveals (round a corner, past a nearer copy) is culled for a "
+                    "frame: a hole. Measured on the all-resident cut (no streaming) along the city's street "
+                    "path, walked in few frames (fast, and its turn at the crossing) and in more: per frame, "
+                    "the share of the picture that frustum culling with the frame's own view draws from "
+                    "clusters the occlusion pass dropped (counted at half the pane's resolution).", ""]  # fmt: skip
+        rows = [[f"{k} frames", f"{v['frames_with_holes']} of {v['frames']}", f"{v['hole_fraction_median']:.2%}",
+                 f"{v['hole_fraction_max']:.2%} (frame {v['worst_frame']})", f"{v['dropped_clusters_median']:,.0f}"]
+                for k, v in d.items() if isinstance(v, dict) and "frames" in v]  # fmt: skip
+        out += [f"{r['info']['backend'].upper()} run, {d['scene']}:", ""]
+        out += bp.md_table(["the walk in", "frames with holes", "hole (median)", "hole (worst)",
+                            "clusters dropped per frame (median)"], rows, right={1, 2, 3, 4})  # fmt: skip
+        out.append("")
+        if "above" in d:
+            a = d["above"]
+            out += [f"One street camera's cut from above: {a['drawn']:,} clusters drawn, {a['hidden (occlusion)']:,} "
+                    f"hidden by occlusion, {a['outside the view']:,} outside the view (frustum). "
+                    "![one street camera's cut seen from above, coloured by what culling did to each cluster]"
+                    "(images/culling_above.png)", "",
+                    "The worst frame of the fast walk, its holes marked: "
+                    "![the worst frame of the fast walk with its holes](images/culling_holes.png)", ""]  # fmt: skip
+    return out
+
+
 def render(docs: Path):
     runs = bp.load_runs(docs, "culling")
+    OCCLUSION_LINES, DISOCCLUSION_LINES = _occlusion_lines(runs), _disocclusion_lines(runs)  # noqa: N806
     intro = [
         "Written by `scripts/bench_culling.py` (`--report` re-renders it from the `docs/culling_*.json` present). "
         "Frustum culling while streaming, side by side in one run: off, bounding spheres against the frustum's "
@@ -181,12 +326,9 @@ def render(docs: Path):
         "It is off by default, while the sample has it on (with culling): it costs a rasterisation of up to "
         "`occlusion_triangles` triangles and a pyramid every frame, the scene's triangles on the device (36 "
         "bytes each, in `Model.occluders`) and a pyramid of about a third of the viewport's pixels in the "
-        "state. Measured once on this page's CPU (2 shared cores, jax 0.10.2, code 8e9f469, 30 frames, one "
-        "timed replay each, the demo asset at 1 pixel in the sample's view), against boxes alone: (b) 9.6 "
-        "against 177 ms per frame (18x), rendered triangles 0.90x, loads the same; (c) 30 against 600 ms "
-        "(20x), nothing more culled on its flythrough; a street-level grid of 16 unique copies 6.6 against "
-        "197 ms (30x), rendered triangles 0.70x, loads 0.99x. A GPU rasterises far faster than this CPU; the "
-        "ratio there is not measured yet.",
+        "state. What it saves and costs, against boxes alone, in each run below:",
+        "",
+        *OCCLUSION_LINES,
         "",
         "To switch it on: `StreamingConfig(culling=True, occlusion=True, occlusion_viewport=(width, height))` "
         "(the cameras must have that viewport; raster and `culling_bounds=\"boxes\"` only), on the command "
@@ -195,7 +337,10 @@ def render(docs: Path):
         "second time against the first's depth) or `PreloadedRenderer(scene, culling=True, occlusion=True)` "
         "(each `render` against the previous one's depth and camera).",
         "",
-        "Not here yet: the sample's two-pass variant, and so a disocclusion's cost; pictures of what was culled.",
+        *DISOCCLUSION_LINES,
+        "",
+        "Not here yet: the sample's two-pass variant (its second pass re-tests against this frame's depth, "
+        "which fills these holes).",
     ]
     body = [line for r in runs for line in _section(r)]
     return bp.write_page(docs, "culling", "Culling benchmark", intro, body, bp.sources(runs))
@@ -208,6 +353,8 @@ def main() -> None:
     p.add_argument("--city", type=int, default=144, help="unique copies in the street-level city (default 144)")
     p.add_argument("--docs", default=str(ROOT / "docs"))
     p.add_argument("--report", action="store_true", help="only render docs/culling.md from the JSON files")
+    p.add_argument("--no-pictures", dest="pictures", action="store_false",
+                   help="do not draw docs/images/culling_holes.png and culling_above.png")
     p.add_argument("--settings", default="", help="comma-separated labels to run (default: all); with a subset "
                    "nothing is saved, the figures are only printed")  # fmt: skip
     args = p.parse_args()
