@@ -145,18 +145,26 @@ def baseline(ref: str, scene_name: str, frames: int, repeat: int) -> dict | None
 
 
 def child_raster(args) -> None:
-    """Run by `baseline` with PYTHONPATH at the old checkout: its raster replay, timed (the old
-    tree's private replay: it predates `jaxstream.host.setup`)."""
-    from jaxstream.host import setup
+    """Run by `baseline` with PYTHONPATH at the old checkout: its raster replay, timed. The old
+    tree predates `jaxstream.host.setup`, so this drives its private replay as that tree had it."""
+    from jaxstream.host import streamer as St
+    from jaxstream.runtime import scene_arrays, scene_shape
 
     b = next(b for b in scenes(S.demo(build=False), quick=False) if b.name == args.child_raster)
     scene, cams = b.scene, b.path.cameras(args.frames)
-    replay = setup(scene, StreamingConfig(runtime=RuntimeConfig())).compile_replay(cams)
-    compile_s = replay.compile_seconds
+    cfg = StreamingConfig(runtime=RuntimeConfig())
+    static = cfg.static(scene_tables(scene, to_device=False))
+    arrays, tables, shape = scene_arrays(scene), scene_tables(scene), scene_shape(scene)
+    carry = St.initial_carry(arrays, tables, static)
+    inputs = St.frame_inputs(cams)
+    budgets = cfg.budgets()
+    t = time.perf_counter()
+    fn = St._replay.lower(arrays, tables, carry, inputs, budgets, static, shape).compile()
+    compile_s = time.perf_counter() - t
     runs = []
     for _ in range(args.repeat):
         t = time.perf_counter()
-        jax.block_until_ready(replay.raw())
+        jax.block_until_ready(fn(arrays, tables, carry, inputs, budgets))
         runs.append(time.perf_counter() - t)
     print("CHILD " + json.dumps({"compile_s": compile_s, "run_s": float(np.median(runs)), "runs": runs}), flush=True)
 
