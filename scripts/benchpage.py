@@ -32,14 +32,15 @@ ROOT = Path(__file__).resolve().parents[1]
 # ----------------------------------------------------------------------------- the run
 
 
-def code_version() -> str:
+def code_version(root: Path = ROOT) -> str:
     """The git commit measured (JAXSTREAM_COMMIT where the checkout has no .git, as on a
-    device machine), with '+' when the tree had uncommitted changes."""
+    device machine), with '+' when the tree had uncommitted changes outside docs/ (what the
+    benchmarks write there, a run's own JSON among it, is not the code measured)."""
     if os.environ.get("JAXSTREAM_COMMIT"):
         return os.environ["JAXSTREAM_COMMIT"]
     try:
-        head = _git(ROOT, "rev-parse", "--short", "HEAD", check=True).stdout.strip()
-        dirty = _git(ROOT, "status", "--porcelain", "--untracked-files=no").stdout.strip()
+        head = _git(root, "rev-parse", "--short", "HEAD", check=True).stdout.strip()
+        dirty = _git(root, "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs").stdout.strip()
         return head + ("+" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

@@ -49,6 +49,18 @@ def _run(code, note="", metric="sample (agg 4.1)", what="CPU run"):
     return bp.Source(what, code, note, metric)
 
 
+def test_code_version_marks_changed_code_but_not_the_pages(repo, monkeypatch):
+    monkeypatch.delenv("JAXSTREAM_COMMIT", raising=False)
+    page, code = repo.path / "docs" / "page.md", repo.path / "jaxstream" / "x.py"
+    try:
+        page.write_text("a run's own output")
+        assert bp.code_version(repo.path) == repo.d  # a benchmark writing its page changes no code
+        code.write_text("changed")
+        assert bp.code_version(repo.path) == repo.d + "+"
+    finally:
+        _git(repo.path, "checkout", "-q", "--", ".")
+
+
 def test_state_text():
     assert bp.state_text("abc1234", "not-in-history") == "code abc1234 is not in this repository's history"
     assert bp.state_text(None, "unrecorded") == "no code was recorded"
