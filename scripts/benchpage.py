@@ -46,6 +46,23 @@ def code_version(root: Path = ROOT) -> str:
         return "unknown"
 
 
+def full_commit(root: Path = ROOT) -> str:
+    """The full commit measured (`git rev-parse HEAD`; JAXSTREAM_COMMIT where the checkout has
+    no .git), "unknown" where neither is there."""
+    if os.environ.get("JAXSTREAM_COMMIT"):
+        return os.environ["JAXSTREAM_COMMIT"]
+    try:
+        return _git(root, "rev-parse", "HEAD", check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def run_record() -> dict:
+    """What a long run records of itself: `code` (`code_version`), `commit` (`full_commit`) and
+    `machine` (`machine()` and the process's nice value)."""
+    return dict(code=code_version(), commit=full_commit(), machine={**machine(), "nice": os.nice(0)})
+
+
 def cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

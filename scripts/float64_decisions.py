@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -51,19 +50,6 @@ def rule64(sphere, error, eye, transform, scale, threshold, near):
     lhs = np.minimum(error * scale, np.float64(np.finfo(np.float32).max))
     rhs = threshold * dist
     return lhs >= rhs, lhs, rhs
-
-
-def _commit() -> str:
-    """The full commit (`git rev-parse HEAD`; JAXSTREAM_COMMIT where the checkout has no .git)."""
-    import subprocess
-
-    if os.environ.get("JAXSTREAM_COMMIT"):
-        return os.environ["JAXSTREAM_COMMIT"]
-    try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def describe(rows: list) -> str:
@@ -191,7 +177,7 @@ def measure() -> None:
         description=f"{CAMERAS} random cameras x 3 instances x {int(finite.sum())} node and group metrics with "
                     "finite errors; distances 1.5 to 300 object sizes, pixel errors 0.5, 1, 2; margins relative "
                     "to the threshold side, in float64",
-        code=bp.code_version(), commit=_commit(), machine={**bp.machine(), "nice": os.nice(0)},
+        **bp.run_record(),
         tests_per_setting=rows[0]["tests"], rows=rows, reading=reading), indent=1) + "\n")  # fmt: skip
     print(f"wrote {OUT}")
 

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -224,8 +223,8 @@ def soak(target_frames: int, seconds: float, out: Path | None, fresh: bool = Fal
     if record is None:
         record = dict(frames=0, stepped_frames=0, cases=0, violations=[], seconds=0.0, runs=[],
                       frames_per_case=frames_per_case, by_effects={}, next_case=0, **configs)  # fmt: skip
-    run = dict(code=bp.code_version(), commit=_commit(), machine={**bp.machine(), "nice": os.nice(0)},
-               started=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), frames=0, seconds=0.0)  # fmt: skip
+    run = dict(**bp.run_record(), started=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), frames=0,
+               seconds=0.0)  # fmt: skip
     record["runs"].append(run)
     t0 = time.perf_counter()
     index = record["next_case"]
@@ -257,19 +256,6 @@ def soak(target_frames: int, seconds: float, out: Path | None, fresh: bool = Fal
             f"{time.perf_counter() - c0:6.2f} s  frames {record['frames']:6d}  "
             f"{'VIOLATION: ' + problems[0][:200] if problems else 'ok'}")  # fmt: skip
     return record
-
-
-def _commit() -> str:
-    """The full commit (`git rev-parse HEAD`; JAXSTREAM_COMMIT where the checkout has no .git)."""
-    import subprocess
-
-    if os.environ.get("JAXSTREAM_COMMIT"):
-        return os.environ["JAXSTREAM_COMMIT"]
-    try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def main(argv=None) -> int:

@@ -160,3 +160,11 @@ def test_load_runs_reads_info_kept_under_machine(tmp_path):
     (tmp_path / "x_cpu.json").write_text('{"info": {"backend": "cpu", "code": "def"}}')
     runs = bp.load_runs(tmp_path, "x")
     assert [r["info"]["code"] for r in runs] == ["def", "abc"]  # CPU first
+
+
+def test_run_record_names_the_full_commit_and_the_machine(repo, monkeypatch):
+    monkeypatch.delenv("JAXSTREAM_COMMIT", raising=False)
+    assert bp.full_commit(repo.path) == _git(repo.path, "rev-parse", "HEAD")
+    monkeypatch.setenv("JAXSTREAM_COMMIT", "abc1234")  # a device machine: no .git
+    record = bp.run_record()
+    assert record["code"] == record["commit"] == "abc1234" and "nice" in record["machine"]
