@@ -350,20 +350,17 @@ def _check_traversal(c: _Context, need, last) -> None:
 
 
 def _hiz_problem(hiz, occ, frame: int) -> str | None:
-    """What is wrong with an occlusion pyramid (None: nothing), by its layout's level sizes:
-    level 0 is w0 x h0 = the viewport halved (at least 1), each next level halves with the
-    odd texel kept, the levels stored one after the other, row by row."""
+    """What is wrong with an occlusion pyramid (None: nothing): its size is its layout's
+    (`runtime.occlusion.HizLayout`: level sizes, stored one after the other, row by row), and
+    each level is checked against the one below it here, by index arithmetic."""
+    from ..runtime.occlusion import HizLayout
+
     if occ is None or hiz is None:
         return "the pyramid and the occlusion setting disagree (one without the other)"
-    sizes, (w, h) = [], (max(1, occ.width // 2), max(1, occ.height // 2))
-    side = 1
-    while side < max(occ.width, occ.height) // 2:
-        side *= 2
-    for _ in range(side.bit_length()):
-        sizes.append((w, h))
-        w, h = (w + 1) // 2, (h + 1) // 2
-    if hiz.shape != (sum(a * b for a, b in sizes),) or hiz.dtype != np.float32:
-        return f"shape {hiz.shape} {hiz.dtype}, not ({sum(a * b for a, b in sizes)},) float32"
+    layout = HizLayout(occ.width, occ.height)
+    sizes, texels = layout.sizes, layout.texels
+    if hiz.shape != (texels,) or hiz.dtype != np.float32:
+        return f"shape {hiz.shape} {hiz.dtype}, not ({texels},) float32"
     if not np.all(np.isfinite(hiz)) or hiz.min(initial=0.0) < 0:
         return "a depth that is not finite or < 0"
     if frame == 0 and hiz.any():
