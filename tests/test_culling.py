@@ -335,7 +335,7 @@ def test_requests_stay_in_view(grid):
     groups = np.array(sorted(requested))
     geometry = arrays.group_link[groups, 2]
     inst = np.array([int(np.flatnonzero(grid.instance_geometry == g)[0]) for g in geometry])
-    xf, sc = arrays.instance_transform[inst], arrays.instance_scale[inst]
+    xf = arrays.instance_transform[inst]
     leaf = np.full(arrays.group_link.shape[0], -1)
     is_leaf = arrays.node_link[:, 2] >= 0
     leaf[arrays.node_link[is_leaf, 2]] = np.flatnonzero(is_leaf)

@@ -577,7 +577,7 @@ def more_corruptions(st, c, t):
     tail = (head + qs - 1) % Q
     spare = (head + qs) % Q  # a row not queued
     ff = h.free_frame
-    hc, cl = h.clas, s.clas
+    hc = h.clas
     dead = int(np.flatnonzero(hc.applied_frame < 0)[0]) if np.any(hc.applied_frame < 0) else None
     live = int(np.flatnonzero(hc.applied_frame >= 0)[0]) if np.any(hc.applied_frame >= 0) else None
     tr = s.transient
