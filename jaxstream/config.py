@@ -227,7 +227,7 @@ class StreamingConfig:
             prefetch_frames=self.prefetch_frames if self.load_order == "prefetch" else 0,
             unload_order=self.unload_order,
             transients=self.transients,
-            occlusion=OcclusionStatic(*self.occlusion_viewport, self.occlusion_triangles) if self.occlusion else None,
+            occlusion=OcclusionStatic(*self.occlusion_viewport, self.occlusion_triangles, self.two_pass) if self.occlusion else None,
         )
 
     def budgets(self, **changes) -> StreamingBudgets:

@@ -236,6 +236,7 @@ def test_replay_checks_the_latency_against_the_task_model_first(tmp_path, capsys
         (["replay", "--occlusion"], "--occlusion needs --culling"),
         (["sweep", "--occlusion", "--culling", "--culling-bounds", "spheres"], "--occlusion needs --culling"),
         (["render", "--occlusion", "--culling", "--ray-tracing", "allocator"], "--occlusion needs --culling"),
+        (["replay", "--culling", "--two-pass"], "--two-pass needs --occlusion"),
     ],
 )
 def test_bad_numbers_are_refused_first_naming_the_option(tmp_path, capsys, argv, message):
@@ -506,12 +507,14 @@ def test_replay_bogus_option_shows_the_replay_usage(capsys):
 @pytest.mark.parametrize("command", ["replay", "sweep", "render"])
 def test_occlusion_flag_reaches_the_config(command):
     """--occlusion (with --culling) switches the sample's occlusion culling on, its depth image
-    at the frames' viewport (--width x --height); off by default."""
+    at the frames' viewport (--width x --height), and --two-pass its second pass; both off by
+    default."""
     from jaxstream.cli import common
     from jaxstream.cli.app import parser
     from jaxstream.cli.options import validate
 
-    for extra, on in (([], False), (["--culling", "--occlusion"], True)):
+    for extra, on, two in (([], False, False), (["--culling", "--occlusion"], True, False),
+                           (["--culling", "--occlusion", "--two-pass"], True, True)):  # fmt: skip
         args = parser().parse_args([command, "--width", "320", "--height", "200", *extra])
         validate(args, lists=command == "sweep")
         if command == "sweep":  # lists: the largest of each, as sweep passes them
@@ -519,5 +522,5 @@ def test_occlusion_flag_reaches_the_config(command):
             config = common.streaming_config(args, **largest, geometry_mb=64.0)
         else:
             config = common.streaming_config(args)
-        assert config.occlusion is on and config.culling is on
+        assert config.occlusion is on and config.culling is on and config.two_pass is two
         assert config.occlusion_viewport == (320, 200)

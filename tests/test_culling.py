@@ -268,7 +268,9 @@ def grid(assets):
 def oracle_history(scene, cams, px=1.0, **kw):
     ref = ReferenceStreamer(scene, **CAPS, **RT, **kw)
     mode = culling_mode(True, False, kw.get("culling_bounds", "boxes"))
-    rows = [ref.step(c.position, c.threshold(1.0), px, c.near, frustum=cull_frustum(c, mode)) for c in cams]
+    raster = (lambda c: (camera_rows(c), depth_map(c))) if kw.get("occlusion") else (lambda c: None)
+    rows = [ref.step(c.position, c.threshold(1.0), px, c.near, frustum=cull_frustum(c, mode), raster=raster(c))
+            for c in cams]  # fmt: skip
     return {k: np.array([r[k] for r in rows]) for k in rows[0]}
 
 
@@ -306,6 +308,25 @@ def test_streaming_occlusion_matches_the_oracle(grid):
     frustum = oracle_history(grid, cams, culling=True, age_threshold=4)
     assert h["rendered_clusters"].sum() < frustum["rendered_clusters"].sum()
     assert h["loads_requested"].sum() <= frustum["loads_requested"].sum()
+
+
+@pytest.mark.parametrize("order", [dict(request_order="chunks"), dict(load_order="error")], ids=["chunks", "error"])
+def test_streaming_two_pass_matches_the_oracle(grid, order):
+    """Two-pass culling while streaming: the JAX frame equals the oracle frame for frame, both
+    passes' requests in one list (each pass's "chunks" order, or load_order "error" over both), a triangle
+    capacity some passes overflow. Turning, the second pass renders what the first culled
+    with the last frame's view: over the path it renders more than the single pass."""
+    size = (160, 90)
+    cams = turning_cameras(24, size=size)
+    occ = dict(occlusion=True, occlusion_viewport=size, occlusion_triangles=3000, two_pass=True, **order)
+    jx, _ = run_both(grid, cams, occ, dict(age_threshold=4))
+    h = jx.history
+    assert h["loads_served"].sum() > 20 and h["unloads_served"].sum() > 5
+    assert h["occlusion_second_pass_clusters"].max() > 0 and h["occlusion_undrawn_clusters"].max() > 0
+    one = oracle_history(grid, cams, culling=True, age_threshold=4, occlusion=True, occlusion_viewport=size,
+                         occlusion_triangles=3000, **order)  # fmt: skip
+    assert "occlusion_second_pass_clusters" not in one
+    assert h["rendered_clusters"].sum() > one["rendered_clusters"].sum()
 
 
 def test_streaming_culling_ray_tracing_matches_the_oracle(grid):
@@ -401,6 +422,14 @@ def test_culling_off_compiles_to_nothing(assets):
     on = jax.jit(frame).lower(s.model, s.state, inp, s.budgets).as_text()
     for marker in (f"<{texels}xf32>", f"<{port[1]}x{port[0]}xf32>", "<1000x3x3xf32>"):
         assert marker in on and marker not in frustum + plain, marker
+    # Two passes: this frame's own view-projection is an input only then, and the depth is
+    # drawn twice (the first pass's clusters, then the second's), each of at most 1000 triangles.
+    s = setup(scene, occ.replace(two_pass=True))
+    inp = jax.tree_util.tree_map(lambda x: x[0], frame_inputs([cam_occ], 1.0, s.config))
+    assert inp.now_frustum is not None and frame_inputs([cam_occ], 1.0, occ).now_frustum is None
+    twice = jax.jit(frame).lower(s.model, s.state, inp, s.budgets).as_text()
+    draws = lambda text: text.count("<1000x3x3xf32>")  # noqa: E731
+    assert draws(twice) >= 2 * draws(on) > 0
 
 
 def test_bad_culling_settings_are_refused(grid):

@@ -293,6 +293,51 @@ def test_render_preloaded_occlusion(walled):
         PreloadedRenderer(walled, small, culling=True, ray_tracing=True, occlusion=True)
 
 
+def _picture(scene, cam, render_list):
+    from jaxstream.render import render_picture
+
+    return render_picture(scene, cam, render_list, mode="lod", legend=False).image
+
+
+def test_two_pass_picture_equals_the_frustum_picture(walled):
+    """The eye jumps from behind the wall (the ball hidden) to beside it. On the jump's frame
+    one pass, testing against the last frame's view and depth, leaves the ball out; two passes
+    draw it, and their picture equals frustum culling's pixel for pixel, on that frame and on
+    the settled frames after it. While streaming too: a settled frame's picture with two
+    passes equals frustum culling's."""
+    from jaxstream.runtime import PreloadedRenderer, RuntimeConfig
+
+    small = RuntimeConfig(max_traversal_items=1 << 10, max_render_clusters=1 << 10)
+    behind, beside = _camera_at(BEHIND), _camera_at(BESIDE)
+    one = PreloadedRenderer(walled, small, culling=True, occlusion=True)
+    two = PreloadedRenderer(walled, small, culling=True, occlusion=True, two_pass=True)
+    frustum = PreloadedRenderer(walled, small, culling=True)
+    for r in (one, two):
+        r.render(behind, 0.25), r.render(behind, 0.25)
+    want = frustum.render(beside, 0.25)
+    jump_one, jump_two = one.render(beside, 0.25), two.render(beside, 0.25)
+    assert len(want.for_instance(1)) and not len(jump_one.for_instance(1))  # one pass: a hole
+    assert jump_two.stats["occlusion_second_pass_clusters"] >= len(want.for_instance(1)) > 0
+    assert "occlusion_second_pass_clusters" not in jump_one.stats
+    assert np.array_equal(_picture(walled, beside, jump_two), _picture(walled, beside, want))
+    assert not np.array_equal(_picture(walled, beside, jump_one), _picture(walled, beside, want))
+    for _ in range(2):  # settled: the first pass finds everything, the second adds nothing
+        settled = two.render(beside, 0.25)
+        assert np.array_equal(_picture(walled, beside, settled), _picture(walled, beside, want))
+    assert settled.stats["occlusion_second_pass_clusters"] == 0
+    # Streaming: the eye behind the wall, then beside it until settled.
+    config = dict(max_groups=256, max_clusters=4096, age_threshold=4, culling=True, occlusion_viewport=PORT,
+                  occlusion_triangles=8192, runtime=small)  # fmt: skip
+    streamers = [js.Streamer(walled, js.StreamingConfig(**config, **extra))
+                 for extra in ({}, dict(occlusion=True, two_pass=True))]  # fmt: skip
+    for st in streamers:
+        for cam in [behind] * 6 + [beside] * 14:
+            st.step(cam, 0.25)
+        assert st.history["loads_requested"][-4:].sum() == 0  # settled
+    pictures = [_picture(walled, beside, st.rendered()) for st in streamers]
+    assert np.array_equal(pictures[0], pictures[1]) and (pictures[0] != pictures[0][0, 0]).any()
+
+
 @pytest.mark.slow
 def test_sweep_with_occlusion_equals_replay():
     """A sweep (vmap over settings) with occlusion culling: each setting's stats equal its own

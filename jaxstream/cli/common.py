@@ -227,6 +227,7 @@ def streaming_config(args: argparse.Namespace, **numbers):
         culling_bounds=args.culling_bounds,
         occlusion=args.occlusion,
         occlusion_viewport=(args.width, args.height),
+        two_pass=args.two_pass,
         runtime=RuntimeConfig(),
         ray_tracing=args.ray_tracing is not None,
         clas_scheme=args.ray_tracing or "allocator",

@@ -132,6 +132,9 @@ def streaming_options(p: argparse.ArgumentParser, lists: bool = False) -> None:
                    help="with --culling (boxes, raster): also the sample's HiZ occlusion culling, each frame's depth "
                    "hiding what lies behind it from the next frame (off by default: it draws a depth image and its "
                    "pyramid every frame; the sample has it on)")  # fmt: skip
+    g.add_argument("--two-pass", action="store_true",
+                   help="with --occlusion: the sample's two-pass culling, a second pass re-testing what the first "
+                   "culled with this frame's view against the first pass's depth (off by default, as the sample's)")  # fmt: skip
     g.add_argument("--ray-tracing", choices=("allocator", "compaction"),
                    help="also simulate the CLAS memory of ray tracing with this scheme (default: raster only)")  # fmt: skip
     g.add_argument("--clas-mb", type=float, default=2048.0, metavar="MIB",
@@ -254,6 +257,8 @@ def validate(args: argparse.Namespace, lists: bool = False) -> None:
         if not args.culling or args.culling_bounds != "boxes" or getattr(args, "ray_tracing", None):
             raise ValueError("--occlusion needs --culling with --culling-bounds boxes and no --ray-tracing (the "
                              "sample's occlusion test is part of raster box culling)")  # fmt: skip
+    if getattr(args, "two_pass", False) and not getattr(args, "occlusion", False):
+        raise ValueError("--two-pass needs --occlusion (its second pass re-tests against the first pass's depth)")
     if getattr(args, "task_model", None) == "slots" and not 1 <= args.latency <= 3:
         raise ValueError(f"--latency {args.latency}: --task-model slots (the sample's 3 request slots) takes 1 to 3 "
                          "frames; --task-model queue takes any latency")  # fmt: skip

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         from ..runtime import render_preloaded
 
         rl = render_preloaded(scene, cam, args.pixel_error, culling=args.culling, culling_bounds=args.culling_bounds,
-                              occlusion=args.occlusion)  # fmt: skip
+                              occlusion=args.occlusion, two_pass=args.two_pass)  # fmt: skip
         draw = lambda mode: render_frame(  # noqa: E731
             scene, cam, rl, mode=mode, pixel_error=args.pixel_error, cull_backfaces=args.cull_backfaces,
             title=f"frame {args.frame}, all resident, colour: {mode}", **size,

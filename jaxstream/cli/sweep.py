@@ -286,6 +286,7 @@ def run(args: argparse.Namespace) -> int:
             "adaptive_error": args.adaptive_error,
             "culling": args.culling,
             "occlusion": args.occlusion,
+            "two_pass": args.two_pass,
             "ray_tracing": args.ray_tracing,
         },
         "timed_replays_per_setting": 0 if args.no_timing or args.ray is not None else args.repeat,

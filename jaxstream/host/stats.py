@@ -148,6 +148,7 @@ class OcclusionStats:
 
     occlusion_undrawn_clusters: jax.Array  # rendered clusters past the triangle capacity: not in the depth
     occlusion_drawn_triangles: jax.Array  # triangles drawn into the depth image
+    occlusion_second_pass_clusters: jax.Array | None = None  # two_pass: clusters the second pass rendered
 
 
 @pytree_dataclass

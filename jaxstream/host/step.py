@@ -41,7 +41,8 @@ from ..runtime.streaming import (
 )
 from ..runtime.traversal import RequestOrder, Residency, SceneShape, Workspace, traversal_run
 from ..runtime.culling import cull_frustum
-from ..runtime.occlusion import Occluders, depth_map, draw_depth, hiz_pyramid
+from ..runtime.occluded import occluded_traversal
+from ..runtime.occlusion import Occluders, depth_map
 from ..runtime.raster import camera_rows
 from ..runtime.types import SceneArrays, View, culling_kind, pytree_dataclass
 from ..scene.camera import Camera
@@ -127,7 +128,9 @@ class FrameInputs:
 
     With occlusion culling (else None): `raster_view` (5, 3), the camera's eye, right, up,
     forward and (k, 0, 0) (`raster.camera_rows`: the depth image is drawn with this frame's
-    camera), and `depth_map` (2,) (`runtime.occlusion.depth_map`: its reversed depth).
+    camera), and `depth_map` (2,) (`runtime.occlusion.depth_map`: its reversed depth). With
+    two-pass culling (else None): `now_frustum` (4, 4), this frame's own view-projection, which
+    the second pass culls with.
 
     With load_order "prefetch" (else None): `ahead_eye`, `ahead_pixel_scale`, `ahead_near` and,
     with culling, `ahead_frustum`: the camera `prefetch_frames` ahead on the path (the last
@@ -146,6 +149,7 @@ class FrameInputs:
     ahead_frustum: "jax.Array | None" = None
     raster_view: "jax.Array | None" = None
     depth_map: "jax.Array | None" = None
+    now_frustum: "jax.Array | None" = None
 
 
 def camera_inputs(camera, pixel_error=1.0, config=None, cull_camera=None,
@@ -175,6 +179,7 @@ def camera_inputs(camera, pixel_error=1.0, config=None, cull_camera=None,
         ahead_frustum=cull_frustum(ahead, mode) if prefetch else None,
         raster_view=camera_rows(camera) if occlusion else None,
         depth_map=depth_map(camera) if occlusion else None,
+        now_frustum=cull_frustum(camera, mode) if occlusion and config.two_pass else None,
     )
 
 
@@ -277,17 +282,19 @@ def frame(model: Model, state: State, inputs: FrameInputs, budgets: StreamingBud
                                                              s.active, s.active_count, s.resident_active_pos)  # fmt: skip
         s = dataclasses.replace(s, clas=clas)
     occ = static.occlusion
-    if occ is not None:
-        view = dataclasses.replace(view, hiz=state.hiz)
-    result, work, residency = traversal_run(arrays, view, work, static.runtime, shape, _residency(s, tables, static),
-                                            static.culling, occ.viewport if occ is not None else None)  # fmt: skip
     hiz, occlusion_stats = state.hiz, None
-    if occ is not None:  # this frame's depth, for the next frame's tests
-        depth, undrawn, drawn = draw_depth(model.occluders, arrays, work.render_instance, work.render_cluster,
-                                           result.render_count, inputs.raster_view, inputs.depth_map, inputs.near, occ,
-                                           inputs.zero)  # fmt: skip
-        hiz = hiz_pyramid(depth)
-        occlusion_stats = OcclusionStats(occlusion_undrawn_clusters=undrawn, occlusion_drawn_triangles=drawn)
+    if occ is None:
+        result, work, residency = traversal_run(arrays, view, work, static.runtime, shape,
+                                                _residency(s, tables, static), static.culling)  # fmt: skip
+    else:  # tested against the last frame's pyramid; this frame's depth, for the next frame's tests
+        (result, work, residency), hiz, counts = occluded_traversal(
+            arrays, dataclasses.replace(view, hiz=state.hiz), work, static.runtime, shape,
+            _residency(s, tables, static), model.occluders, inputs.raster_view, inputs.depth_map, occ,
+            inputs.now_frustum,
+        )  # fmt: skip
+        occlusion_stats = OcclusionStats(occlusion_undrawn_clusters=counts.undrawn_clusters,
+                                         occlusion_drawn_triangles=counts.drawn_triangles,
+                                         occlusion_second_pass_clusters=counts.second_pass_clusters)  # fmt: skip
     # The load policy's order, and what it watches.
     residency, orphans = load_policy_pass(static.load_order, residency, task, s.address, tables, arrays, ahead, work,
                                           static.runtime, shape, static.culling, static.max_loads)  # fmt: skip

@@ -12,7 +12,9 @@ code, plain loops over NumPy float32 scalars:
 - per box: the 8 corners h = M (x, y, z, 1) (products rounded one by one, sums left to
   right), outcodes, validity, the clip rectangle, the size test, the level (the smallest L
   with 2^L >= the rectangle's largest side in level-0 texels, less one where the finer
-  level's 2 x 2 footprint holds it), the min of the footprint's 4 texels, and the compare.
+  level's 2 x 2 footprint holds it), the min of the footprint's 4 texels, and the compare;
+  and whether the rectangle is at most 8 pixels on each side (two-pass culling's small
+  instances).
 """
 
 from __future__ import annotations
@@ -105,6 +107,7 @@ def _one_box(box, m, levels, viewport):
     hi_xy = [min(max(v, f32(-1.0)), f32(1.0)) for v in hi[:2]]
     rect = [f32(f32(f32(hi_xy[a] - lo_xy[a]) * f32(0.5)) * f32(viewport[a])) for a in (0, 1)]
     size = rect[0] > 1.0 or rect[1] > 1.0
+    small = rect[0] <= 8.0 and rect[1] <= 8.0
     used0 = (max(1, W // 2), max(1, H // 2))
     uv_lo, uv_hi = [], []
     for a in (0, 1):
@@ -130,18 +133,18 @@ def _one_box(box, m, levels, viewport):
         texels.append([min(max(first + k, 0), limit) for k in (0, 1)])
     depth = min(tex[ty, tx] for ty in texels[1] for tx in texels[0])
     hiz = bool(hi[2] >= f32(depth - _NUDGE))
-    return in_frustum, valid, size, hiz
+    return in_frustum, valid, size, hiz, small
 
 
 def occlusion_parts(box, matrices, levels, viewport) -> tuple:
-    """(in_frustum, clip_valid, size, hiz) (N,) bool for boxes (N, 6) under matrices (N, 4, 4)
-    (or one (4, 4) for all; M = P W, `jaxstream.lod.select.cull_matrices`), against the levels
-    of `pyramid_levels` of a viewport (width, height) image."""
+    """(in_frustum, clip_valid, size, hiz, small) (N,) bool for boxes (N, 6) under matrices
+    (N, 4, 4) (or one (4, 4) for all; M = P W, `jaxstream.lod.select.cull_matrices`), against
+    the levels of `pyramid_levels` of a viewport (width, height) image."""
     b = np.asarray(box, f32).reshape(-1, 6)
     m = np.asarray(matrices, f32)
     if m.ndim == 2:
         m = np.broadcast_to(m, (b.shape[0], 4, 4))
-    out = np.zeros((4, b.shape[0]), bool)
+    out = np.zeros((5, b.shape[0]), bool)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         for k in range(b.shape[0]):
             out[:, k] = _one_box(b[k], m[k], levels, tuple(int(v) for v in viewport))
@@ -150,5 +153,5 @@ def occlusion_parts(box, matrices, levels, viewport) -> tuple:
 
 def occlusion_visible(box, matrices, levels, viewport) -> np.ndarray:
     """The gate: in_frustum and (not clip_valid or (size and hiz))."""
-    inside, valid, size, hiz = occlusion_parts(box, matrices, levels, viewport)
+    inside, valid, size, hiz, _ = occlusion_parts(box, matrices, levels, viewport)
     return inside & (~valid | (size & hiz))

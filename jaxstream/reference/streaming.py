@@ -136,7 +136,12 @@ Occlusion (`occlusion=True`, raster boxes only): every box test of the traversal
 child nodes, clusters; not those of "prefetch") is the sample's gate against the pyramid of
 the depth the previous step drew (`jaxstream.reference.occlusion`; before the first step all
 far: nothing hidden); after the traversal, the frame's rendered clusters are drawn
-(`_draw_depth`) into the pyramid the next step tests against.
+(`_draw_depth`) into the pyramid the next step tests against. Two passes (`two_pass=True`):
+`_walk` runs twice into one set of lists; the second pass culls with this step's own frustum
+against the pyramid of the depth of the first pass's clusters, skips each instance the first
+pass found visible whose rectangle is at most 8 pixels a side (its clip valid), and each
+cluster the first pass's test passes; the next step's pyramid is that of the nearer of the
+two passes' depths, pixel by pixel, each pass drawing at most `occlusion_triangles`.
 
 The scene's global tables (`tables`: the traversal's arrays and the per-group facts) and the
 CLAS sizes are the oracle's own, built from the assets with NumPy by
@@ -154,7 +159,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..lod.select import FLT_MAX, coarse_enough, cull_matrices, in_frustum
-from .occlusion import occlusion_visible, pyramid_levels
+from .occlusion import occlusion_parts, occlusion_visible, pyramid_levels
 from .raster import rasterize_reference
 from .clas import CLAS_ERROR_BIT, CLAS_STATS_KEYS, ClasDevice, ClasHost, ClasStatus, clas_settings
 from .offset_allocator import SAMPLE_BLOCK_UNITS, BlockStorage, IdRanges
@@ -244,6 +249,25 @@ BLOCK_STATS_KEYS = (
     "refused_ideal_fits",
 )
 RANGE_STATS_KEYS = ("clusters_refused_ideal_fits", "refused_ideal_fits")
+
+
+@dataclass
+class _Lists:
+    """What the passes of one traversal fill (two-pass culling's second pass goes on from the
+    first's): the render list (clamped) and its counters, the requests and their count, the
+    node items and traversed groups of every pass."""
+
+    r_inst: list = field(default_factory=list)
+    r_cl: list = field(default_factory=list)
+    r_count: int = 0
+    tris: int = 0
+    forced: int = 0
+    err_max: np.float32 = f32(0.0)
+    err_sum: np.float32 = f32(0.0)
+    loads: list = field(default_factory=list)
+    load_count: int = 0
+    node_items: int = 0
+    group_items: int = 0
 
 
 @dataclass
@@ -434,6 +458,7 @@ class ReferenceStreamer:
         occlusion=False,
         occlusion_viewport=(1152, 562),
         occlusion_triangles=1 << 18,
+        two_pass=False,
     ):
         if persistent not in ("root", "terminal"):
             raise ValueError(f"ReferenceStreamer: persistent must be 'root' or 'terminal', got {persistent!r}")
@@ -486,6 +511,9 @@ class ReferenceStreamer:
             self._scene_assets = list(scene.assets)
             # Every pyramid texel 0 (the far plane) before the first frame: nothing is hidden.
             self.hiz_levels = pyramid_levels(np.zeros(self.occlusion_viewport[::-1], f32))
+        self.two_pass = bool(two_pass)
+        if self.two_pass and not self.occlusion:
+            raise ValueError("ReferenceStreamer: two_pass needs occlusion=True")
         if adaptive_timing not in ("before_host", "after_host"):
             raise ValueError(f"ReferenceStreamer: adaptive_timing must be 'before_host' or 'after_host', got {adaptive_timing!r}")
         self.adaptive_timing = adaptive_timing
@@ -642,7 +670,7 @@ class ReferenceStreamer:
         `ahead` (load_order "prefetch"): (eye, pixel_scale, near, frustum) of the camera
         `prefetch_frames` ahead on the path; default this step's own."""
         f = self.frame
-        planes = None
+        planes = this = None
         if self.culling:
             if frustum is None:
                 raise ValueError("ReferenceStreamer.step: culling needs the camera's frustum planes (frustum=)")
@@ -674,10 +702,11 @@ class ReferenceStreamer:
         # 3. Traversal with residency.
         pixel = f32(pixel_scale)
         threshold = f32(pixel * self.pixel_error)
-        bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats, planes)
-        if self.occlusion:
-            if raster is None:
-                raise ValueError("ReferenceStreamer.step: occlusion needs the camera's raster view (raster=)")
+        if self.occlusion and raster is None:
+            raise ValueError("ReferenceStreamer.step: occlusion needs the camera's raster view (raster=)")
+        bits = self._traverse(f, np.asarray(eye, dtype=f32).reshape(3), threshold, pixel, f32(near), stats, planes,
+                              this if self.two_pass else None, raster)  # fmt: skip
+        if self.occlusion and not self.two_pass:
             self._draw_depth(raster, f32(near), stats)
         if self.load_order == "prefetch":
             a_eye, a_pixel, a_near, a_planes = ahead if ahead is not None else (eye, pixel_scale, near, frustum)
@@ -740,6 +769,8 @@ class ReferenceStreamer:
             keys = keys + TRANSIENT_STATS_KEYS
         if self.occlusion:
             keys = keys + ("occlusion_undrawn_clusters", "occlusion_drawn_triangles")
+        if self.two_pass:
+            keys = keys + ("occlusion_second_pass_clusters",)
         return keys + (BLOCK_STATS_KEYS if self.storage is not None else ()) + (
             RANGE_STATS_KEYS if self.cluster_pool else ())
 
@@ -1140,17 +1171,17 @@ class ReferenceStreamer:
                              f"{what}, shape {shape}; got shape {value.shape}")  # fmt: skip
         return value
 
-    def _out_of_view(self, planes, nodes=None, clusters=None, occlusion=False):
+    def _out_of_view(self, planes, nodes=None, clusters=None, levels=None):
         """out_of_view(i, first, count): True per node (or cluster) first .. first + count - 1
         of instance i that lies outside the frustum `planes` (boxes or spheres, by its shape);
-        with `occlusion`, also those the last frame's pyramid hides (`reference.occlusion`)."""
+        with the pyramid `levels` (occlusion), also those it hides (`reference.occlusion`)."""
         a = self.arrays
-        if occlusion:
+        if levels is not None:
             box = a.node_box if nodes is not None else a.cluster_box
 
             def hidden(i, first, count):
                 m = cull_matrices(a.instance_transform[i], planes)
-                return ~occlusion_visible(box[first : first + count], m, self.hiz_levels, self.occlusion_viewport)
+                return ~occlusion_visible(box[first : first + count], m, levels, self.occlusion_viewport)
 
             return hidden
         boxes = planes.shape == (4, 4)
@@ -1166,7 +1197,53 @@ class ReferenceStreamer:
 
         return out_of_view
 
-    def _traverse(self, f, eye, threshold, pixel, near, stats, planes=None) -> int:
+    def _traverse(self, f, eye, threshold, pixel, near, stats, planes=None, now=None, raster=None) -> int:
+        """The traversal: one pass, or with two-pass culling (`now`: this step's own frustum;
+        `raster`: its camera for the depth drawn between the passes) two, the second
+        appending to the first's render list and requests (`_walk`)."""
+        lists = _Lists()
+        levels = self.hiz_levels if self.occlusion else None
+        bits = self._walk(f, eye, threshold, pixel, near, planes, levels, lists)
+        if now is not None:
+            first_pass = len(lists.r_cl), lists.r_count
+            z0, undrawn, drawn = self._depth_image(raster, near, lists.r_inst, lists.r_cl, lists.r_count)
+            bits |= self._walk(f, eye, threshold, pixel, near, now, pyramid_levels(z0), lists,
+                               earlier=(planes, levels))  # fmt: skip
+            z1, more_undrawn, more_drawn = self._depth_image(raster, near, lists.r_inst[first_pass[0]:],
+                                                             lists.r_cl[first_pass[0]:], lists.r_count - first_pass[1])  # fmt: skip
+            self.hiz_levels = pyramid_levels(np.maximum(z0, z1))
+            stats["occlusion_undrawn_clusters"] = undrawn + more_undrawn
+            stats["occlusion_drawn_triangles"] = drawn + more_drawn
+            stats["occlusion_second_pass_clusters"] = lists.r_count - first_pass[1]
+        loads = lists.loads
+        if self.request_order == "chunks" and self.load_order not in ("error", "coarse_to_fine"):
+            loads = [g for g, _, _ in loads[: self.max_loads]]  # each pass's already in its order
+        elif self.load_order == "error":  # largest projected error first, ties in traversal order
+            loads = [g for g, _ in sorted(loads, key=lambda c: -c[1])[: self.max_loads]]
+        elif self.load_order == "coarse_to_fine":  # coarsest level first, ties in traversal order
+            loads = [g for g, _ in sorted(loads, key=lambda c: -int(self.group_level[c[0]]))[: self.max_loads]]
+        self.render_instance = np.array(lists.r_inst, dtype=np.int32)
+        self.render_cluster = np.array(lists.r_cl, dtype=np.int32)
+        self.load_list = np.array(loads, dtype=np.int32)
+        self.load_count = lists.load_count
+        stats["rendered_clusters"] = lists.r_count
+        stats["rendered_triangles"] = lists.tris
+        stats["forced_clusters"] = lists.forced
+        stats["delivered_error_max_px"] = float(lists.err_max)
+        stats["delivered_error_mean_px"] = float(f32(lists.err_sum / f32(lists.r_count))) if lists.r_count else 0.0
+        self.node_items, self.group_items = lists.node_items, lists.group_items
+        if lists.r_count > self.max_render_clusters:
+            bits |= STREAMING_ERROR_BITS["render_overflow"]
+        return bits
+
+    def _walk(self, f, eye, threshold, pixel, near, planes, levels, lists: "_Lists", earlier=None) -> int:
+        """One pass of the traversal, into `lists`: node items from the instances' roots, then
+        the traversed groups' clusters. `planes`: the frustum it culls with (None: no
+        culling); `levels`: the pyramid it tests against (occlusion; else None). `earlier`
+        (two-pass culling's second pass): the first pass's (frustum, pyramid): an instance
+        that pass found visible, whose rectangle here is at most 8 pixels a side (clip valid),
+        is not walked again, and a cluster whose box that pass's test passes counts as drawn.
+        Returns the node and group lists' overflow bits."""
         a = self.arrays
         cap, rcap = self.max_traversal_items, self.max_render_clusters
         nm, nl = a.node_metric, a.node_link
@@ -1175,16 +1252,25 @@ class ReferenceStreamer:
         drop = planes is not None and not self.ray_tracing  # raster culling drops what is out of view
 
         if planes is not None:
-            node_out = self._out_of_view(planes, nodes=True, occlusion=self.occlusion)
-            cluster_out = self._out_of_view(planes, clusters=True, occlusion=self.occlusion)
+            node_out = self._out_of_view(planes, nodes=True, levels=levels)
+            cluster_out = self._out_of_view(planes, clusters=True, levels=levels)
+        if earlier is not None:
+            drawn_before = self._out_of_view(earlier[0], clusters=True, levels=earlier[1])
 
-        # Per instance: in view (its root's sphere), and the error scale of its tests.
+        # Per instance: in view (its root's box or sphere), and the error scale of its tests.
         inst_es = [f32(1.0)] * self.num_instances
         inst_out = [False] * self.num_instances
         if planes is not None:
             for i in range(self.num_instances):
                 root = int(a.geometry_root[a.instance_geometry[i]])
                 inst_out[i] = bool(node_out(i, root, 1)[0])
+                if earlier is not None and not inst_out[i]:
+                    box = a.node_box[root : root + 1]
+                    here = occlusion_parts(box, cull_matrices(a.instance_transform[i], planes), levels,
+                                           self.occlusion_viewport)  # fmt: skip
+                    seen = occlusion_visible(box, cull_matrices(a.instance_transform[i], earlier[0]), earlier[1],
+                                             self.occlusion_viewport)[0]  # fmt: skip
+                    inst_out[i] = bool(here[1][0] and here[4][0] and seen)
                 if inst_out[i] and self.ray_tracing:
                     inst_es[i] = self.culled_error_scale
 
@@ -1199,7 +1285,7 @@ class ReferenceStreamer:
         group_items, g_count = [], 0
         sorted_order = self.load_order in ("error", "coarse_to_fine")
         chunks = self.request_order == "chunks" and not sorted_order
-        loads, load_count = [], 0  # "chunks": the candidates (group, item depth, item position)
+        loads = []  # this pass's requests; "chunks": (group, item depth, item position)
         list_cap = self.max_request_candidates if chunks or sorted_order else self.max_loads
         read = 0
         while read < min(n_write, cap):
@@ -1227,7 +1313,7 @@ class ReferenceStreamer:
                     g_count += 1
                 elif self.address[g] != requested:  # not resident: requested once per frame
                     self.address[g] = requested
-                    if load_count < list_cap:
+                    if lists.load_count < list_cap:
                         if sorted_order:  # the leaf test's projected error, in float32
                             with np.errstate(over="ignore"):
                                 err = min(f32(m[j, 4] * s), FLT_MAX)
@@ -1235,23 +1321,16 @@ class ReferenceStreamer:
                             loads.append((g, f32(err / dist)))
                         else:
                             loads.append((g, int(self.node_depth[n]), q) if chunks else g)  # item's depth
-                    load_count += 1
+                    lists.load_count += 1
         if chunks:
             # The sample's warps take 32-item chunks of the FIFO in an order of their own: here
             # shallower items first, then the chunks in this frame's hashed order, then
-            # traversal order (a stable sort).
+            # traversal order (a stable sort); a second pass's after the first's.
             loads.sort(key=lambda c: (c[1], chunk_hash_of(f, c[2] // CHUNK_ITEMS)))
-            loads = [g for g, _, _ in loads[: self.max_loads]]
-        elif self.load_order == "error":  # largest projected error first, ties in traversal order
-            loads = [g for g, _ in sorted(loads, key=lambda c: -c[1])[: self.max_loads]]
-        elif self.load_order == "coarse_to_fine":  # coarsest level first, ties in traversal order
-            loads = [g for g, _ in sorted(loads, key=lambda c: -int(self.group_level[c[0]]))[: self.max_loads]]
+        lists.loads += loads
 
         # Traversed groups: their clusters, in group-list order then cluster order.
         gm, gl, cl = a.group_metric, a.group_link, a.cluster_link
-        r_inst, r_cl = [], []
-        r_count = tris = forced = 0
-        err_max, err_sum = f32(0.0), f32(0.0)
         for i, g in group_items:
             first, count = int(gl[g, 0]), int(gl[g, 1])
             gen = cl[first : first + count, 0]
@@ -1260,6 +1339,8 @@ class ReferenceStreamer:
             metric = gm[np.where(has, gen, 0)]
             gen_pass = coarse_enough(metric[:, :4], metric[:, 4], eye, w, s, threshold, near, inst_es[i])
             culled = cluster_out(i, first, count) if drop else np.zeros(count, bool)
+            if earlier is not None:
+                culled = culled | ~drawn_before(i, first, count)
             with np.errstate(over="ignore"):
                 err_world = np.minimum(metric[:, 4] * s, FLT_MAX)
             distance = _metric_distance(metric[:, :4], eye, w, s, near)
@@ -1274,54 +1355,53 @@ class ReferenceStreamer:
                     render = True
                 elif self.address[k] < 0:
                     render = True
-                    forced += 1
+                    lists.forced += 1
                 else:
                     render = False
                 if not render:
                     continue
-                if r_count < rcap:
-                    r_inst.append(i)
-                    r_cl.append(c)
-                r_count += 1
-                tris += int(cl[c, 1])
+                if lists.r_count < rcap:
+                    lists.r_inst.append(i)
+                    lists.r_cl.append(c)
+                lists.r_count += 1
+                lists.tris += int(cl[c, 1])
                 px = f32(f32(err_world[j] / distance[j]) * inv_pixel) if k >= 0 else f32(0.0)
-                err_max = max(err_max, px)
-                err_sum = f32(err_sum + px)
-
-        self.render_instance = np.array(r_inst, dtype=np.int32)
-        self.render_cluster = np.array(r_cl, dtype=np.int32)
-        self.load_list = np.array(loads, dtype=np.int32)
-        self.load_count = load_count
-        stats["rendered_clusters"] = r_count
-        stats["rendered_triangles"] = tris
-        stats["forced_clusters"] = forced
-        stats["delivered_error_max_px"] = float(err_max)
-        stats["delivered_error_mean_px"] = float(f32(err_sum / f32(r_count))) if r_count else 0.0
-        self.node_items, self.group_items = n_write, g_count
+                lists.err_max = max(lists.err_max, px)
+                lists.err_sum = f32(lists.err_sum + px)
+        lists.node_items += n_write
+        lists.group_items += g_count
         bits = 0
         if n_write > cap:
             bits |= STREAMING_ERROR_BITS["traversal_overflow"]
         if g_count > cap:
             bits |= STREAMING_ERROR_BITS["group_overflow"]
-        if r_count > rcap:
-            bits |= STREAMING_ERROR_BITS["render_overflow"]
         return bits
 
     def _draw_depth(self, raster, near, stats) -> None:
-        """Occlusion: this frame's rendered clusters, in render order, whole while their
-        triangles fit `occlusion_triangles` (the first that does not fit ends the drawing),
-        drawn one triangle at a time (`reference.raster`) at the frame's camera, the depth
-        mapped to reversed-Z, reduced to the pyramid the next frame tests against."""
+        """Occlusion (one pass): this frame's rendered clusters drawn (`_depth_image`) into the
+        pyramid the next frame tests against."""
+        z, undrawn, drawn = self._depth_image(raster, near, self.render_instance, self.render_cluster,
+                                              stats["rendered_clusters"])  # fmt: skip
+        self.hiz_levels = pyramid_levels(z)
+        stats["occlusion_undrawn_clusters"] = undrawn
+        stats["occlusion_drawn_triangles"] = drawn
+
+    def _depth_image(self, raster, near, instances, clusters, rendered: int):
+        """The reversed-Z depth image of rendered clusters (instance and global cluster ids, in
+        render order; `rendered` of them were rendered, the rest past the render list), whole
+        while their triangles fit `occlusion_triangles` (the first that does not fit ends the
+        drawing), drawn one triangle at a time (`reference.raster`) at the camera `raster`.
+        Returns (depth (H, W), clusters not drawn, triangles drawn)."""
         rows, (a_, b_) = np.asarray(raster[0], f32), (f32(raster[1][0]), f32(raster[1][1]))
         W, H = self.occlusion_viewport
         base = np.cumsum([0] + [x.num_clusters for x in self._scene_assets])
         corners, drawn, undrawn = [], 0, 0
-        for k, (i, c) in enumerate(zip(self.render_instance, self.render_cluster)):
+        for k, (i, c) in enumerate(zip(instances, clusters)):
             g = int(np.searchsorted(base, c, side="right")) - 1
             asset, local = self._scene_assets[g], int(c - base[g])
             n = int(asset.cluster_triangle_count[local])
             if drawn + n > self.occlusion_triangles:
-                undrawn = len(self.render_cluster) - k
+                undrawn = len(clusters) - k
                 break
             first = int(asset.cluster_triangle_offset[local])
             p = np.asarray(asset.vertices, f32)[np.asarray(asset.triangles[first : first + n])]
@@ -1329,7 +1409,7 @@ class ReferenceStreamer:
             corners.append(np.stack([((t[r, 0] * p[..., 0] + t[r, 1] * p[..., 1]) + t[r, 2] * p[..., 2]) + t[r, 3]
                                      for r in range(3)], axis=-1))  # fmt: skip
             drawn += n
-        undrawn += max(stats["rendered_clusters"] - len(self.render_cluster), 0)
+        undrawn += max(rendered - len(clusters), 0)
         world = np.concatenate(corners) if corners else np.zeros((0, 3, 3), f32)
         eye, right, up, forward, k = rows[0], rows[1], rows[2], rows[3], rows[4, 0]
         d = world - eye
@@ -1339,9 +1419,7 @@ class ReferenceStreamer:
             xy = np.stack([f32(W / 2) + (k * xc) / safe, f32(H / 2) - (k * yc) / safe], axis=-1)
         _, inv_w = rasterize_reference(xy, w, np.ones(len(world), bool), near, W, H)
         z = np.where(inv_w > 0, np.maximum((a_ * inv_w) + b_, f32(0.0)), f32(0.0)).astype(f32)
-        self.hiz_levels = pyramid_levels(z)
-        stats["occlusion_undrawn_clusters"] = undrawn
-        stats["occlusion_drawn_triangles"] = drawn
+        return z, undrawn, drawn
 
     def _prefetch(self, f, eye, threshold, near, planes) -> None:
         """load_order "prefetch": the node walk of `_traverse` at the view ahead, for its

@@ -15,7 +15,8 @@ from ..scene.scene import Scene
 from .scene_arrays import geometry_offsets, scene_arrays, scene_shape
 from .traversal import SceneShape, Workspace, make_workspace, traversal_run
 from .culling import cull_frustum
-from .occlusion import OcclusionStatic, depth_map, draw_depth, hiz_pyramid, scene_occluders
+from .occluded import occluded_traversal
+from .occlusion import OcclusionStatic, depth_map, scene_occluders
 from .raster import camera_rows
 from .types import (
     ERROR_BITS,
@@ -42,14 +43,15 @@ def preloaded_frame(
 
 @partial(jax.jit, static_argnames=("config", "shape", "occlusion"), donate_argnames=("work",))
 def preloaded_occlusion_frame(scene: SceneArrays, view: View, work: Workspace, config: RuntimeConfig, shape: SceneShape,
-                              occluders, raster_view, dmap, occlusion: OcclusionStatic):  # fmt: skip
-    """One preloaded frame with occlusion culling ("frustum" boxes and the pyramid
-    `view.hiz`), then its rendered clusters drawn at `raster_view` into the pyramid the next
-    frame tests against. Returns (result, workspace, pyramid, (clusters not drawn, triangles drawn))."""
-    result, work = traversal_run(scene, view, work, config, shape, culling="frustum", occlusion=occlusion.viewport)
-    depth, undrawn, drawn = draw_depth(occluders, scene, work.render_instance, work.render_cluster, result.render_count,
-                                       raster_view, dmap, view.near, occlusion, view.zero)  # fmt: skip
-    return result, work, hiz_pyramid(depth), (undrawn, drawn)
+                              occluders, raster_view, dmap, occlusion: OcclusionStatic, now_frustum=None):  # fmt: skip
+    """One preloaded frame with occlusion culling ("frustum" boxes, the last frame's
+    view-projection and pyramid in `view`; with `occlusion.two_pass` a second pass with this
+    frame's `now_frustum`, `runtime.occluded`), its rendered clusters drawn at `raster_view`
+    into the pyramid the next frame tests against. Returns (result, workspace, pyramid,
+    `occluded.OcclusionCounts`)."""
+    (result, work), hiz, counts = occluded_traversal(scene, view, work, config, shape, None, occluders, raster_view,
+                                                     dmap, occlusion, now_frustum)  # fmt: skip
+    return result, work, hiz, counts
 
 
 def view_of(
@@ -135,7 +137,10 @@ class PreloadedRenderer:
     draws this call's rendered clusters (at most `occlusion_triangles` triangles, whole
     clusters) into the next pyramid. The first call, and the first after the viewport
     changes, has an empty pyramid (all far: nothing is hidden; only boxes of at most a pixel
-    are culled). `reset_occlusion()` forgets the last depth."""
+    are culled). `reset_occlusion()` forgets the last depth. `two_pass=True` (with
+    occlusion) adds the sample's second pass: what the first pass culled is tested again
+    with this call's camera against the pyramid of the first pass's depth, and drawn where
+    it is seen (`runtime.occluded`)."""
 
     def __init__(
         self,
@@ -147,6 +152,7 @@ class PreloadedRenderer:
         culling_bounds: str = "boxes",
         occlusion: bool = False,
         occlusion_triangles: int = 1 << 18,
+        two_pass: bool = False,
     ):
         self.scene = scene
         self.config = config or RuntimeConfig()
@@ -163,6 +169,10 @@ class PreloadedRenderer:
         if self.occlusion and (not isinstance(occlusion_triangles, int) or occlusion_triangles < 1):
             raise ValueError(f"PreloadedRenderer: occlusion_triangles must be a positive int, got {occlusion_triangles!r}")
         self.occlusion_triangles = occlusion_triangles
+        self.two_pass = bool(two_pass)
+        if self.two_pass and not self.occlusion:
+            raise ValueError("PreloadedRenderer: two_pass=True needs occlusion=True (the second pass re-tests against "
+                             "the pyramid of the first pass's depth)")  # fmt: skip
         self.occluders = scene_occluders(scene) if self.occlusion else None
         self.reset_occlusion()
 
@@ -193,17 +203,21 @@ class PreloadedRenderer:
     def _render_occluded(self, camera: Camera, pixel_error: float) -> tuple:
         import jax.numpy as jnp
 
-        occ = OcclusionStatic(camera.width, camera.height, self.occlusion_triangles)
+        occ = OcclusionStatic(camera.width, camera.height, self.occlusion_triangles, self.two_pass)
         if occ != self._occlusion_static:  # a new viewport: a new, empty pyramid (the sample's resize)
             self._hiz, self._occlusion_static = jnp.zeros(occ.layout.texels, jnp.float32), occ
         view = view_of(camera, pixel_error, culling=self.culling, cull_camera=self._last_camera or camera)
         view = dataclasses.replace(view, hiz=self._hiz)
-        result, self.work, self._hiz, (undrawn, drawn) = preloaded_occlusion_frame(
+        now = jnp.asarray(cull_frustum(camera, self.culling)) if self.two_pass else None
+        result, self.work, self._hiz, counts = preloaded_occlusion_frame(
             self.arrays, view, self.work, self.config, self.shape, self.occluders, jnp.asarray(camera_rows(camera)),
-            jnp.asarray(depth_map(camera)), occ,
+            jnp.asarray(depth_map(camera)), occ, now,
         )  # fmt: skip
         self._last_camera = camera
-        extra = {"occlusion_undrawn_clusters": int(undrawn), "occlusion_drawn_triangles": int(drawn)}
+        extra = {"occlusion_undrawn_clusters": int(counts.undrawn_clusters),
+                 "occlusion_drawn_triangles": int(counts.drawn_triangles)}  # fmt: skip
+        if self.two_pass:
+            extra["occlusion_second_pass_clusters"] = int(counts.second_pass_clusters)
         return result, extra
 
     def render(self, camera: Camera, pixel_error: float = 1.0) -> RenderList:
@@ -232,18 +246,19 @@ def render_preloaded(
     culled_error_scale: float = 2.0,
     culling_bounds: str = "boxes",
     occlusion: bool = False,
+    two_pass: bool = False,
 ) -> RenderList:
     """Render one camera with everything resident. Device arrays and work lists are cached per
     scene (and settings), so repeated calls neither re-upload nor recompile. `culling`,
-    `ray_tracing`, `culled_error_scale`, `culling_bounds`, `occlusion`: as `PreloadedRenderer`.
+    `ray_tracing`, `culled_error_scale`, `culling_bounds`, `occlusion`, `two_pass`: as `PreloadedRenderer`.
     With `occlusion`, the camera is rendered twice, the second time against the depth of the
     first (a still camera's second frame), and the second is returned."""
     config = config or RuntimeConfig()
-    key = (config, culling_mode(bool(culling), bool(ray_tracing), culling_bounds), bool(occlusion))
+    key = (config, culling_mode(bool(culling), bool(ray_tracing), culling_bounds), bool(occlusion), bool(two_pass))
     per_scene = _renderers.setdefault(scene, {})
     if key not in per_scene:
         per_scene[key] = PreloadedRenderer(scene, config, culling, ray_tracing, culling_bounds=culling_bounds,
-                                           occlusion=occlusion)  # fmt: skip
+                                           occlusion=occlusion, two_pass=two_pass)  # fmt: skip
     renderer = per_scene[key]
     renderer.culled_error_scale = check_culled_error_scale("render_preloaded", culled_error_scale)
     if occlusion:

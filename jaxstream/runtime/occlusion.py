@@ -67,10 +67,12 @@ __all__ = [
     "depth_map",
     "EPSILON",
     "DEPTH_NUDGE",
+    "SMALL_PIXELS",
 ]
 
 EPSILON = np.float32(1.2e-7)  # |w| below this: the corner is not valid (the sample's c_epsilon)
 DEPTH_NUDGE = np.float32(2.0 / (1 << 24))  # the sample's c_depthNudge
+SMALL_PIXELS = np.float32(8.0)  # two-pass culling: a small instance's rectangle (pixels per side, at most)
 
 
 @dataclass(frozen=True)
@@ -133,12 +135,15 @@ class HizLayout:
 
 
 class OcclusionTest(NamedTuple):
-    """The sample's gate parts for a set of boxes (bool arrays of the boxes' shape)."""
+    """The sample's gate parts for a set of boxes (bool arrays of the boxes' shape), and
+    `small`: the screen rectangle is at most 8 pixels wide and at most 8 tall (what the
+    second pass of two-pass culling skips an instance by, `SMALL_PIXELS`)."""
 
     in_frustum: jax.Array
     clip_valid: jax.Array
     size: jax.Array
     hiz: jax.Array
+    small: jax.Array
 
     @property
     def visible(self) -> jax.Array:
@@ -210,6 +215,7 @@ def boxes_unoccluded(box: jax.Array, matrices: jax.Array, pyramid: jax.Array, vi
     port = jnp.asarray(np.array(viewport, np.float32))
     rect = m((hi_xy - lo_xy) * f32(0.5), port)
     size = (rect[..., 0] > 1.0) | (rect[..., 1] > 1.0)
+    small = (rect[..., 0] <= SMALL_PIXELS) & (rect[..., 1] <= SMALL_PIXELS)
 
     fx, fy, cx, cy = layout.factors
     factor, cap = jnp.asarray(np.array([fx, fy], np.float32)), jnp.asarray(np.array([cx, cy], np.float32))
@@ -236,7 +242,7 @@ def boxes_unoccluded(box: jax.Array, matrices: jax.Array, pyramid: jax.Array, vi
             v = pyramid[offset + ty * used[..., 0] + tx]
             depth = v if depth is None else jnp.minimum(depth, v)
     hiz = hi[..., 2] >= depth - DEPTH_NUDGE
-    return OcclusionTest(in_frustum, valid, size, hiz)
+    return OcclusionTest(in_frustum, valid, size, hiz, small)
 
 
 # ---------------------------------------------------------------------------- the frame's depth
@@ -245,11 +251,13 @@ def boxes_unoccluded(box: jax.Array, matrices: jax.Array, pyramid: jax.Array, vi
 @dataclass(frozen=True)
 class OcclusionStatic:
     """Occlusion culling's static settings (`StreamingConfig(occlusion=True)`): the depth
-    image's size (the cameras' viewport) and the triangles it draws at most."""
+    image's size (the cameras' viewport), the triangles it draws at most (per pass), and
+    whether a second pass runs (`two_pass`, `runtime.occluded`)."""
 
     width: int
     height: int
     max_triangles: int
+    two_pass: bool = False
 
     @property
     def viewport(self) -> tuple:
@@ -302,19 +310,20 @@ def depth_map(camera) -> np.ndarray:
 
 
 def occluder_triangles(occ: Occluders, cluster_link, transform, render_instance, render_cluster, render_count,
-                       capacity: int, zero):  # fmt: skip
-    """The first rendered clusters whose triangles fit `capacity` (whole clusters, in render
-    order; the first that does not fit ends the drawing): (world corners (capacity, 3, 3),
-    valid (capacity,), clusters not drawn (), triangles drawn ()). Clusters past the render
-    list's capacity are not drawn either."""
+                       capacity: int, zero, first=0):  # fmt: skip
+    """The first rendered clusters from render-list entry `first` on whose triangles fit
+    `capacity` (whole clusters, in render order; the first that does not fit ends the
+    drawing): (world corners (capacity, 3, 3), valid (capacity,), clusters not drawn (),
+    triangles drawn ()). Clusters past the render list's capacity are not drawn either."""
     i32 = jnp.int32
     R = render_cluster.shape[0]
-    live = jnp.arange(R, dtype=i32) < jnp.minimum(render_count, R)
+    pos = jnp.arange(R, dtype=i32)
+    live = (pos >= first) & (pos < jnp.minimum(render_count, R))
     count = jnp.where(live, cluster_link[render_cluster, 1], 0)
     end = jnp.cumsum(count)
     fits = live & (end <= capacity)
     drawn = jnp.sum(jnp.where(fits, count, 0), dtype=i32)
-    undrawn = jnp.sum(live & ~fits, dtype=i32) + jnp.maximum(render_count - R, 0)
+    undrawn = jnp.sum(live & ~fits, dtype=i32) + jnp.maximum(render_count - jnp.maximum(first, R), 0)
     slot = jnp.arange(capacity, dtype=i32)
     owner = jnp.minimum(jnp.searchsorted(end, slot, side="right").astype(i32), R - 1)
     valid = slot < drawn
@@ -328,13 +337,13 @@ def occluder_triangles(occ: Occluders, cluster_link, transform, render_instance,
 
 
 def draw_depth(occ: Occluders, arrays, render_instance, render_cluster, render_count, raster_view, dmap, near,
-               static: OcclusionStatic, zero):  # fmt: skip
-    """The frame's reversed-Z depth image (height, width) of its rendered clusters, and
-    (clusters not drawn, triangles drawn). `raster_view` (5, 3): eye, right, up, forward,
-    (k, 0, 0) (`raster.camera_rows`); `dmap` (2,): `depth_map`."""
+               static: OcclusionStatic, zero, first=0):  # fmt: skip
+    """The reversed-Z depth image (height, width) of the rendered clusters from render-list
+    entry `first` on, and (clusters not drawn, triangles drawn). `raster_view` (5, 3): eye,
+    right, up, forward, (k, 0, 0) (`raster.camera_rows`); `dmap` (2,): `depth_map`."""
     world, valid, undrawn, drawn = occluder_triangles(occ, arrays.cluster_link, arrays.instance_transform,
                                                       render_instance, render_cluster, render_count,
-                                                      static.max_triangles, zero)  # fmt: skip
+                                                      static.max_triangles, zero, first)  # fmt: skip
     W, H = static.viewport
     xy, w = project(world, raster_view[0], raster_view[1], raster_view[2], raster_view[3], raster_view[4, 0], W, H,
                     zero)  # fmt: skip

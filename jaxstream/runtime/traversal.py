@@ -52,6 +52,7 @@ __all__ = [
     "SceneShape",
     "Workspace",
     "traversal_run",
+    "traversal_two_pass",
     "make_workspace",
     "chunk_hash",
     "unrolled_steps",
@@ -236,12 +237,16 @@ class RequestOrder:
       key         (Q,) float32 or None: with a key buffer (the load orders of
                   `runtime.policies`), each candidate's projected error is kept beside it and
                   the traversal leaves the candidates unsorted (the caller orders them)
+      first       () int32 or None: the leading candidates already in their order (those of
+                  two-pass culling's first pass, `traversal_two_pass`): they stay first, in
+                  place, and only the later ones are sorted (None: 0)
     """
 
     node_depth: jax.Array
     group: jax.Array
     item: jax.Array
     key: jax.Array | None = None
+    first: jax.Array | None = None
 
 
 def chunk_hash(frame: jax.Array, chunk: jax.Array) -> jax.Array:
@@ -256,17 +261,21 @@ def chunk_hash(frame: jax.Array, chunk: jax.Array) -> jax.Array:
     return h ^ (h >> u(16))
 
 
-def chunk_order(order: RequestOrder, count, node_node, frame, load_cap: int):
-    """The first `load_cap` candidates by (item depth, chunk hash), traversal order among equals
-    (one stable sort over the candidate list)."""
-    cap = order.group.shape[0]
-    live = jnp.arange(cap, dtype=jnp.int32) < jnp.minimum(count, cap)
+def chunk_order(order: RequestOrder, count, node_node, frame, load_cap: int | None = None):
+    """The first `load_cap` candidates (None: all of them) by (item depth, chunk hash),
+    traversal order among equals (one stable sort over the candidate list); the first
+    `order.first` stay where they are, ahead of the others."""
+    pos = jnp.arange(order.group.shape[0], dtype=jnp.int32)
+    live = pos < jnp.minimum(count, order.group.shape[0])
     depth = order.node_depth[node_node[order.item]]
     h = chunk_hash(frame, order.item // CHUNK_ITEMS)
     depth = jnp.where(live, depth, jnp.iinfo(jnp.int32).max)
     h = jnp.where(live, h, jnp.uint32(0xFFFFFFFF))
+    if order.first is not None:
+        settled = pos < order.first
+        depth, h = jnp.where(settled, -1, depth), jnp.where(settled, jnp.uint32(0), h)
     _, _, group = jax.lax.sort((depth, h, order.group), num_keys=2, is_stable=True)
-    return group[:load_cap]
+    return group if load_cap is None else group[:load_cap]
 
 
 @jax.tree_util.register_dataclass
@@ -366,8 +375,11 @@ class _Traversal:
     """One call of `traversal_run`: its static settings and the values every step reads
     (a plain object, built and used while tracing; nothing of it outlives the call)."""
 
-    def __init__(self, scene, view, config, shape, residency, culling, occlusion=None):
+    def __init__(self, scene, view, config, shape, residency, culling, occlusion=None, earlier=None):
         self.scene, self.view, self.config, self.shape = scene, view, config, shape
+        # Two-pass culling's second pass (`traversal_two_pass`): the first pass's view-projection
+        # and pyramid, (frustum (4, 4), hiz); None otherwise.
+        self.earlier = earlier
         window = config.append == "window"
         self.append = functools.partial(append_where, how=config.prefix_sum, window=window)
         self.words = _through_words if window else (lambda mask: mask)
@@ -387,9 +399,10 @@ class _Traversal:
             self.load_cap = residency.load_list.shape[0]
 
     # ---- the seed, and what the steps share
-    def start(self, work: Workspace, residency):
+    def start(self, work: Workspace, residency, render=None):
         """Every instance's root on the node list (frustum culling: only those in view); the
-        loops' first carries: (node carry, group carry)."""
+        loops' first carries: (node carry, group carry). `render`: the group carry an earlier
+        pass ended with, whose render list and counters this pass goes on from (two-pass)."""
         scene, view, i32 = self.scene, self.view, jnp.int32
         n_inst = scene.instance_geometry.shape[0]
         inst0 = jnp.arange(n_inst, dtype=i32)
@@ -397,8 +410,14 @@ class _Traversal:
         seed = jnp.ones(n_inst, bool)
         if self.boxes:  # the sample's M = P W of every instance, once per frame
             self.inst_matrix = instance_matrices(view.frustum, scene.instance_transform, view.zero)
+        if self.earlier is not None:
+            self.inst_matrix0 = instance_matrices(self.earlier[0], scene.instance_transform, view.zero)
         if self.culling != "off":
-            if self.boxes:
+            if self.earlier is not None:  # the second pass skips small instances the first found visible
+                t = boxes_unoccluded(scene.node_box[root0], self.inst_matrix, view.hiz, self.occlusion, view.zero)
+                before = self.earlier_test(scene.node_box[root0], self.inst_matrix0)
+                in_view = t.visible & ~(t.clip_valid & t.small & before)
+            elif self.boxes:
                 in_view = self.box_test(scene.node_box[root0], self.inst_matrix)
             else:
                 in_view = sphere_visible(
@@ -418,6 +437,8 @@ class _Traversal:
         nc = (i32(0), n_write, node_inst, node_node, i32(0), work.group_instance, work.group_group, res0)
         f0 = jnp.float32(0.0)
         gc = (i32(0), i32(0), work.render_instance, work.render_cluster, i32(0), f0, f0, i32(0))
+        if render is not None:  # the render list and counters go on; the groups' read position starts over
+            gc = (i32(0), render[1], work.render_instance, work.render_cluster) + tuple(render[4:])
         return nc, gc
 
     def visible(self, items, sphere, box, transform, scale):
@@ -431,6 +452,10 @@ class _Traversal:
         if self.occlusion is None:
             return box_visible(box, matrices, self.view.zero)
         return boxes_unoccluded(box, matrices, self.view.hiz, self.occlusion, self.view.zero).visible
+
+    def earlier_test(self, box, matrices):
+        """The first pass's gate (its view-projection and pyramid) on boxes, in the second pass."""
+        return boxes_unoccluded(box, matrices, self.earlier[1], self.occlusion, self.view.zero).visible
 
     def error_scale(self, items):
         """The error scale of each item's tests, shaped to broadcast against its children."""
@@ -537,6 +562,8 @@ class _Traversal:
         if self.cull:
             box = scene.cluster_box[cluster] if self.boxes else None
             shown = live & self.visible(gi, None if self.boxes else scene.cluster_sphere[cluster], box, transform, scale)
+            if self.earlier is not None:  # the second pass: what the first pass's test passed counts as drawn
+                shown = shown & ~self.earlier_test(box, self.inst_matrix0[gi][:, None])
         if self.streaming:
             missing = address[gen_safe] < 0
             forced = forced + jnp.sum(shown & has_gen & gen_pass & missing, dtype=i32)
@@ -611,13 +638,21 @@ class _Traversal:
         return nc, gc
 
     # ---- the result
-    def finish(self, nc, gc):
-        """The request list in its order ("chunks"), the overflow bits, the result."""
+    def finish(self, nc, gc, settle: bool = False):
+        """The request list in its order ("chunks"), the overflow bits, the result. `settle`
+        (a first pass of two): the candidates so far are put in their order and kept as the
+        leading ones (`RequestOrder.first`), and the load list is left to the last pass."""
         cap, rcap = self.cap, self.rcap
         _, n_write, node_inst, node_node, g_count, g_inst, g_grp, residency = nc
         if self.streaming and residency.order is not None and residency.order.key is None:
-            loads = chunk_order(residency.order, residency.load_count, node_node, residency.frame, self.load_cap)
-            residency = dataclasses.replace(residency, load_list=loads)
+            o = residency.order
+            if settle:
+                o = dataclasses.replace(o, group=chunk_order(o, residency.load_count, node_node, residency.frame),
+                                        first=jnp.minimum(residency.load_count, o.group.shape[0]))  # fmt: skip
+                residency = dataclasses.replace(residency, order=o)
+            else:
+                loads = chunk_order(o, residency.load_count, node_node, residency.frame, self.load_cap)
+                residency = dataclasses.replace(residency, load_list=loads)
         _, r_count, r_inst, r_cl, tris, err_max, err_sum, forced = gc
         bits = (
             jnp.where(n_write > cap, ERROR_BITS["traversal_overflow"], 0)
@@ -629,6 +664,40 @@ class _Traversal:
                                  error_bits=bits, error_max_px=err_max, error_sum_px=err_sum,
                                  forced_clusters=forced)  # fmt: skip
         return (result, new_work) + ((residency,) if self.streaming else ())
+
+
+def traversal_two_pass(scene: SceneArrays, view: View, now_frustum, work: Workspace, config: RuntimeConfig,
+                       shape: SceneShape, residency: "Residency | None", occlusion: tuple, between):  # fmt: skip
+    """The sample's two-pass culling (raster boxes with occlusion). The first pass is the
+    single pass: `view` carries the last frame's view-projection and the pyramid of its depth
+    (`View.hiz`). `between(work, result)` then draws the first pass's render list and returns
+    (the pyramid of that depth, anything else). The second pass walks the hierarchy again with
+    this frame's view-projection `now_frustum` (4, 4) against that pyramid: an instance the
+    first pass found visible whose rectangle is at most 8 x 8 pixels (and whose clip is valid)
+    is skipped; a cluster the first pass's test passes counts as drawn and is skipped, the
+    others are tested against the new pyramid. Both passes request and reset ages (the union);
+    the second pass's clusters follow the first's on the render list, its requests follow the
+    first pass's (each pass's "chunks" order of its own).
+
+    Returns ((result, workspace[, residency]) as `traversal_run`, whose counters add both
+    passes', the first pass's render count, what `between` returned beside the pyramid)."""
+    config = config.resolved()
+    _check_culling(scene, view, "frustum", occlusion)
+    first = _Traversal(scene, view, config, shape, residency, "frustum", occlusion)
+    nc, gc = first.run(*first.start(work, residency))
+    out0 = first.finish(nc, gc, settle=True)
+    result0, work0, res0 = out0[0], out0[1], out0[2] if residency is not None else None
+    hiz, extra = between(work0, result0)
+    now = dataclasses.replace(view, frustum=now_frustum, hiz=hiz)
+    _check_culling(scene, now, "frustum", occlusion)
+    second = _Traversal(scene, now, config, shape, res0, "frustum", occlusion, earlier=(view.frustum, view.hiz))
+    nc, gc = second.run(*second.start(work0, res0, render=gc))
+    out1 = second.finish(nc, gc)
+    r1 = out1[0]
+    result = dataclasses.replace(r1, node_items=result0.node_items + r1.node_items,
+                                 group_items=result0.group_items + r1.group_items,
+                                 error_bits=result0.error_bits | r1.error_bits)  # fmt: skip
+    return (result,) + tuple(out1[1:]), result0.render_count, extra
 
 
 def request_key(metric, eye, transform, scale, near, zero):

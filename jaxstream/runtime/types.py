@@ -180,16 +180,21 @@ class CullingOptions:
     # frame, docs/culling.md): each frame's rendered clusters drawn into a depth image of
     # `occlusion_viewport` (width, height: the cameras' own), at most `occlusion_triangles`
     # triangles (whole clusters; the rest are not drawn, which only hides less), reduced to
-    # the pyramid the next frame tests instances, nodes and clusters against.
+    # the pyramid the next frame tests instances, nodes and clusters against. `two_pass`
+    # (occlusion only; the sample's "two-pass culling", off there by default): a second pass
+    # re-tests what the first culled against the pyramid of the first pass's depth with this
+    # frame's view, drawing what it finds (docs/culling.md).
     occlusion: bool = False
     occlusion_viewport: tuple = (1152, 562)
     occlusion_triangles: int = 1 << 18
+    two_pass: bool = False
 
     def __post_init__(self) -> None:
         check_flag("culling", self.culling)
         check_culled_error_scale(OWNER, self.culled_error_scale)
         check_choice("culling_bounds", self.culling_bounds, CULLING_BOUNDS)
         check_flag("occlusion", self.occlusion)
+        check_flag("two_pass", self.two_pass)
         check_count("occlusion_triangles", self.occlusion_triangles)
         port = self.occlusion_viewport
         if (not isinstance(port, tuple) or len(port) != 2
@@ -197,6 +202,9 @@ class CullingOptions:
             raise ValueError(f"{OWNER}: occlusion_viewport must be (width, height), ints in [1, 8191] pixels, got {port!r}")
         if self.occlusion and not self.culling:
             raise ValueError(f"{OWNER}: occlusion=True needs culling=True (the occlusion test is part of culling)")
+        if self.two_pass and not self.occlusion:
+            raise ValueError(f"{OWNER}: two_pass=True needs occlusion=True (the second pass re-tests against the "
+                             "pyramid of the first pass's depth)")  # fmt: skip
         if self.occlusion and self.culling_bounds != "boxes":
             raise ValueError(f"{OWNER}: occlusion=True tests boxes; it needs culling_bounds='boxes', "
                              f"got {self.culling_bounds!r}")  # fmt: skip
