@@ -13,10 +13,14 @@ Scenes: (b) 64 unique copies and (c) 4,096 instances of 16 copies along their fl
 street level: a path down the middle street, a turn at the crossing and along the cross
 street, so that most of the city is out of view at every frame. Each scene is replayed under
 the benchmarks' streaming configuration (the sample's rules, 1 pixel, the sample's view) with
-culling off, with spheres (`culling_bounds="spheres"`) and with boxes (the default). Per
-setting: rendered triangles (median over the frames), resident geometry (the end and the
-peak), loads served, bytes transferred (totals), and the replay's time per frame (a compiled
-`jaxstream.replay` timed after one call that compiles; median of `--repeat`).
+culling off, with spheres (`culling_bounds="spheres"`), with boxes (the default), with boxes
+and the sample's HiZ occlusion (one pass) and with its two passes. Per setting: rendered
+triangles (median over the frames), resident geometry (the end and the peak), loads served,
+bytes transferred (totals), and the replay's time per frame (a compiled `jaxstream.replay`
+timed after one call that compiles; median of `--repeat`). Per scene also the occlusion's own
+cost: drawing one street (or flythrough) camera's cut into the depth image and reducing it to
+the pyramid, timed alone. On the city's street (all resident, no streaming) the holes one pass
+leaves after a fast walk, and those two passes leave (`--no-holes` skips them).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ SETTINGS = {  # label -> StreamingConfig changes
     "spheres": {"culling": True, "culling_bounds": "spheres"},
     "boxes": {"culling": True, "culling_bounds": "boxes"},
     "occlusion": {"culling": True, "occlusion": True},
+    "two passes": {"culling": True, "occlusion": True, "two_pass": True},
 }
 MIB = 1 << 20
 
@@ -112,6 +117,46 @@ HOLE_PACES = (24, 60)  # frames over the street path: a fast walk (and its turn)
 KEPT, HIDDEN, OUTSIDE, HOLE = (170, 176, 188), (230, 60, 50), (70, 120, 230), (250, 40, 200)
 
 
+def depth_cost(scene, cam, repeat: int) -> dict:
+    """The occlusion's work of one frame, timed alone at `cam` (everything resident): drawing
+    the frame's cut (the render list of a still camera's second frame with occlusion) into the
+    depth image, and reducing a depth image to the pyramid; medians of `repeat` calls each."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxstream.runtime.frame import PreloadedRenderer
+    from jaxstream.runtime.occlusion import OcclusionStatic, depth_map, draw_depth, hiz_pyramid
+    from jaxstream.runtime.raster import camera_rows
+
+    r = PreloadedRenderer(scene, culling=True, occlusion=True)
+    r.render(cam)
+    count = r.render(cam).stats["rendered_clusters"]
+    occ = OcclusionStatic(cam.width, cam.height, r.occlusion_triangles)
+    near, zero = jnp.float32(cam.near), jnp.int32(0)
+
+    @jax.jit
+    def draw(work, n, rows, dmap, zero):
+        depth, _, drawn = draw_depth(r.occluders, r.arrays, work.render_instance, work.render_cluster, n, rows, dmap,
+                                     near, occ, zero)  # fmt: skip
+        return depth, drawn
+
+    pyramid = jax.jit(hiz_pyramid)
+    args = (r.work, jnp.int32(count), jnp.asarray(camera_rows(cam)), jnp.asarray(depth_map(cam)), zero)
+    depth, drawn = jax.block_until_ready(draw(*args))
+    jax.block_until_ready(pyramid(depth))
+
+    def timed(f, *a):
+        times = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            times.append(time.perf_counter() - t)
+        return float(np.median(times) * 1e3)
+
+    return {"depth_ms": timed(draw, *args), "pyramid_ms": timed(pyramid, depth), "drawn_triangles": int(drawn),
+            "rendered_clusters": int(count), "viewport": [cam.width, cam.height]}  # fmt: skip
+
+
 def _keys(render_list, stride: int) -> np.ndarray:
     return np.asarray(render_list.instance_ids, np.int64) * stride + np.asarray(render_list.cluster_ids, np.int64)
 
@@ -130,12 +175,13 @@ def _recolour(picture, colours: np.ndarray) -> np.ndarray:
 
 
 def disocclusion(scene, path, pictures: Path | None) -> dict:
-    """The single pass's holes on the all-resident cut (no streaming): per frame of the street
-    path, the pixels that frustum culling with the frame's own view draws from clusters the
-    occlusion pass (the previous frame's depth and view) dropped; at each pace of
+    """The holes on the all-resident cut (no streaming): per frame of the street path, the
+    pixels that frustum culling with the frame's own view draws from clusters occlusion
+    culling dropped, with one pass (the previous frame's depth and view) and with two (a
+    second pass with this frame's view against the first pass's depth); at each pace of
     `HOLE_PACES`. With `pictures`, two PNGs there: a bird's-eye view of one street camera's
     cut coloured by what culling did to each cluster, and the worst frame of the fast walk
-    with its holes marked."""
+    with one pass, its holes marked."""
     from jaxstream.render import draw_legend, render_picture, save_png
     from jaxstream.runtime.frame import PreloadedRenderer, render_preloaded
 
@@ -144,24 +190,29 @@ def disocclusion(scene, path, pictures: Path | None) -> dict:
     worst = None
     for n in HOLE_PACES:
         cams = path.cameras(n)
-        occluded = PreloadedRenderer(scene, culling=True, occlusion=True)
-        holes, dropped = [], []
+        renderers = {"one pass": PreloadedRenderer(scene, culling=True, occlusion=True),
+                     "two passes": PreloadedRenderer(scene, culling=True, occlusion=True, two_pass=True)}  # fmt: skip
+        holes = {k: [] for k in renderers}
+        dropped = {k: [] for k in renderers}
         for f, cam in enumerate(cams):
-            got = occluded.render(cam)
             want = render_preloaded(scene, cam, culling=True)
-            missing = ~np.isin(_keys(want, stride), _keys(got, stride))
             # counted at half the pane's resolution (a quarter of the rasterising), as a fraction of it
             pic = render_picture(scene, cam, want, mode="residency", legend=False, width=cam.width // 2,
                                  height=cam.height // 2)  # fmt: skip
-            hole = (pic.item >= 0) & (missing[np.maximum(pic.item, 0)] if missing.size else False)
-            holes.append(float(hole.mean()))
-            dropped.append(int(missing.sum()))
-            if n == HOLE_PACES[0] and (worst is None or holes[-1] > worst[0]):
-                worst = (holes[-1], f, cam, want, missing)
-        h = np.array(holes)
-        out[str(n)] = {"frames": n, "frames_with_holes": int(np.sum(h > 0)), "hole_fraction_median": float(np.median(h)),
-                       "hole_fraction_max": float(h.max()), "worst_frame": int(np.argmax(h)),
-                       "dropped_clusters_median": float(np.median(dropped)), "hole_fraction_per_frame": holes}  # fmt: skip
+            for k, renderer in renderers.items():
+                missing = ~np.isin(_keys(want, stride), _keys(renderer.render(cam), stride))
+                hole = (pic.item >= 0) & (missing[np.maximum(pic.item, 0)] if missing.size else False)
+                holes[k].append(float(hole.mean()))
+                dropped[k].append(int(missing.sum()))
+                if k == "one pass" and n == HOLE_PACES[0] and (worst is None or holes[k][-1] > worst[0]):
+                    worst = (holes[k][-1], f, cam, want, missing)
+        for k in renderers:
+            h = np.array(holes[k])
+            key = str(n) if k == "one pass" else f"{n} two passes"
+            out[key] = {"frames": n, "passes": k, "frames_with_holes": int(np.sum(h > 0)),
+                        "hole_fraction_median": float(np.median(h)), "hole_fraction_max": float(h.max()),
+                        "worst_frame": int(np.argmax(h)), "dropped_clusters_median": float(np.median(dropped[k])),
+                        "hole_fraction_per_frame": holes[k]}  # fmt: skip
     if pictures is not None and worst is not None:
         pictures.mkdir(parents=True, exist_ok=True)
         _, f, cam, want, missing = worst
@@ -211,9 +262,14 @@ def run(args) -> dict:
             r = rows[label]
             print(f"{name} / {label}: {r['rendered_triangles_median']:,.0f} triangles, {r['resident_peak_mib']:.1f} MiB peak, "
                   f"{r['loads']} loads, {r['ms_per_frame']:.2f} ms/frame", flush=True)  # fmt: skip
+        cost = None
+        if "occlusion" in rows:
+            cost = depth_cost(scene, cams[len(cams) // 3], 5 * args.repeat)
+            print(f"{name}: depth image {cost['depth_ms']:.2f} ms ({cost['drawn_triangles']:,} triangles), "
+                  f"pyramid {cost['pyramid_ms']:.2f} ms", flush=True)  # fmt: skip
         data["scenes"].append({"name": name, "instances": scene.num_instances, "geometries": scene.num_geometries,
-                               "settings": rows})  # fmt: skip
-    if not args.settings:  # the city's street: the single pass's holes, and the pictures
+                               "settings": rows, "depth_cost": cost})  # fmt: skip
+    if not args.settings and args.holes:  # the city's street: the holes, and the pictures
         scene = city(big, args.city)
         path, name = street_path(scene), f"city: {args.city} unique copies, street level"
         t = time.perf_counter()
@@ -242,20 +298,27 @@ def _section(r: dict) -> list[str]:
     return out
 
 
-def _occlusion_lines(runs) -> list[str]:
-    """Per run and scene: boxes + occlusion against boxes alone, from the tables' figures."""
+def _occlusion_lines(runs, label: str = "occlusion") -> list[str]:
+    """Per run and scene: boxes + occlusion (`label`: one pass or two) against boxes alone,
+    from the tables' figures, and (one pass) the depth image's and pyramid's own times."""
     out = []
     for r in runs:
         for sc in r["scenes"]:
-            x, b = sc["settings"].get("occlusion"), sc["settings"].get("boxes")
+            x, b = sc["settings"].get(label), sc["settings"].get("boxes")
             if x is None or b is None:
                 continue
             q = lambda k: x[k] / b[k] if b[k] else float("nan")  # noqa: E731
-            out.append(f"- {r['info']['backend'].upper()}, {sc['name']}: {b['ms_per_frame']:.1f} against "
-                       f"{x['ms_per_frame']:.1f} ms per frame ({q('ms_per_frame'):.1f}x); rendered triangles "
-                       f"{q('rendered_triangles_median'):.2f}x, peak resident memory {q('resident_peak_mib'):.2f}x, "
-                       f"loads {q('loads'):.2f}x, transfer {q('transfer_mib'):.2f}x.")  # fmt: skip
-    return out or ["- (no run on this page has the occlusion setting yet)"]
+            line = (f"- {r['info']['backend'].upper()}, {sc['name']}: {b['ms_per_frame']:.1f} against "
+                    f"{x['ms_per_frame']:.1f} ms per frame ({q('ms_per_frame'):.1f}x); rendered triangles "
+                    f"{q('rendered_triangles_median'):.2f}x, peak resident memory {q('resident_peak_mib'):.2f}x, "
+                    f"loads {q('loads'):.2f}x, transfer {q('transfer_mib'):.2f}x.")  # fmt: skip
+            c = sc.get("depth_cost")
+            if c and label == "occlusion":
+                line += (f" Alone, drawing one camera's cut ({c['drawn_triangles']:,} triangles at "
+                         f"{c['viewport'][0]} x {c['viewport'][1]}) takes {c['depth_ms']:.2f} ms and its pyramid "
+                         f"{c['pyramid_ms']:.2f} ms.")  # fmt: skip
+            out.append(line)
+    return out or [f"- (no run on this page has the {label} setting yet)"]
 
 
 def _disocclusion_lines(runs) -> list[str]:
@@ -266,19 +329,21 @@ def _disocclusion_lines(runs) -> list[str]:
         if not d:
             continue
         if not out:
-            out += ["### What one pass misses: holes after a fast walk", "",
+            out += ["### What one pass misses, and two: holes after a fast walk", "",
                     "The single pass tests a frame against the previous frame's depth and view, so what that "
                     "depth hid and this frame reveals (round a corner, past a nearer copy) is culled for a "
                     "frame: a hole. Measured on the all-resident cut (no streaming) along the city's street "
                     "path, walked in few frames (fast, and its turn at the crossing) and in more: per frame, "
                     "the share of the picture that frustum culling with the frame's own view draws from "
-                    "clusters the occlusion pass dropped (counted at half the pane's resolution).", ""]  # fmt: skip
-        rows = [[f"{k} frames", f"{v['frames_with_holes']} of {v['frames']}", f"{v['hole_fraction_median']:.2%}",
-                 f"{v['hole_fraction_max']:.2%} (frame {v['worst_frame']})", f"{v['dropped_clusters_median']:,.0f}"]
-                for k, v in d.items() if isinstance(v, dict) and "frames" in v]  # fmt: skip
+                    "clusters occlusion culling dropped (counted at half the pane's resolution), with one pass "
+                    "and with two.", ""]  # fmt: skip
+        rows = [[f"{v['frames']} frames", v.get("passes", "one pass"), f"{v['frames_with_holes']} of {v['frames']}",
+                 f"{v['hole_fraction_median']:.2%}", f"{v['hole_fraction_max']:.2%} (frame {v['worst_frame']})",
+                 f"{v['dropped_clusters_median']:,.0f}"]
+                for v in d.values() if isinstance(v, dict) and "frames" in v]  # fmt: skip
         out += [f"{r['info']['backend'].upper()} run, {d['scene']}:", ""]
-        out += bp.md_table(["the walk in", "frames with holes", "hole (median)", "hole (worst)",
-                            "clusters dropped per frame (median)"], rows, right={1, 2, 3, 4})  # fmt: skip
+        out += bp.md_table(["the walk in", "occlusion", "frames with holes", "hole (median)", "hole (worst)",
+                            "clusters dropped per frame (median)"], rows, right={2, 3, 4, 5})  # fmt: skip
         out.append("")
         if "above" in d:
             a = d["above"]
@@ -294,6 +359,7 @@ def _disocclusion_lines(runs) -> list[str]:
 def render(docs: Path):
     runs = bp.load_runs(docs, "culling")
     OCCLUSION_LINES, DISOCCLUSION_LINES = _occlusion_lines(runs), _disocclusion_lines(runs)  # noqa: N806
+    TWO_PASS_LINES = _occlusion_lines(runs, "two passes")  # noqa: N806
     intro = [
         "Written by `scripts/bench_culling.py` (`--report` re-renders it from the `docs/culling_*.json` present). "
         "Frustum culling while streaming, side by side in one run: off, bounding spheres against the frustum's "
@@ -337,10 +403,29 @@ def render(docs: Path):
         "second time against the first's depth) or `PreloadedRenderer(scene, culling=True, occlusion=True)` "
         "(each `render` against the previous one's depth and camera).",
         "",
+        "## Two passes",
+        "",
+        "`StreamingConfig(culling=True, occlusion=True, two_pass=True)` (`--two-pass`; "
+        "`render_preloaded(..., two_pass=True)`) is the sample's two-pass culling, off there by default. The "
+        "first pass is the single pass; its rendered clusters are drawn and reduced to a pyramid; a second "
+        "pass walks the hierarchy again with this frame's view-projection against that pyramid: an instance the "
+        "first pass found visible whose rectangle is at most 8 x 8 pixels is not walked again, a cluster the "
+        "first pass's test passes counts as drawn, and what the first pass culled and this frame sees is "
+        "rendered and requested. Requests and age resets are the union of both passes (the second pass's "
+        "requests after the first's); the second pass's clusters are drawn onto the first pass's depth, and "
+        "that depth's pyramid is the next frame's. Each pass draws at most `occlusion_triangles` triangles; "
+        "`occlusion_second_pass_clusters` counts what the second pass rendered. What two passes save and cost, "
+        "against boxes alone:",
+        "",
+        *TWO_PASS_LINES,
+        "",
         *DISOCCLUSION_LINES,
         "",
-        "Not here yet: the sample's two-pass variant (its second pass re-tests against this frame's depth, "
-        "which fills these holes).",
+        "A settled frame's picture with two passes equals frustum culling's pixel for pixel, and on the frame "
+        "of a jump from behind a wall to beside it as well, where one pass leaves out what the wall hid "
+        "(`tests/test_occlusion.py`). Two passes are not exact after every move: as in the sample, a small "
+        "instance the first pass found visible is not walked again, and a cluster the first pass's test passes "
+        "is taken as drawn even where an ancestor of it was culled.",
     ]
     body = [line for r in runs for line in _section(r)]
     return bp.write_page(docs, "culling", "Culling benchmark", intro, body, bp.sources(runs))
@@ -355,6 +440,8 @@ def main() -> None:
     p.add_argument("--report", action="store_true", help="only render docs/culling.md from the JSON files")
     p.add_argument("--no-pictures", dest="pictures", action="store_false",
                    help="do not draw docs/images/culling_holes.png and culling_above.png")
+    p.add_argument("--no-holes", dest="holes", action="store_false",
+                   help="skip the holes on the street path (and the pictures): they are the same on every backend")
     p.add_argument("--settings", default="", help="comma-separated labels to run (default: all); with a subset "
                    "nothing is saved, the figures are only printed")  # fmt: skip
     args = p.parse_args()
