@@ -362,10 +362,11 @@ def render(docs: Path):
     TWO_PASS_LINES = _occlusion_lines(runs, "two passes")  # noqa: N806
     intro = [
         "Written by `scripts/bench_culling.py` (`--report` re-renders it from the `docs/culling_*.json` present). "
-        "Frustum culling while streaming, side by side in one run: off, bounding spheres against the frustum's "
-        "six planes (`StreamingConfig(culling=True, culling_bounds=\"spheres\")`, jaxstream's earlier test) and "
+        "Culling while streaming, side by side in one run: off, bounding spheres against the frustum's "
+        "six planes (`StreamingConfig(culling=True, culling_bounds=\"spheres\")`, jaxstream's earlier test), "
         "the sample's test of axis-aligned boxes by their 8 projected corners (`culling_bounds=\"boxes\"`, the "
-        "default when culling), every frame culled with the previous frame's view-projection as the sample does "
+        "default when culling), boxes with the sample's HiZ occlusion culling in one pass and in two (below), "
+        "every frame culled with the previous frame's view-projection as the sample does "
         "([streaming_model.md](streaming_model.md#culling) states the rules). The scenes: (b) 64 unique copies "
         "and (c) 4,096 instances of 16 copies of the 100k-triangle demo asset along their flythroughs, and a "
         "city-like grid of unique copies seen from street level (down the middle street, a turn, along the "
