@@ -46,7 +46,7 @@ SETTINGS = {  # label -> StreamingConfig changes
     "spheres": {"culling": True, "culling_bounds": "spheres"},
     "boxes": {"culling": True, "culling_bounds": "boxes"},
     "occlusion": {"culling": True, "occlusion": True},
-    "two passes": {"culling": True, "occlusion": True, "two_pass": True},
+    "two-pass": {"culling": True, "occlusion": True, "two_pass": True},
 }
 MIB = 1 << 20
 
@@ -79,13 +79,19 @@ def street_path(scene: js.Scene) -> js.CameraPath:
     return path.replace(near=near, far=far)
 
 
-def scenes(big, n_city: int):
+SCENE_KEYS = ("b", "c", "city")
+
+
+def scenes(big, n_city: int, keys=SCENE_KEYS):
+    """(name, scene, path) of each scene key: "b", "c" (`bench_scenes`) and "city"."""
     out = []
-    for key in ("b", "c"):
-        b = S.get(key, big)
-        out.append((b.name, b.scene, b.path))
-    sc = city(big, n_city)
-    out.append((f"city: {n_city} unique copies, street level", sc, street_path(sc)))
+    for key in keys:
+        if key == "city":
+            sc = city(big, n_city)
+            out.append((f"city: {n_city} unique copies, street level", sc, street_path(sc)))
+        else:
+            b = S.get(key, big)
+            out.append((b.name, b.scene, b.path))
     return out
 
 
@@ -249,10 +255,16 @@ def disocclusion(scene, path, pictures: Path | None) -> dict:
     return out
 
 
-def run(args) -> dict:
+def run(args, save=None) -> dict:
+    """Every scene and setting chosen; `save(data)` after each scene (a run cut short keeps
+    the scenes it finished: `info["complete"]` says whether it got through)."""
     big = S.demo()
-    data = {"info": {**bp.machine(), "frames": args.frames, "repeat": args.repeat, "city": args.city}, "scenes": []}
-    for name, scene, path in scenes(big, args.city):
+    keys = tuple(args.scenes.split(","))
+    info = {**bp.machine(), "frames": args.frames, "repeat": args.repeat, "city": args.city, "complete": False}
+    if args.settings:
+        info["settings"] = args.settings
+    data = {"info": info, "scenes": []}
+    for name, scene, path in scenes(big, args.city, keys):
         cams = path.cameras(args.frames)
         rows = {}
         for label, changes in SETTINGS.items():
@@ -269,25 +281,34 @@ def run(args) -> dict:
                   f"pyramid {cost['pyramid_ms']:.2f} ms", flush=True)  # fmt: skip
         data["scenes"].append({"name": name, "instances": scene.num_instances, "geometries": scene.num_geometries,
                                "settings": rows, "depth_cost": cost})  # fmt: skip
-    if not args.settings and args.holes:  # the city's street: the holes, and the pictures
+        if save is not None:
+            save(data)
+    if not args.settings and args.holes and "city" in keys:  # the city's street: the holes, and the pictures
         scene = city(big, args.city)
         path, name = street_path(scene), f"city: {args.city} unique copies, street level"
         t = time.perf_counter()
         pictures = Path(args.docs) / "images" if args.pictures else None
         data["disocclusion"] = {"scene": name, **disocclusion(scene, path, pictures)}
         print(f"disocclusion: {time.perf_counter() - t:.1f} s", flush=True)
+    data["info"]["complete"] = True
+    if save is not None:
+        save(data)
     return data
 
 
 def _section(r: dict) -> list[str]:
     i = r["info"]
     out = [f"## {i['backend'].upper()}: {bp.machine_line(i)}", "",
-           f"{i['frames']} frames a scene; time per frame: median of {i['repeat']} compiled replays.", ""]  # fmt: skip
+           f"{i['frames']} frames a scene; time per frame: median of {i['repeat']} compiled replays."
+           + (f" Settings run: {i['settings']} (ratios against the first)." if i.get("settings") else "")
+           + ("" if i.get("complete", True) else " The run was cut short: the scenes below are those it finished."),
+           ""]  # fmt: skip
     for s in r["scenes"]:
         rows = []
-        off = s["settings"]["off"]
+        first = next(iter(s["settings"]))
+        off = s["settings"][first]
         for label, x in s["settings"].items():
-            ratio = lambda k: "" if label == "off" or not off[k] else f" ({x[k] / off[k]:.2f}x)"  # noqa: E731
+            ratio = lambda k: "" if label == first or not off[k] else f" ({x[k] / off[k]:.2f}x)"  # noqa: E731
             rows.append([label, f"{x['rendered_triangles_median']:,.0f}{ratio('rendered_triangles_median')}",
                          f"{x['resident_end_mib']:.1f} / {x['resident_peak_mib']:.1f}{ratio('resident_peak_mib')}",
                          f"{x['loads']:,}{ratio('loads')}", f"{x['transfer_mib']:.1f}{ratio('transfer_mib')}",
@@ -358,8 +379,11 @@ def _disocclusion_lines(runs) -> list[str]:
 
 def render(docs: Path):
     runs = bp.load_runs(docs, "culling")
+    for r in runs:  # the setting's first name (cbcd841's runs), as it is called now
+        for sc in r["scenes"]:
+            sc["settings"] = {("two-pass" if k == "two passes" else k): v for k, v in sc["settings"].items()}
     OCCLUSION_LINES, DISOCCLUSION_LINES = _occlusion_lines(runs), _disocclusion_lines(runs)  # noqa: N806
-    TWO_PASS_LINES = _occlusion_lines(runs, "two passes")  # noqa: N806
+    TWO_PASS_LINES = _occlusion_lines(runs, "two-pass")  # noqa: N806
     intro = [
         "Written by `scripts/bench_culling.py` (`--report` re-renders it from the `docs/culling_*.json` present). "
         "Culling while streaming, side by side in one run: off, bounding spheres against the frustum's "
@@ -371,7 +395,8 @@ def render(docs: Path):
         "and (c) 4,096 instances of 16 copies of the 100k-triangle demo asset along their flythroughs, and a "
         "city-like grid of unique copies seen from street level (down the middle street, a turn, along the "
         "cross street), all in the sample's view (fov 60, its 1152 x 562 pane, its clip planes) under the "
-        "benchmarks' streaming configuration at 1 pixel. Ratios are against culling off. Culling lowers the "
+        "benchmarks' streaming configuration at 1 pixel. Ratios are against a table's first row (culling off, "
+        "in a run of every setting). Culling lowers the "
         "peak of resident memory but can load more: what leaves the view is aged out and loaded again when it "
         "comes back. On a CPU shared with other work the times per frame are noisy (the same setting has "
         "differed by 1.5x between runs); compare them within one table, and the figures of memory and loads, "
@@ -443,17 +468,20 @@ def main() -> None:
                    help="do not draw docs/images/culling_holes.png and culling_above.png")
     p.add_argument("--no-holes", dest="holes", action="store_false",
                    help="skip the holes on the street path (and the pictures): they are the same on every backend")
-    p.add_argument("--settings", default="", help="comma-separated labels to run (default: all); with a subset "
-                   "nothing is saved, the figures are only printed")  # fmt: skip
+    p.add_argument("--settings", default="", help="comma-separated labels to run (default: all); the page "
+                   "gives a subset's ratios against its first")  # fmt: skip
+    p.add_argument("--scenes", default=",".join(SCENE_KEYS), help="comma-separated scenes: b, c, city (default all)")
     args = p.parse_args()
     if args.frames < 2 or args.repeat < 1 or args.city < 4:
         raise SystemExit("bench_culling: --frames >= 2, --repeat >= 1 and --city >= 4")
+    unknown = [k for k in args.settings.split(",") if k and k not in SETTINGS]
+    unknown += [k for k in args.scenes.split(",") if k not in SCENE_KEYS]
+    if unknown:
+        raise SystemExit(f"bench_culling: unknown --settings or --scenes {unknown} (settings: {list(SETTINGS)}; "
+                         f"scenes: {list(SCENE_KEYS)})")  # fmt: skip
     docs = Path(args.docs)
-    if args.settings:
-        run(args)
-        return
     if not args.report:
-        bp.save_run(docs, "culling", run(args))
+        run(args, save=lambda data: bp.save_run(docs, "culling", data))
     render(docs)
 
 

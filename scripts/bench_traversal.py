@@ -233,22 +233,24 @@ def _targets(cpu: dict, gpus: list[dict]) -> list[str]:
     comp = max(r["compile_s"] for r in cpu["scenes"])
     add("first-frame compile on this CPU", f"{comp:.1f} s", "< 10 s", comp < 10)
     default = [g for g in gpus if g["info"].get("chunks") == [65536, 4096, 16384, 1024]]
-    if default:
-        g = {r["scene"]: r for r in default[0]["scenes"] + default[0]["scaling"]}
+    if default:  # the newest run at the GPU's default chunks
+        newest = max(default, key=lambda g: str(g["info"].get("date", "")))
+        g = {r["scene"]: r for r in newest["scenes"] + newest["scaling"]}
         gc = g["(c) 4096 instances of 16"]
-        add(f"GPU frame of (c), {default[0]['info']['device_kind']}", f"{gc['jax_ms']:.2f} ms", "< 1 ms", gc["jax_ms"] < 1)
+        add(f"GPU frame of (c), {newest['info']['device_kind']} ({newest['info'].get('code', 'code unrecorded')})",
+            f"{gc['jax_ms']:.2f} ms", "< 1 ms", gc["jax_ms"] < 1)  # fmt: skip
         add("GPU vs this CPU, (c)", f"{c['jax_ms'] / gc['jax_ms']:.0f}x", ">= 8x", c["jax_ms"] / gc["jax_ms"] >= 8)
         gf = g.get("(c) + 40960 far")
         if gf and far:
             add("GPU vs this CPU, (c) + 10x far", f"{far['jax_ms'] / gf['jax_ms']:.0f}x", ">= 25x", far["jax_ms"] / gf["jax_ms"] >= 25)
+    views = {v["view"]: v["speedup"] for v in cpu.get("flat_rule", {}).get("views", [])}
     note = [
-        "The view of scene (c) is heavy: about 790k clusters (100M triangles) are rendered at one pixel "
-        "of error, because every instance within about ten units of the camera needs level 0; the GPU "
-        "frame of (c) misses 1 ms for that reason (it is bound by the work of the cluster phase, not by "
-        "launches). The flat rule wins only 4x from inside the grid, where the hierarchy has to open "
-        "nearly everything; from outside, where most instances are far, it wins 14x.",
+        f"In this CPU run scene (c)'s view renders {c.get('rendered_clusters', 0):,} clusters at one pixel of "
+        "error (the benchmarks' view, the sample's: fov 60 at its 1152 x 562 pane). "
+        + ("The flat rule (every cluster of every instance tested) against the hierarchy: "
+           + ", ".join(f"{x:.1f}x {k}" for k, x in views.items()) + "." if views else ""),
         "",
-    ]
+    ]  # fmt: skip
     return ["## Targets", ""] + bp.md_table(["target", "measured", "limit", "verdict"], rows, right=set()) + note
 
 
