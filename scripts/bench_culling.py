@@ -440,8 +440,10 @@ def render(docs: Path):
         "rendered and requested. Requests and age resets are the union of both passes (the second pass's "
         "requests after the first's); the second pass's clusters are drawn onto the first pass's depth, and "
         "that depth's pyramid is the next frame's. Each pass draws at most `occlusion_triangles` triangles; "
-        "`occlusion_second_pass_clusters` counts what the second pass rendered. What two passes save and cost, "
-        "against boxes alone:",
+        "`occlusion_second_pass_clusters` counts what the second pass rendered. The second pass culls with "
+        "this frame's view-projection, so what enters the view is drawn in the frame it enters, where boxes "
+        "alone (and one pass) cull with the last frame's: two passes can render more than boxes alone. What two "
+        "passes save and cost, against boxes alone:",
         "",
         *TWO_PASS_LINES,
         "",
