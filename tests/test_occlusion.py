@@ -339,9 +339,10 @@ def test_two_pass_picture_equals_the_frustum_picture(walled):
 
 
 @pytest.mark.slow
-def test_sweep_with_occlusion_equals_replay():
-    """A sweep (vmap over settings) with occlusion culling: each setting's stats equal its own
-    replay's bit for bit (the pyramid is per setting state)."""
+@pytest.mark.parametrize("two_pass", [False, True])
+def test_sweep_with_occlusion_equals_replay(two_pass):
+    """A sweep (vmap over settings) with occlusion culling, one pass or two: each setting's
+    stats equal its own replay's bit for bit (the pyramid is per setting state)."""
     from jaxstream.lod import LodConfig, build_lod
     from jaxstream.lod import procedural as P
     from jaxstream.runtime import RuntimeConfig
@@ -351,7 +352,8 @@ def test_sweep_with_occlusion_equals_replay():
     c = (lo + hi) / 2
     cams = [js.Camera(tuple(c + np.array([0.3 * f, 1.0, 5.0])), tuple(c), width=64, height=40) for f in range(6)]
     cfg = js.StreamingConfig(max_groups=512, max_clusters=1 << 13, culling=True, occlusion=True, occlusion_viewport=(64, 40),
-                             occlusion_triangles=4096, runtime=RuntimeConfig(max_traversal_items=1 << 11, max_render_clusters=1 << 11))  # fmt: skip
+                             occlusion_triangles=4096, two_pass=two_pass,
+                             runtime=RuntimeConfig(max_traversal_items=1 << 11, max_render_clusters=1 << 11))  # fmt: skip
     rows = js.sweep(scene, [dict(age_threshold=2), dict(age_threshold=8, pixel_error=0.5)], cams, cfg)
     for r, (age, px) in zip(rows, ((2, 1.0), (8, 0.5))):
         h = js.replay(scene, cfg.replace(age_threshold=age), cams, pixel_error=px)
