@@ -14,9 +14,9 @@ Each case draws (from its own seed, so a case is the same on every run) a placem
 small scene (scales 1e-4..1e4, offsets to 1e6, mirrors, non-uniform axes), a camera path
 (in and out, an orbit, or a random walk), budgets (loads, geometry, transfer, resident groups,
 age threshold), a pixel error and one of the configurations of `EFFECTS` (task models,
-asynchronous transfer, adaptive error at either time, culling, the sample's memory rules and
-the ideal ones, each load and unload policy, transients, ray tracing with each CLAS scheme and
-its variants). It
+asynchronous transfer, adaptive error at either time, culling, occlusion culling in one pass
+and in two, the sample's memory rules and the ideal ones, each load and unload policy,
+transients, ray tracing with each CLAS scheme and its variants). It
 runs `replay(..., check=True)` over the path: every frame's invariants inside the scan, every
 invariant of `check_invariants` on the last state, and no NaN or inf in any statistic; every
 fourth case of each configuration also steps a `Streamer` with `check()` every frame and must equal the replay.
@@ -59,6 +59,7 @@ BASE = StreamingConfig(max_groups=512, max_clusters=1 << 13, runtime=RT, age_thr
 # 512 KiB sectors; a buffer of 2 MiB growing by 1 MiB up to 8 MiB (CLAS pressure on these scenes)
 RT_CLAS = dict(ray_tracing=True, clas_sector_shift=7, clas_initial_bytes=4 << 19, clas_grow_bytes=2 << 19,
                clas_max_bytes=16 << 19)  # fmt: skip
+PORT = (96, 48)  # the occlusion cases' viewport (their cameras' too): a depth image of 4,608 pixels
 # The static configurations (each compiles once per process): between them every option the
 # suite knows, each changed from BASE (the sample's rules: task slots, storage blocks, cluster
 # id ranges, first-come loads, unloads by age).
@@ -69,6 +70,9 @@ EFFECTS = {
     "adaptive error": dict(adaptive_error=True),
     "adaptive error after the host, queue": dict(adaptive_error=True, adaptive_timing="after_host", task_model="queue"),
     "culling": dict(culling=True),
+    "occlusion": dict(culling=True, occlusion=True, occlusion_viewport=PORT, occlusion_triangles=4096),
+    "occlusion, two passes, load order error": dict(culling=True, occlusion=True, two_pass=True, occlusion_viewport=PORT,
+                                                    occlusion_triangles=4096, load_order="error"),
     "exact sums, bfs order": dict(storage_model="sum", cluster_ids="count", request_order="bfs"),
     "blocks, counted cluster ids": dict(cluster_ids="count"),
     "exact sum, cluster id ranges": dict(storage_model="sum"),
@@ -97,7 +101,8 @@ def configurations() -> dict:
     configuration's changes."""
     plain = (bool, int, float, str, type(None))
     base = {k: v if isinstance(v, plain) else repr(v) for k, v in BASE.options().items()}
-    return dict(base=base, configurations=EFFECTS)
+    # as a record reads back (a viewport's tuple as a list), so that a saved record compares equal
+    return json.loads(json.dumps(dict(base=base, configurations=EFFECTS)))
 
 
 _ASSETS = {}
@@ -168,12 +173,14 @@ def build(case: dict):
             eyes.append((eyes[-1] if eyes else center + [0.0, 0.0, 4.0 * size]) + step)
         else:
             eyes.append(center + [d * math.cos(a), 0.3 * d, d * math.sin(a)])
+    config = BASE.replace(**EFFECTS[case["effects"]])
+    port = dict(zip(("width", "height"), config.occlusion_viewport)) if config.occlusion else {}
     cams = []
     for e in eyes:
         if np.linalg.norm(e - center) < 1e-3 * size:
             e = e + [size, 0.0, 0.0]
-        cams.append(js.Camera(eye=tuple(e), target=tuple(center), near=0.01 * size))
-    return scene, cams, BASE.replace(**EFFECTS[case["effects"]])
+        cams.append(js.Camera(eye=tuple(e), target=tuple(center), near=0.01 * size, **port))
+    return scene, cams, config
 
 
 def run_case(case: dict) -> list[str]:

@@ -412,7 +412,7 @@ def test_soak_short(tmp_path):
     assert saved["frames"] == rec["frames"] == 3 * FRAMES and saved["cases"] == 3 and len(saved["runs"]) == 2
     assert saved["next_case"] == 2 * n + 1 and saved["violations"] == []
     # The record names every configuration, and each run its code and machine.
-    assert saved["configurations"] == soak.EFFECTS and saved["base"]["max_groups"] == CONFIG.max_groups
+    assert saved["configurations"] == json.loads(json.dumps(soak.EFFECTS)) and saved["base"]["max_groups"] == CONFIG.max_groups
     assert all(r["commit"] and r["code"] and r["machine"]["cpu"] for r in saved["runs"])
     saved["configurations"] = {}  # other configurations: the next run starts over
     out.write_text(json.dumps(saved))
