@@ -225,7 +225,9 @@ def provenance(runs: list[Source], repo: Path = ROOT, package: str = "jaxstream"
         for s, ch in zip(runs, since)) + "."]  # fmt: skip
     codes = {s.code or "unrecorded" for s in runs}
     metrics = {s.lod_error_metric for s in runs if s.lod_error_metric}
-    if len(codes) > 1:
+    if len(codes) > 1 and same_package(sorted(codes), repo, package):
+        out[0] += (f" Their commits differ, but not in {package}/: the runs measured the same code.")
+    elif len(codes) > 1:
         out[0] += (" **These runs measured different code**: a figure that sets one run against another "
                    "compares different work until both are rerun on the same code.")  # fmt: skip
     if len(metrics) > 1:
@@ -236,6 +238,15 @@ def provenance(runs: list[Source], repo: Path = ROOT, package: str = "jaxstream"
         out.append("")
         out += [f"- {s.what}: {state_text(s.code, st)}. {s.note}".rstrip() for s, st in notes]
     return out + [""]
+
+
+def same_package(codes: list, repo: Path = ROOT, package: str = "jaxstream") -> bool:
+    """Whether recorded codes (clean commits, none unrecorded or with local changes) hold the
+    same `package`/ tree in `repo`'s history."""
+    if any(c in (None, "unrecorded") or str(c).endswith("+") for c in codes):
+        return False
+    first = codes[0]
+    return all(_git(repo, "diff", "--quiet", first, c, "--", package).returncode == 0 for c in codes[1:])
 
 
 def _git(repo: Path, *args: str, check: bool = False) -> subprocess.CompletedProcess:

@@ -132,6 +132,14 @@ def test_runs_of_head_need_no_note_and_say_whether_the_package_changed_since(rep
     assert not any(x.startswith("- ") for x in lines)  # no notes: none needed, none given
 
 
+def test_runs_of_commits_with_the_same_package_are_said_to_measure_the_same_code(repo):
+    """b and d differ only in docs/: their runs measured the same jaxstream/; a and b do not."""
+    same = bp.provenance([_run(repo.b), _run(repo.d, what="GPU run")], repo.path)[0]
+    assert "the runs measured the same code" in same and "**These runs measured different code**" not in same
+    assert bp.same_package([repo.b, repo.d], repo.path) and not bp.same_package([repo.a, repo.b], repo.path)
+    assert not bp.same_package([repo.d, repo.d + "+"], repo.path) and not bp.same_package([repo.d, None], repo.path)
+
+
 def test_a_note_on_a_run_of_head_is_shown_too(repo):
     lines = bp.provenance([_run(repo.d, note="Measured on a shared machine.")], repo.path)
     assert f"- CPU run: code {repo.d}. Measured on a shared machine." in lines
