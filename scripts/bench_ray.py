@@ -311,12 +311,13 @@ built it) and names each file that failed; the others still finish.
 
 
 def render() -> None:
-    from benchpage import cell, load_runs, machine_line, md_table, mixed_runs_note, write_page
+    from benchpage import cell, load_runs, machine_line, md_table, sources, write_page
 
     runs = load_runs(DOCS, NAME)
-    lines = INTRO.splitlines() + [""]
-    lines += [f"## Measured (written by `scripts/bench_ray.py`; `--report` re-renders it from `docs/{NAME}_*.json`)", ""]
-    lines += mixed_runs_note(runs)
+    title, *intro = INTRO.strip().splitlines()  # "# <title>", then the intro (where the runs come from follows it)
+    while intro and not intro[0].strip():
+        intro = intro[1:]
+    lines = [f"## Measured (written by `scripts/bench_ray.py`; `--report` re-renders it from `docs/{NAME}_*.json`)", ""]
     for run in runs:
         info = run["info"]
         lines += [f"### {machine_line(info)}, Ray {info['ray']}", ""]
@@ -402,7 +403,7 @@ def render() -> None:
         lines += ["## On paper: 1,000 settings of a 1,000-frame path on N hosts of 8 GPUs", ""] + text
         if table:
             lines += md_table(table[0], table[1:])
-    write_page(DOCS, NAME, lines)
+    write_page(DOCS, NAME, title.lstrip("# ").strip(), intro, lines, sources(runs))
 
 
 def main(argv=None) -> int:
