@@ -379,9 +379,6 @@ def _disocclusion_lines(runs) -> list[str]:
 
 def render(docs: Path):
     runs = bp.load_runs(docs, "culling")
-    for r in runs:  # the setting's first name (cbcd841's runs), as it is called now
-        for sc in r["scenes"]:
-            sc["settings"] = {("two-pass" if k == "two passes" else k): v for k, v in sc["settings"].items()}
     OCCLUSION_LINES, DISOCCLUSION_LINES = _occlusion_lines(runs), _disocclusion_lines(runs)  # noqa: N806
     TWO_PASS_LINES = _occlusion_lines(runs, "two-pass")  # noqa: N806
     intro = [

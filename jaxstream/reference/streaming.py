@@ -268,6 +268,7 @@ class _Lists:
     load_count: int = 0
     node_items: int = 0
     group_items: int = 0
+    instances_out: list = field(default_factory=list)  # the last pass's: culled, per instance
 
 
 @dataclass
@@ -1208,7 +1209,7 @@ class ReferenceStreamer:
             first_pass = len(lists.r_cl), lists.r_count
             z0, undrawn, drawn = self._depth_image(raster, near, lists.r_inst, lists.r_cl, lists.r_count)
             bits |= self._walk(f, eye, threshold, pixel, near, now, pyramid_levels(z0), lists,
-                               earlier=(planes, levels))  # fmt: skip
+                               earlier=(planes, levels, lists.instances_out))  # fmt: skip
             z1, more_undrawn, more_drawn = self._depth_image(raster, near, lists.r_inst[first_pass[0]:],
                                                              lists.r_cl[first_pass[0]:], lists.r_count - first_pass[1])  # fmt: skip
             self.hiz_levels = pyramid_levels(np.maximum(z0, z1))
@@ -1240,8 +1241,8 @@ class ReferenceStreamer:
         """One pass of the traversal, into `lists`: node items from the instances' roots, then
         the traversed groups' clusters. `planes`: the frustum it culls with (None: no
         culling); `levels`: the pyramid it tests against (occlusion; else None). `earlier`
-        (two-pass culling's second pass): the first pass's (frustum, pyramid): an instance
-        that pass found visible, whose rectangle here is at most 8 pixels a side (clip valid),
+        (two-pass culling's second pass): the first pass's (frustum, pyramid, instances culled,
+        `lists.instances_out`): an instance that pass found visible, whose rectangle here is at most 8 pixels a side (clip valid),
         is not walked again, and a cluster whose box that pass's test passes counts as drawn.
         Returns the node and group lists' overflow bits."""
         a = self.arrays
@@ -1263,16 +1264,17 @@ class ReferenceStreamer:
         if planes is not None:
             for i in range(self.num_instances):
                 root = int(a.geometry_root[a.instance_geometry[i]])
-                inst_out[i] = bool(node_out(i, root, 1)[0])
-                if earlier is not None and not inst_out[i]:
-                    box = a.node_box[root : root + 1]
-                    here = occlusion_parts(box, cull_matrices(a.instance_transform[i], planes), levels,
-                                           self.occlusion_viewport)  # fmt: skip
-                    seen = occlusion_visible(box, cull_matrices(a.instance_transform[i], earlier[0]), earlier[1],
-                                             self.occlusion_viewport)[0]  # fmt: skip
-                    inst_out[i] = bool(here[1][0] and here[4][0] and seen)
+                if earlier is None:
+                    inst_out[i] = bool(node_out(i, root, 1)[0])
+                else:  # the gate's parts: small instances the first pass saw are not walked again
+                    inside, valid, size, hiz, small = (bool(p[0]) for p in occlusion_parts(
+                        a.node_box[root : root + 1], cull_matrices(a.instance_transform[i], planes), levels,
+                        self.occlusion_viewport))  # fmt: skip
+                    visible = inside and (not valid or (size and hiz))
+                    inst_out[i] = not visible or (valid and small and not earlier[2][i])
                 if inst_out[i] and self.ray_tracing:
                     inst_es[i] = self.culled_error_scale
+        lists.instances_out = inst_out
 
         # Node items: a FIFO seeded with every instance's root, in instance order.
         node_items, n_write = [], 0

@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -371,15 +372,22 @@ def _check_culling(scene: SceneArrays, view: View, culling: str, occlusion=None)
         raise ValueError(f"traversal_run: box culling needs the boxes (scene_arrays(..., culling={culling!r}))")
 
 
+class EarlierPass(NamedTuple):
+    """Two-pass culling's first pass as the second reads it: its view-projection (4, 4), its
+    pyramid (`View.hiz`) and which instances it found visible, (I,) bool."""
+
+    frustum: jax.Array
+    hiz: jax.Array
+    instance_visible: jax.Array
+
+
 class _Traversal:
     """One call of `traversal_run`: its static settings and the values every step reads
     (a plain object, built and used while tracing; nothing of it outlives the call)."""
 
     def __init__(self, scene, view, config, shape, residency, culling, occlusion=None, earlier=None):
         self.scene, self.view, self.config, self.shape = scene, view, config, shape
-        # Two-pass culling's second pass (`traversal_two_pass`): the first pass's view-projection
-        # and pyramid, (frustum (4, 4), hiz); None otherwise.
-        self.earlier = earlier
+        self.earlier = earlier  # two-pass culling's second pass: the first (`EarlierPass`); else None
         window = config.append == "window"
         self.append = functools.partial(append_where, how=config.prefix_sum, window=window)
         self.words = _through_words if window else (lambda mask: mask)
@@ -411,12 +419,11 @@ class _Traversal:
         if self.boxes:  # the sample's M = P W of every instance, once per frame
             self.inst_matrix = instance_matrices(view.frustum, scene.instance_transform, view.zero)
         if self.earlier is not None:
-            self.inst_matrix0 = instance_matrices(self.earlier[0], scene.instance_transform, view.zero)
+            self.inst_matrix0 = instance_matrices(self.earlier.frustum, scene.instance_transform, view.zero)
         if self.culling != "off":
             if self.earlier is not None:  # the second pass skips small instances the first found visible
                 t = boxes_unoccluded(scene.node_box[root0], self.inst_matrix, view.hiz, self.occlusion, view.zero)
-                before = self.earlier_test(scene.node_box[root0], self.inst_matrix0)
-                in_view = t.visible & ~(t.clip_valid & t.small & before)
+                in_view = t.visible & ~(t.clip_valid & t.small & self.earlier.instance_visible)
             elif self.boxes:
                 in_view = self.box_test(scene.node_box[root0], self.inst_matrix)
             else:
@@ -424,7 +431,7 @@ class _Traversal:
                     scene.node_metric[root0, :4], scene.instance_transform, scene.instance_scale, view.frustum, view.zero
                 )
             if self.cull:
-                seed = in_view
+                seed = self.in_view = in_view
             else:
                 self.inst_es = jnp.where(in_view, view.error_scale, view.culled_error_scale)
         (node_inst, node_node), n_write = self.append(
@@ -455,7 +462,7 @@ class _Traversal:
 
     def earlier_test(self, box, matrices):
         """The first pass's gate (its view-projection and pyramid) on boxes, in the second pass."""
-        return boxes_unoccluded(box, matrices, self.earlier[1], self.occlusion, self.view.zero).visible
+        return boxes_unoccluded(box, matrices, self.earlier.hiz, self.occlusion, self.view.zero).visible
 
     def error_scale(self, items):
         """The error scale of each item's tests, shaped to broadcast against its children."""
@@ -690,7 +697,8 @@ def traversal_two_pass(scene: SceneArrays, view: View, now_frustum, work: Worksp
     hiz, extra = between(work0, result0)
     now = dataclasses.replace(view, frustum=now_frustum, hiz=hiz)
     _check_culling(scene, now, "frustum", occlusion)
-    second = _Traversal(scene, now, config, shape, res0, "frustum", occlusion, earlier=(view.frustum, view.hiz))
+    second = _Traversal(scene, now, config, shape, res0, "frustum", occlusion,
+                        earlier=EarlierPass(view.frustum, view.hiz, first.in_view))  # fmt: skip
     nc, gc = second.run(*second.start(work0, res0, render=gc))
     out1 = second.finish(nc, gc)
     r1 = out1[0]
